@@ -1,0 +1,96 @@
+"""A randomly initialised pipeline folder with SD-1.5's block structure but tiny widths.
+
+Tests and the demo train on it: every code path of the real model (cross-attention down blocks,
+a plain last down block, a cross-attention mid block, a x8 VAE, a CLIP text encoder and the real
+CLIP tokenizer) is exercised in seconds on a CPU. Only widths and depths shrink.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+SD15_UNET_CONFIG = Path(__file__).with_name("sd15_unet_config.json")
+
+# SD-1.5's scheduler/scheduler_config.json: the DDPM betas the U-Net was trained with.
+SD15_SCHEDULER = dict(
+    num_train_timesteps=1000, beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear",
+    set_alpha_to_one=False, steps_offset=1, skip_prk_steps=True,
+    prediction_type="epsilon",
+)
+SD15_DOWN = ("CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D")
+SD15_UP = ("UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D")
+
+
+def sd15_unet_config() -> dict[str, Any]:
+    """The real SD-1.5 U-Net config (859.5 M parameters), kept in the repo so no download is needed."""
+    return json.loads(SD15_UNET_CONFIG.read_text())
+
+
+def build_tiny_pipeline(out_dir: str | Path | None = None, seed: int = 0, width: int = 32):
+    """Build (and save to `out_dir`, diffusers layout) a tiny random SD-like pipeline.
+
+    Args:
+        out_dir: where to write `model_index.json`, `unet/`, `vae/`, `text_encoder/`,
+            `tokenizer/`, `scheduler/`; nothing is written when None.
+        seed: initialisation seed, so two builds are identical.
+        width: channels of the first U-Net level (SD-1.5: 320); later levels double, as in SD.
+
+    Returns:
+        The `StableDiffusionPipeline` (safety checker omitted).
+    """
+    import torch
+    from diffusers import AutoencoderKL, PNDMScheduler, StableDiffusionPipeline, UNet2DConditionModel
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    from .tokenizer import EOS, MAX_LENGTH, build_clip_tokenizer
+
+    torch.manual_seed(seed)
+    text_dim = 32
+    unet = UNet2DConditionModel(
+        sample_size=8,
+        in_channels=4,
+        out_channels=4,
+        down_block_types=SD15_DOWN,
+        up_block_types=SD15_UP,
+        block_out_channels=(width, 2 * width, 2 * width, 2 * width),  # SD: 320, 640, 1280, 1280
+        layers_per_block=1,
+        attention_head_dim=4,
+        cross_attention_dim=text_dim,
+        norm_num_groups=8,
+    )
+    vae = AutoencoderKL(
+        in_channels=3,
+        out_channels=3,
+        down_block_types=("DownEncoderBlock2D",) * 4,  # 4 blocks, 3 downsamplings: x8 like SD
+        up_block_types=("UpDecoderBlock2D",) * 4,
+        block_out_channels=(8, 16, 16, 16),
+        layers_per_block=1,
+        latent_channels=4,
+        norm_num_groups=4,
+        sample_size=64,
+        scaling_factor=0.18215,
+    )
+    tokenizer = build_clip_tokenizer()
+    text_encoder = CLIPTextModel(
+        CLIPTextConfig(
+            vocab_size=len(tokenizer),
+            hidden_size=text_dim,
+            intermediate_size=64,
+            num_hidden_layers=2,
+            num_attention_heads=4,
+            max_position_embeddings=MAX_LENGTH,
+            bos_token_id=tokenizer.bos_token_id,
+            eos_token_id=tokenizer.convert_tokens_to_ids(EOS),
+            pad_token_id=tokenizer.pad_token_id,
+        )
+    )
+    pipe = StableDiffusionPipeline(
+        vae=vae, text_encoder=text_encoder, tokenizer=tokenizer, unet=unet,
+        scheduler=PNDMScheduler(**SD15_SCHEDULER), safety_checker=None, feature_extractor=None,
+        requires_safety_checker=False,
+    )
+    if out_dir is not None:
+        pipe.save_pretrained(str(out_dir), safe_serialization=True)
+    return pipe

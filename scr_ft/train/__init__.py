@@ -1,0 +1,5 @@
+"""Fine-tuning: the recipe, its config, data stream, latent cache and checkpoints."""
+
+from .config import BatchPlan, TrainConfig, plan_batch
+
+__all__ = ["TrainConfig", "BatchPlan", "plan_batch"]

@@ -1,0 +1,169 @@
+"""Checkpoints that hold everything needed to resume bit-identically, written atomically.
+
+    RUN/checkpoint-<step>/
+      unet/                       diffusers format (UNet2DConditionModel.from_pretrained loads it)
+      unet_ema/                   only with --ema, same format
+      optimizer.pt                AdamW state (tensors only; loaded with weights_only=True)
+      scheduler.json              LR scheduler state
+      rng/rank_00000.safetensors  torch CPU (+CUDA) generator state of every rank
+      rng/rank_00000.json         Python `random` state of every rank
+      trainer_state.json          step, data position, batch plan, resolved config; written last
+
+Everything is written into `.checkpoint-<step>.tmp/` and renamed when every rank has finished,
+so a checkpoint folder either is complete or does not exist. Only rank 0 writes shared files;
+each rank writes only its own RNG files. No pickles are written or read.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import random
+import re
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..io import write_json_atomic
+
+log = logging.getLogger(__name__)
+
+CKPT_PREFIX = "checkpoint-"
+STATE_FILE = "trainer_state.json"
+_CKPT_RE = re.compile(r"^checkpoint-(\d+)$")
+
+
+def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
+    """Complete checkpoints in a run folder, oldest first."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return []
+    found = []
+    for p in run_dir.iterdir():
+        m = _CKPT_RE.match(p.name)
+        if m and (p / STATE_FILE).is_file():
+            found.append((int(m.group(1)), p))
+    return sorted(found)
+
+
+def resolve_resume(run_dir: str | Path, resume: str | None) -> Path | None:
+    """`latest` -> the newest complete checkpoint (None if there is none); a path is kept whole.
+
+    Raises:
+        FileNotFoundError: the given path is not a complete checkpoint.
+    """
+    if not resume:
+        return None
+    if resume == "latest":
+        ckpts = list_checkpoints(run_dir)
+        return ckpts[-1][1] if ckpts else None
+    path = Path(resume).expanduser().resolve()
+    if not (path / STATE_FILE).is_file():
+        raise FileNotFoundError(f"--resume {resume}: {path} is not a complete checkpoint (no {STATE_FILE})")
+    return path
+
+
+def _rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    tensors = {"torch_cpu": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        for i, s in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"torch_cuda_{i}"] = s
+    version, internal, gauss = random.getstate()
+    return tensors, {"python_random": [version, list(internal), gauss]}
+
+
+def _set_rng_state(tensors: dict[str, torch.Tensor], extra: dict[str, Any]) -> None:
+    torch.set_rng_state(tensors["torch_cpu"])
+    cuda = [tensors[k] for k in sorted(tensors) if k.startswith("torch_cuda_")]
+    if cuda and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(cuda[: torch.cuda.device_count()])
+    version, internal, gauss = extra["python_random"]
+    random.setstate((version, tuple(internal), gauss))
+
+
+class Checkpointer:
+    """Save/load training state through an `accelerate.Accelerator` (for rank and barriers)."""
+
+    def __init__(self, run_dir: str | Path, accelerator, total_limit: int | None):
+        self.run_dir = Path(run_dir)
+        self.acc = accelerator
+        self.total_limit = total_limit
+
+    def save(self, step: int, unet, optimizer, lr_scheduler, ema, state: dict[str, Any]) -> Path:
+        """Collective: every rank must call it at the same step."""
+        from safetensors.torch import save_file
+
+        acc = self.acc
+        tmp = self.run_dir / f".{CKPT_PREFIX}{step}.tmp"
+        final = self.run_dir / f"{CKPT_PREFIX}{step}"
+        if acc.is_main_process:
+            shutil.rmtree(tmp, ignore_errors=True)
+            (tmp / "rng").mkdir(parents=True)
+        acc.wait_for_everyone()
+        tensors, extra = _rng_state()
+        rank = acc.process_index
+        save_file(tensors, str(tmp / "rng" / f"rank_{rank:05d}.safetensors"))
+        write_json_atomic(tmp / "rng" / f"rank_{rank:05d}.json", extra)
+        if acc.is_main_process:
+            model = acc.unwrap_model(unet)
+            model.save_pretrained(str(tmp / "unet"), safe_serialization=True)
+            if ema is not None:
+                ema.save_pretrained(model, tmp / "unet_ema")
+            torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
+            write_json_atomic(tmp / "scheduler.json", lr_scheduler.state_dict())
+            write_json_atomic(tmp / STATE_FILE, {**state, "step": step, "world_size": acc.num_processes})
+        acc.wait_for_everyone()
+        if acc.is_main_process:
+            if final.exists():  # the same step saved again (a run resumed from it): replace it
+                shutil.rmtree(final)
+            tmp.rename(final)
+            self._prune()
+        acc.wait_for_everyone()
+        return final
+
+    def _prune(self) -> None:
+        if self.total_limit is None:
+            return
+        ckpts = list_checkpoints(self.run_dir)
+        for _, path in ckpts[: max(0, len(ckpts) - self.total_limit)]:
+            shutil.rmtree(path, ignore_errors=True)
+            log.info("removed old checkpoint %s (--checkpoints-total-limit %d)", path, self.total_limit)
+
+    @staticmethod
+    def read_state(path: str | Path) -> dict[str, Any]:
+        return json.loads((Path(path) / STATE_FILE).read_text())
+
+    @staticmethod
+    def load_unet_weights(path: str | Path, unet) -> None:
+        from safetensors.torch import load_file
+
+        unet.load_state_dict(load_file(str(Path(path) / "unet" / "diffusion_pytorch_model.safetensors")), strict=True)
+
+    def load(self, path: str | Path, optimizer, lr_scheduler, ema) -> dict[str, Any]:
+        """Restore optimizer, scheduler, EMA and this rank's RNG; returns trainer_state.json.
+
+        The U-Net weights are loaded separately, before the model is wrapped for DDP.
+        """
+        from safetensors.torch import load_file
+
+        path = Path(path)
+        state = self.read_state(path)
+        optimizer.load_state_dict(torch.load(path / "optimizer.pt", map_location="cpu", weights_only=True))
+        lr_scheduler.load_state_dict(json.loads((path / "scheduler.json").read_text()))
+        if ema is not None:
+            if (path / "unet_ema").is_dir():
+                ema.load_pretrained(path / "unet_ema", self.acc.device)
+            else:
+                log.warning("%s has no unet_ema/: the EMA restarts from the current weights", path)
+        rank = self.acc.process_index
+        rng_t, rng_j = path / "rng" / f"rank_{rank:05d}.safetensors", path / "rng" / f"rank_{rank:05d}.json"
+        if rng_t.is_file() and rng_j.is_file():
+            _set_rng_state(load_file(str(rng_t)), json.loads(rng_j.read_text()))
+        else:
+            # A world-size change leaves ranks without a saved RNG. Noise and data order do not
+            # depend on it (they derive from seed, rank and step), but say so instead of hiding it.
+            log.warning("%s has no RNG state for rank %d (saved with %s processes); global RNG not restored",
+                        path, rank, state.get("world_size"))
+        return state

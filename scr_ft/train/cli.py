@@ -1,0 +1,122 @@
+"""`scr-ft train`, `scr-ft cache-latents`, `scr-ft tiny-model`: thin argparse over the recipe.
+
+Every `train` flag is generated from a `TrainConfig` field (its help is the field's help), so the
+CLI, YAML files (`--config`) and run.json speak the same names.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+import typing
+
+from ..errors import ManifestError, RecipeError
+from .config import TrainConfig
+from .errors import LaunchError, TrainingDiverged
+
+EXIT_USAGE, EXIT_DIVERGED = 2, 3
+
+
+def _optional(convert):
+    def parse(text: str):
+        return None if text.lower() in ("none", "null", "") else convert(text)
+
+    return parse
+
+
+def add_train_arguments(p: argparse.ArgumentParser) -> None:
+    """One flag per TrainConfig field: --max-steps, --batch-size, ... (defaults shown in --help)."""
+    hints = typing.get_type_hints(TrainConfig)
+    p.add_argument("--config", help="YAML file of TrainConfig fields; flags given here override it")
+    p.add_argument("--from-config", help=argparse.SUPPRESS)  # resolved JSON passed to spawned ranks
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        hint = hints[f.name]
+        args = typing.get_args(hint)
+        base = next((a for a in args if a is not type(None)), hint) if args else hint
+        help_text = f"{f.metadata['help']} (default: {f.default})"
+        if base is bool:
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS, help=help_text)
+        else:
+            convert = _optional(base) if type(None) in args else base
+            p.add_argument(flag, type=convert, default=argparse.SUPPRESS, help=help_text,
+                           metavar=f.name.upper())
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    import json
+
+    if getattr(args, "from_config", None):
+        with open(args.from_config) as fh:
+            return TrainConfig.from_dict(json.load(fh), source=args.from_config)
+    cfg = TrainConfig.from_yaml(args.config) if getattr(args, "config", None) else TrainConfig()
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if hasattr(args, f.name)}
+    return dataclasses.replace(cfg, **given)
+
+
+def _setup_console_logging() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .launch import run_train
+
+    _setup_console_logging()
+    try:
+        return run_train(config_from_args(args))
+    except TrainingDiverged as e:
+        print(f"scr-ft train: stopped: {e}", file=sys.stderr)
+        return EXIT_DIVERGED
+    except (RecipeError, ManifestError, FileNotFoundError, LaunchError) as e:
+        print(f"scr-ft train: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+def cmd_cache_latents(args: argparse.Namespace) -> int:
+    from .cache import cache_latents
+
+    _setup_console_logging()
+    try:
+        out = cache_latents(args.data, args.pretrained, args.resolution, args.cache_dir, args.batch, args.cpu)
+    except (ManifestError, FileNotFoundError) as e:
+        print(f"scr-ft cache-latents: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    print(out)
+    return 0
+
+
+def cmd_tiny_model(args: argparse.Namespace) -> int:
+    from ..models import build_tiny_pipeline
+
+    build_tiny_pipeline(args.out, seed=args.seed, width=args.width)
+    print(args.out)
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add `train`, `cache-latents` and `tiny-model` to the `scr-ft` subcommand parser."""
+    defaults = TrainConfig()
+    p = subparsers.add_parser(
+        "train", help="fine-tune the SD-1.5 U-Net on a manifest (paper defaults)",
+        description="Fine-tune only the U-Net of a Stable Diffusion pipeline with its denoising loss. "
+        "Defaults are the SCR-FT paper's: 5000 steps, global batch 512, lr 1e-4, 256 px, AdamW.",
+    )
+    add_train_arguments(p)
+    p.set_defaults(func=cmd_train)
+
+    c = subparsers.add_parser("cache-latents", help="encode a manifest once with the frozen VAE and text encoder")
+    c.add_argument("--data", required=True, help="manifest folder")
+    c.add_argument("--pretrained", default=defaults.pretrained, help="hub id or local diffusers folder")
+    c.add_argument("--resolution", type=int, default=defaults.resolution, help="image side in pixels")
+    c.add_argument("--cache-dir", default=None, help="output folder (default: <data>/latent_cache/<fingerprint>)")
+    c.add_argument("--batch", type=int, default=32, help="images per VAE forward")
+    c.add_argument("--cpu", action="store_true", help="encode on CPU even if a GPU is visible")
+    c.set_defaults(func=cmd_cache_latents)
+
+    t = subparsers.add_parser("tiny-model", help="write a tiny random pipeline with SD-1.5's block structure")
+    t.add_argument("out", help="output folder (diffusers layout)")
+    t.add_argument("--seed", type=int, default=0, help="initialisation seed")
+    t.add_argument("--width", type=int, default=32, help="first U-Net level's channels (SD-1.5: 320)")
+    t.set_defaults(func=cmd_tiny_model)

@@ -1,0 +1,197 @@
+"""The fine-tuning run config: one typed dataclass, checked before any GPU time is spent.
+
+Defaults are the paper's SCR-FT recipe (5,000 steps, global batch 512, lr 1e-4, 256 px, AdamW,
+only the U-Net trains). Every field's `help` doubles as `scr-ft train --help` text, and a YAML file
+given with `--config` may set any field by name (an unknown key is an error).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..errors import RecipeError
+
+PAPER_BASE_MODEL = "stable-diffusion-v1-5/stable-diffusion-v1-5"
+LR_SCHEDULES = ("constant", "linear", "cosine")
+PRECISIONS = ("no", "bf16", "fp16")
+ATTENTION = ("sdpa", "eager")
+TRACKERS = ("tensorboard", "none")
+
+
+def _f(default: Any, help: str, **kw) -> Any:
+    return field(default=default, metadata={"help": help, **kw})
+
+
+@dataclass
+class TrainConfig:
+    # --- what to train on and where to write -------------------------------------------------
+    data: str = _f("", "manifest folder written by `scr-ft build-dataset` (columns image, caption)")
+    output_dir: str = _f("", "run folder: run.json, metrics.jsonl, checkpoint-<step>/, loss.png")
+    pretrained: str = _f(PAPER_BASE_MODEL, "hub id or local diffusers folder (model_index.json, unet/, vae/, ...)")
+    # --- processes -------------------------------------------------------------------------
+    gpus: int | None = _f(None, "processes per node, one per GPU (default: every visible GPU, or 1 with --cpu)")
+    nodes: int = _f(1, "number of nodes; the run checks world size == gpus x nodes at start-up")
+    cpu: bool = _f(False, "run on CPU; with --gpus N it starts N real DDP processes on gloo (tests, demos)")
+    # --- the paper's optimisation recipe ----------------------------------------------------
+    max_steps: int = _f(5000, "optimizer steps (paper: 5000)")
+    batch_size: int = _f(512, "GLOBAL batch per optimizer step, over all processes (paper: 512)")
+    micro_batch_size: int | None = _f(
+        None, "images per process per forward; default: the per-process batch capped at 64 (GPU) or 8 (CPU)"
+    )
+    learning_rate: float = _f(1e-4, "AdamW learning rate (paper: 1e-4)")
+    adam_beta1: float = _f(0.9, "AdamW beta1")
+    adam_beta2: float = _f(0.999, "AdamW beta2")
+    weight_decay: float = _f(1e-2, "AdamW decoupled weight decay")
+    adam_epsilon: float = _f(1e-8, "AdamW epsilon")
+    lr_scheduler: str = _f("constant", f"learning-rate schedule after warmup: {', '.join(LR_SCHEDULES)}")
+    lr_warmup_steps: int = _f(0, "linear warmup steps (0: none)")
+    max_grad_norm: float = _f(1.0, "clip the global gradient L2 norm to this (0: no clipping; pre-clip norm is logged)")
+    resolution: int = _f(256, "training image side in pixels; images are resized+centre-cropped (paper: 256)")
+    seed: int = _f(0, "seed for data order, noise and timesteps; each rank derives its own stream")
+    # --- speed -----------------------------------------------------------------------------
+    mixed_precision: str | None = _f(None, "no | bf16 | fp16 (default: bf16 on CUDA with bf16 support, else no)")
+    gradient_checkpointing: bool = _f(False, "recompute U-Net activations in backward: less memory, ~1/3 more compute")
+    attention: str = _f("sdpa", "attention kernel: sdpa (torch scaled_dot_product_attention) or eager")
+    cache_latents: bool = _f(False, "encode the manifest once with the frozen VAE and text encoder, then train on the cache")
+    cache_dir: str | None = _f(None, "latent cache folder (default: <data>/latent_cache/<fingerprint>)")
+    num_workers: int = _f(4, "data-loader worker processes per rank (0: load in the training process)")
+    shuffle_buffer: int = _f(4096, "rows in each rank's seeded shuffle buffer")
+    # --- optional objective variants, all off by default ----------------------------------------
+    ema: bool = _f(False, "keep an EMA of the U-Net weights, saved as unet_ema/ beside unet/")
+    ema_decay: float = _f(0.9999, "EMA decay per optimizer step")
+    snr_gamma: float | None = _f(None, "min-SNR loss weighting with this gamma (Hang et al. 2023; 5.0 is usual)")
+    noise_offset: float = _f(0.0, "add this x per-channel N(0,1) offset to the noise (0: off)")
+    # --- checkpoints and logging ---------------------------------------------------------------
+    checkpoint_every: int = _f(500, "save RUN/checkpoint-<step>/ every this many steps (and at the end)")
+    checkpoints_total_limit: int | None = _f(3, "keep only the newest this many checkpoints (none: keep all)")
+    resume: str | None = _f(None, "latest (newest complete checkpoint in output_dir) or a checkpoint folder path")
+    log_every: int = _f(10, "write a metrics.jsonl line (and TensorBoard scalars) every this many steps")
+    report_to: str = _f("tensorboard", "tensorboard (RUN/tensorboard through accelerate) or none")
+
+    # ------------------------------------------------------------------------------------------
+    @classmethod
+    def field_names(cls) -> list[str]:
+        return [f.name for f in dataclasses.fields(cls)]
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], source: str = "config") -> TrainConfig:
+        """Build from a plain dict (YAML file, run.json); an unknown key is an error.
+
+        Raises:
+            RecipeError: unknown keys.
+        """
+        known = set(cls.field_names())
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise RecipeError(source, [f"unknown key {k!r} (valid: {', '.join(sorted(known))})" for k in unknown])
+        return cls(**values)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> TrainConfig:
+        import yaml
+
+        values = yaml.safe_load(Path(path).read_text()) or {}
+        if not isinstance(values, dict):
+            raise RecipeError(str(path), ["top level must be a mapping of TrainConfig fields"])
+        return cls.from_dict(values, source=str(path))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    def validate(self) -> None:
+        """Collect every problem and raise once; changes nothing.
+
+        Raises:
+            RecipeError: listing each bad key and how to fix it.
+        """
+        p: list[str] = []
+        if not self.data:
+            p.append("data: required (a manifest folder from `scr-ft build-dataset`)")
+        if not self.output_dir:
+            p.append("output_dir: required (the run folder)")
+        positive = {
+            "max_steps": self.max_steps, "batch_size": self.batch_size, "resolution": self.resolution,
+            "checkpoint_every": self.checkpoint_every, "log_every": self.log_every, "nodes": self.nodes,
+            "shuffle_buffer": self.shuffle_buffer,
+        }
+        for key, value in positive.items():
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                p.append(f"{key}: must be a positive integer, got {value!r}")
+        for key in ("gpus", "micro_batch_size", "checkpoints_total_limit"):
+            v = getattr(self, key)
+            if v is not None and (not isinstance(v, int) or v < 1):
+                p.append(f"{key}: must be a positive integer or unset, got {v!r}")
+        if isinstance(self.resolution, int) and self.resolution % 8:
+            p.append(f"resolution: must be a multiple of 8 (the VAE downsamples x8), got {self.resolution}")
+        if not self.learning_rate > 0:
+            p.append(f"learning_rate: must be > 0, got {self.learning_rate!r}")
+        if self.max_grad_norm < 0:
+            p.append(f"max_grad_norm: must be >= 0 (0 disables clipping), got {self.max_grad_norm!r}")
+        if self.lr_warmup_steps < 0:
+            p.append(f"lr_warmup_steps: must be >= 0, got {self.lr_warmup_steps!r}")
+        if self.num_workers < 0:
+            p.append(f"num_workers: must be >= 0, got {self.num_workers!r}")
+        if not 0.0 < self.ema_decay < 1.0:
+            p.append(f"ema_decay: must be in (0, 1), got {self.ema_decay!r}")
+        if self.snr_gamma is not None and not self.snr_gamma > 0:
+            p.append(f"snr_gamma: must be > 0 or unset, got {self.snr_gamma!r}")
+        if self.noise_offset < 0:
+            p.append(f"noise_offset: must be >= 0, got {self.noise_offset!r}")
+        for key, allowed in (("lr_scheduler", LR_SCHEDULES), ("attention", ATTENTION), ("report_to", TRACKERS)):
+            if getattr(self, key) not in allowed:
+                p.append(f"{key}: {getattr(self, key)!r} is not one of {', '.join(allowed)}")
+        if self.mixed_precision is not None and self.mixed_precision not in PRECISIONS:
+            p.append(f"mixed_precision: {self.mixed_precision!r} is not one of {', '.join(PRECISIONS)}")
+        if self.cpu and self.mixed_precision == "fp16":
+            p.append("mixed_precision: fp16 needs CUDA; use bf16 or no with --cpu")
+        if p:
+            raise RecipeError("train config", p)
+
+    def world_size(self) -> int:
+        return (self.gpus or 1) * self.nodes
+
+
+@dataclass(frozen=True)
+class BatchPlan:
+    """How the global batch splits: global = world_size x micro_batch x grad_accum."""
+
+    world_size: int
+    micro_batch: int
+    grad_accum: int
+
+    @property
+    def global_batch(self) -> int:
+        return self.world_size * self.micro_batch * self.grad_accum
+
+
+def plan_batch(cfg: TrainConfig, world_size: int, on_gpu: bool) -> BatchPlan:
+    """Derive per-process micro-batch and gradient accumulation from the global batch.
+
+    Raises:
+        RecipeError: the global batch does not split evenly.
+    """
+    if cfg.batch_size % world_size:
+        raise RecipeError("train config", [
+            f"batch_size: the global batch {cfg.batch_size} must divide evenly over {world_size} processes"
+        ])
+    per_rank = cfg.batch_size // world_size
+    if cfg.micro_batch_size is not None:
+        micro = cfg.micro_batch_size
+        if per_rank % micro:
+            raise RecipeError("train config", [
+                f"micro_batch_size: {micro} must divide the per-process batch {per_rank} "
+                f"(batch_size {cfg.batch_size} / {world_size} processes)"
+            ])
+    else:
+        # Largest divisor of the per-process batch under a cap that fits SD-1.5 at 256 px in bf16
+        # on an 80 GB card without checkpointing (GPU), or keeps a CPU step short.
+        cap = 64 if on_gpu else 8
+        micro = max(d for d in range(1, min(cap, per_rank) + 1) if per_rank % d == 0)
+    return BatchPlan(world_size=world_size, micro_batch=micro, grad_accum=per_rank // micro)

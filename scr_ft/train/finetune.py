@@ -1,0 +1,379 @@
+"""The SCR-FT fine-tuning recipe: SD's own denoising loss, only the U-Net trains.
+
+    recipe = FinetuneRecipe(cfg); recipe.setup(); recipe.train(); recipe.cleanup()
+
+One process per device (see launch.py). Everything random is a pure function of
+(seed, rank, step, micro-batch): the noise, timesteps and VAE posterior samples come from a
+generator seeded per micro-batch, and the data order from data.py. So a resumed run repeats the
+uninterrupted one bit for bit, and no RNG stream has to be replayed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import os
+import random
+import time
+from contextlib import nullcontext
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from ..io import write_json_atomic
+from .cache import build_cache, default_cache_dir, finalize_cache, read_cache_info
+from .checkpoint import Checkpointer, resolve_resume
+from .components import frozen_fingerprint, load_frozen, load_noise_scheduler, load_unet
+from .config import TrainConfig, plan_batch
+from .data import TrainStream, make_loader
+from .ema import EMA
+from .errors import LaunchError, TrainingDiverged
+from .metrics import MetricsLog, plot_loss
+from .rows import ImageTransform, LatentCacheRows, ManifestImageRows, cached_transform, open_training_manifest
+
+log = logging.getLogger("scr_ft.train")
+
+
+def step_generator(seed: int, rank: int, step: int, micro: int, device: torch.device) -> torch.Generator:
+    """A generator private to one micro-batch of one rank: distinct per rank, reproducible on resume."""
+    digest = hashlib.sha256(f"scr-ft:{seed}:{rank}:{step}:{micro}".encode()).digest()
+    return torch.Generator(device=device).manual_seed(int.from_bytes(digest[:8], "little") & (2**63 - 1))
+
+
+def denoising_loss(unet, noise_scheduler, latents, text, gen, snr_gamma=None, noise_offset=0.0) -> torch.Tensor:
+    """E ||target - unet(x_t, t, c)||^2 with t uniform over the train timesteps (the paper's objective).
+
+    The target follows the scheduler's prediction_type (epsilon for SD-1.5).
+    """
+    b, c = latents.shape[:2]
+    noise = torch.randn(latents.shape, generator=gen, device=latents.device)
+    if noise_offset:
+        noise = noise + noise_offset * torch.randn((b, c, 1, 1), generator=gen, device=latents.device)
+    num_t = noise_scheduler.config.num_train_timesteps
+    t = torch.randint(0, num_t, (b,), generator=gen, device=latents.device)
+    noisy = noise_scheduler.add_noise(latents, noise, t)
+    kind = noise_scheduler.config.prediction_type
+    if kind == "epsilon":
+        target = noise
+    elif kind == "v_prediction":
+        target = noise_scheduler.get_velocity(latents, noise, t)
+    elif kind == "sample":
+        target = latents
+    else:
+        raise ValueError(f"scheduler prediction_type {kind!r} is not supported")
+    pred = unet(noisy, t, encoder_hidden_states=text).sample
+    per_image = F.mse_loss(pred.float(), target.float(), reduction="none").mean(dim=(1, 2, 3))
+    if snr_gamma:
+        ac = noise_scheduler.alphas_cumprod.to(latents.device)[t].float()
+        snr = ac / (1 - ac)
+        clipped = torch.clamp(snr, max=snr_gamma)
+        # min-SNR-gamma: weight = min(SNR, gamma) / SNR in epsilon space; /(SNR+1) for v; raw for x0
+        weight = {"epsilon": clipped / snr, "v_prediction": clipped / (snr + 1), "sample": clipped}[kind]
+        per_image = per_image * weight
+    return per_image.mean()
+
+
+def lr_lambda(cfg: TrainConfig):
+    warm, total, kind = cfg.lr_warmup_steps, cfg.max_steps, cfg.lr_scheduler
+
+    def factor(step: int) -> float:  # step = optimizer steps already taken
+        if warm and step < warm:
+            return (step + 1) / warm
+        if kind == "constant":
+            return 1.0
+        progress = min(1.0, (step - warm) / max(1, total - warm))
+        return 1.0 - progress if kind == "linear" else 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return factor
+
+
+def _resolve_precision(cfg: TrainConfig) -> str:
+    if cfg.mixed_precision is not None:
+        return cfg.mixed_precision
+    if not cfg.cpu and torch.cuda.is_available() and torch.cuda.is_bf16_supported():
+        return "bf16"
+    return "no"
+
+
+class FinetuneRecipe:
+    def __init__(self, cfg: TrainConfig):
+        cfg.validate()
+        self.cfg = cfg
+        self.run_dir = Path(cfg.output_dir)
+
+    # ------------------------------------------------------------------------------------------
+    def setup(self) -> None:
+        cfg = self.cfg
+        # 1. processes: fail on a launch trap before loading anything big
+        self.acc = self._setup_accelerator()
+        self.rank, self.world = self.acc.process_index, self.acc.num_processes
+        self.device = self.acc.device
+        self._setup_logging()
+        # 2. data: a bad --data path, an empty manifest or a wrong schema fail here, cheaply
+        self.manifest = open_training_manifest(cfg.data)
+        self.plan = plan_batch(cfg, self.world, on_gpu=self.device.type == "cuda")
+        self.weight_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.acc.mixed_precision,
+                                                                                 torch.float32)
+        # 3. what we resume from (a full path is kept as given: never reduced to its basename)
+        self.resume_path = resolve_resume(self.run_dir, cfg.resume)
+        self.resume_state = Checkpointer.read_state(self.resume_path) if self.resume_path else None
+        if cfg.resume and self.resume_path is None:
+            log.warning("--resume latest: no checkpoint in %s yet, starting from step 0", self.run_dir)
+        # 4. models: the trainable U-Net, the frozen parts (or the cache that replaces them)
+        self.noise_scheduler = load_noise_scheduler(cfg.pretrained)
+        self.unet = self._setup_unet()
+        self.frozen, self.cache_info = self._setup_frozen_or_cache()
+        # 5. data loader, starting exactly after the last consumed sample
+        self.start_step = int(self.resume_state["step"]) if self.resume_state else 0
+        self.loader = self._setup_loader()
+        # 6. optimizer, LR schedule, EMA; then their saved state; then DDP wrapping
+        self.optimizer = self._setup_optimizer()
+        self.lr_scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lr_lambda(cfg))
+        self.ema = EMA(self.unet, cfg.ema_decay) if cfg.ema else None
+        self.checkpointer = Checkpointer(self.run_dir, self.acc, cfg.checkpoints_total_limit)
+        if self.resume_path:
+            self.checkpointer.load(self.resume_path, self.optimizer, self.lr_scheduler, self.ema)
+            self._warn_config_changes()
+        self.unet, self.optimizer = self.acc.prepare(self.unet, self.optimizer)
+        # 7. logging: run.json, metrics.jsonl, TensorBoard
+        self._setup_tracking()
+
+    def _setup_accelerator(self):
+        from accelerate import Accelerator, InitProcessGroupKwargs
+        from accelerate.utils import ProjectConfiguration
+
+        cfg = self.cfg
+        acc = Accelerator(
+            mixed_precision=_resolve_precision(cfg),
+            cpu=cfg.cpu,
+            log_with="tensorboard" if cfg.report_to == "tensorboard" else None,
+            project_config=ProjectConfiguration(project_dir=cfg.output_dir,
+                                                logging_dir=str(Path(cfg.output_dir) / "tensorboard")),
+            # caching or a slow shared filesystem can keep ranks apart for long: don't time out
+            kwargs_handlers=[InitProcessGroupKwargs(timeout=timedelta(hours=2))],
+        )
+        env_world = int(os.environ.get("WORLD_SIZE", "1"))
+        asked = cfg.world_size() if cfg.gpus else env_world
+        if acc.num_processes != asked or acc.num_processes != env_world:
+            raise LaunchError(
+                f"asked for {asked} processes (--gpus x --nodes), the launcher set WORLD_SIZE={env_world}, "
+                f"but this process joined a group of {acc.num_processes}. Typical cause: "
+                "`accelerate launch --multi_gpu` without CUDA (start CPU runs with `scr-ft train --cpu "
+                "--gpus N`), or `accelerate launch --cpu` (runs one process)."
+            )
+        if not cfg.cpu and acc.device.type != "cuda":
+            raise LaunchError("no CUDA device is visible to this process; pass --cpu to train on CPU")
+        return acc
+
+    def _setup_logging(self) -> None:
+        log_dir = self.run_dir / "logs"
+        log_dir.mkdir(parents=True, exist_ok=True)
+        handler = logging.FileHandler(log_dir / f"rank_{self.rank:05d}.log")
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        root = logging.getLogger("scr_ft")
+        root.addHandler(handler)
+        root.setLevel(logging.INFO)
+        self._log_handler = handler
+        random.seed(self.cfg.seed + self.rank)
+        torch.manual_seed(self.cfg.seed + self.rank)  # only for anything outside our own generators
+
+    def _setup_unet(self):
+        cfg = self.cfg
+        unet = load_unet(cfg.pretrained, cfg.attention)
+        if self.resume_path:
+            Checkpointer.load_unet_weights(self.resume_path, unet)
+        if cfg.gradient_checkpointing:
+            unet.enable_gradient_checkpointing()
+        unet.train()
+        return unet.to(self.device)
+
+    def _setup_frozen_or_cache(self):
+        cfg = self.cfg
+        if not cfg.cache_latents:
+            return load_frozen(cfg.pretrained, self.device).cast(self.weight_dtype), None
+        cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else None
+        if cache_dir is None or not (cache_dir / "cache.json").is_file():
+            frozen = load_frozen(cfg.pretrained, self.device)
+            fingerprint = frozen_fingerprint(frozen, cfg.resolution)
+            cache_dir = cache_dir or default_cache_dir(cfg.data, fingerprint)
+            if not (cache_dir / "cache.json").is_file():
+                # every rank encodes its own shards: no rank-0-only work while others wait
+                frozen.cast(self.weight_dtype)
+                build_cache(self.manifest, frozen, fingerprint, cache_dir, cfg.resolution, self.device,
+                            self.rank, self.world, batch=max(self.plan.micro_batch, 8))
+                self.acc.wait_for_everyone()
+                if self.acc.is_main_process:
+                    finalize_cache(self.manifest, cache_dir, fingerprint, cfg.resolution,
+                                   float(frozen.vae.config.scaling_factor), cfg.pretrained)
+                self.acc.wait_for_everyone()
+            del frozen
+            if torch.cuda.is_available():
+                torch.cuda.empty_cache()
+        self.cache_dir = cache_dir
+        return None, read_cache_info(cache_dir, self.manifest, cfg.resolution)
+
+    def _setup_loader(self):
+        cfg, plan = self.cfg, self.plan
+        per_rank = plan.micro_batch * plan.grad_accum
+        start_sample = self.start_step * per_rank
+        saved = self.resume_state or {}
+        if saved and (saved.get("world_size"), saved.get("micro_batch")) != (self.world, plan.micro_batch):
+            log.warning("resuming with %d processes x micro-batch %d (saved: %s x %s): the data order "
+                        "from here differs from the uninterrupted run", self.world, plan.micro_batch,
+                        saved.get("world_size"), saved.get("micro_batch"))
+        if self.cache_info is not None:
+            source = LatentCacheRows(self.cache_dir, self.cache_info["shard_sizes"])
+            transform = cached_transform
+        else:
+            source = ManifestImageRows(self.manifest)
+            transform = ImageTransform(self.frozen.tokenizer, cfg.resolution)
+        stream = TrainStream(source, transform, plan.micro_batch, cfg.seed, self.rank, self.world,
+                             start_sample=start_sample, shuffle_buffer=cfg.shuffle_buffer)
+        self.rows_per_rank = stream.order.length
+        return make_loader(stream, cfg.num_workers, pin_memory=self.device.type == "cuda")
+
+    def _setup_optimizer(self):
+        cfg = self.cfg
+        params = [p for p in self.unet.parameters() if p.requires_grad]
+        return torch.optim.AdamW(
+            params, lr=cfg.learning_rate, betas=(cfg.adam_beta1, cfg.adam_beta2),
+            weight_decay=cfg.weight_decay, eps=cfg.adam_epsilon,
+            fused=self.device.type == "cuda",
+        )
+
+    def _warn_config_changes(self) -> None:
+        saved = self.resume_state.get("config", {})
+        now = self.cfg.to_dict()
+        # fields whose change makes the continuation differ from an uninterrupted run
+        exact = ("data", "pretrained", "batch_size", "learning_rate", "lr_scheduler", "lr_warmup_steps",
+                 "resolution", "seed", "snr_gamma", "noise_offset", "max_grad_norm", "ema", "ema_decay")
+        for key in exact:
+            if key in saved and saved[key] != now[key]:
+                log.warning("resume: %s changed from %r to %r; training continues with the new value",
+                            key, saved[key], now[key])
+
+    def _setup_tracking(self) -> None:
+        cfg, plan = self.cfg, self.plan
+        epoch_steps = self.manifest.num_rows / plan.global_batch
+        self.derived = {
+            "world_size": plan.world_size, "micro_batch": plan.micro_batch, "grad_accum": plan.grad_accum,
+            "global_batch": plan.global_batch, "mixed_precision": self.acc.mixed_precision,
+            "rows": self.manifest.num_rows, "rows_per_rank": self.rows_per_rank,
+            "steps_per_epoch": round(epoch_steps, 3), "epochs": round(cfg.max_steps / epoch_steps, 3),
+            "cached_latents": self.cache_info is not None,
+            "trainable_params": sum(p.numel() for p in self.unet.parameters() if p.requires_grad),
+        }
+        if self.acc.is_main_process:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(self.run_dir / "run.json", {"config": cfg.to_dict(), "derived": self.derived})
+            self.metrics = MetricsLog(self.run_dir, self.start_step)
+            log.info("run %s: %s", self.run_dir, self.derived)
+        if cfg.report_to == "tensorboard":
+            flat = {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in cfg.to_dict().items()}
+            self.acc.init_trackers("scr_ft", config=flat)
+
+    # ------------------------------------------------------------------------------------------
+    def _latents_and_text(self, batch: dict[str, torch.Tensor], gen: torch.Generator):
+        dev = self.device
+        if self.cache_info is not None:
+            mean, std = batch["mean"].to(dev).float(), batch["std"].to(dev).float()
+            text = batch["text"].to(dev, dtype=self.weight_dtype)
+            scale = self.cache_info["scaling_factor"]
+        else:
+            with torch.no_grad():
+                dist = self.frozen.vae.encode(batch["pixels"].to(dev, dtype=self.weight_dtype)).latent_dist
+                mean, std = dist.mean.float(), dist.std.float()
+                text = self.frozen.text_encoder(batch["input_ids"].to(dev))[0]
+            scale = self.frozen.vae.config.scaling_factor
+        # a fresh posterior sample each step, identical whether the posterior came from the cache or not
+        eps = torch.randn(mean.shape, generator=gen, device=dev)
+        return (mean + std * eps) * scale, text
+
+    def train(self) -> dict[str, Any]:
+        from tqdm.auto import tqdm
+
+        cfg, acc, plan = self.cfg, self.acc, self.plan
+        data = iter(self.loader)
+        params = [p for p in self.unet.parameters() if p.requires_grad]
+        bar = tqdm(total=cfg.max_steps, initial=self.start_step, disable=not acc.is_main_process,
+                   desc="train", unit="step")
+        t_last, step_last = time.perf_counter(), self.start_step
+        loss_value = float("nan")
+        for step in range(self.start_step, cfg.max_steps):
+            loss_sum = torch.zeros((), device=self.device)
+            for micro in range(plan.grad_accum):
+                batch = next(data)
+                gen = step_generator(cfg.seed, self.rank, step, micro, self.device)
+                last = micro == plan.grad_accum - 1
+                # gradients are all-reduced only on the last micro-batch of the step
+                with nullcontext() if last else acc.no_sync(self.unet):
+                    with acc.autocast():
+                        latents, text = self._latents_and_text(batch, gen)
+                        loss = denoising_loss(self.unet, self.noise_scheduler, latents, text, gen,
+                                              cfg.snr_gamma, cfg.noise_offset)
+                    acc.backward(loss / plan.grad_accum)
+                loss_sum += loss.detach()
+            loss_value = acc.reduce(loss_sum / plan.grad_accum, reduction="mean").item()
+            if not math.isfinite(loss_value):
+                self.optimizer.zero_grad(set_to_none=True)
+                raise TrainingDiverged(self._diverged_message(step + 1, loss_value))
+            if cfg.max_grad_norm > 0:
+                grad_norm = float(acc.clip_grad_norm_(params, cfg.max_grad_norm))  # norm before clipping
+            else:
+                grad_norm = float(torch.linalg.vector_norm(
+                    torch.stack([p.grad.detach().float().norm() for p in params if p.grad is not None])))
+            lr = self.lr_scheduler.get_last_lr()[0]
+            self.optimizer.step()
+            self.lr_scheduler.step()
+            self.optimizer.zero_grad(set_to_none=True)
+            if self.ema is not None:
+                self.ema.update(acc.unwrap_model(self.unet))
+            done = step + 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss_value:.4f}")
+            if done % cfg.log_every == 0 or done == cfg.max_steps:
+                now = time.perf_counter()
+                ips = (done - step_last) * plan.global_batch / max(now - t_last, 1e-9)
+                t_last, step_last = now, done
+                record = {"step": done, "loss": loss_value, "lr": lr, "grad_norm": grad_norm,
+                          "images_per_s": round(ips, 2),
+                          "epoch": round(done * plan.global_batch / self.manifest.num_rows, 4)}
+                if acc.is_main_process:
+                    self.metrics.write(record)
+                acc.log({k: v for k, v in record.items() if k != "step"}, step=done)
+            if done % cfg.checkpoint_every == 0 or done == cfg.max_steps:
+                self.save_checkpoint(done)
+        bar.close()
+        if acc.is_main_process:
+            plot_loss(self.run_dir)
+        return {"step": cfg.max_steps, "loss": loss_value}
+
+    def _diverged_message(self, step: int, loss: float) -> str:
+        from .checkpoint import list_checkpoints
+
+        ckpts = list_checkpoints(self.run_dir)
+        keep = f"the last good checkpoint is {ckpts[-1][1]}" if ckpts else "no checkpoint was saved yet"
+        return (f"loss is {loss} at step {step}: stopped before applying the update, and {keep}. "
+                "Try a lower --learning-rate, --max-grad-norm 1.0, or bf16 instead of fp16, then "
+                "--resume latest.")
+
+    def save_checkpoint(self, step: int) -> Path:
+        per_rank = self.plan.micro_batch * self.plan.grad_accum
+        state = {
+            "samples_per_rank": step * per_rank,  # the data position: next sample of every rank
+            "micro_batch": self.plan.micro_batch, "grad_accum": self.plan.grad_accum,
+            "global_batch": self.plan.global_batch, "config": self.cfg.to_dict(),
+        }
+        path = self.checkpointer.save(step, self.unet, self.optimizer, self.lr_scheduler, self.ema, state)
+        log.info("saved %s", path)
+        return path
+
+    def cleanup(self) -> None:
+        self.acc.end_training()
+        logging.getLogger("scr_ft").removeHandler(self._log_handler)
+        self._log_handler.close()
+        self.loader = None

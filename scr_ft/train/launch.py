@@ -1,0 +1,96 @@
+"""Start training on 1..N processes, and guard against the known launcher traps.
+
+`scr-ft train --gpus N` re-starts itself as N processes through `torch.distributed.run` (one per
+GPU; with --cpu, N gloo processes). When the process was already started by a launcher
+(torchrun, `accelerate launch`, srun + torchrun on several nodes: see jobs/), it trains directly
+and the recipe checks that the group it joined has the size that was asked for.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from .components import check_pretrained
+from .config import TrainConfig
+from .errors import LaunchError
+from .rows import open_training_manifest
+
+log = logging.getLogger("scr_ft.train")
+
+LAUNCH_CONFIG = ".launch/train.json"
+
+
+def launched_externally() -> bool:
+    """True inside a process started by torchrun/accelerate/srun+torchrun (they set these)."""
+    return "LOCAL_RANK" in os.environ and "WORLD_SIZE" in os.environ
+
+
+def resolve_processes(cfg: TrainConfig) -> int:
+    """Processes to start on this node; a clear error when the GPUs are not there.
+
+    Raises:
+        LaunchError: fewer GPUs than asked for (without --cpu), or a multi-node run not started
+            by a launcher.
+    """
+    if cfg.nodes > 1:
+        raise LaunchError(
+            f"--nodes {cfg.nodes}: start multi-node runs with a launcher on every node "
+            "(jobs/slurm_train.sbatch, jobs/torchrun.sh); `scr-ft train` alone starts one node"
+        )
+    if cfg.cpu:
+        return cfg.gpus or 1
+    count = torch.cuda.device_count()
+    want = cfg.gpus or count
+    if count == 0:
+        raise LaunchError(
+            f"--gpus {want or 1}: this machine has no CUDA device. Add --cpu to run "
+            f"{want or 1} DDP process(es) on CPU (gloo; slow, for tests and demos)."
+        )
+    if want > count:
+        raise LaunchError(f"--gpus {want}: only {count} CUDA device(s) visible (CUDA_VISIBLE_DEVICES?)")
+    return want
+
+
+def run_worker(cfg: TrainConfig) -> dict:
+    """Train in this process (one rank of the group, or the only one)."""
+    from .finetune import FinetuneRecipe
+
+    recipe = FinetuneRecipe(cfg)
+    recipe.setup()
+    try:
+        return recipe.train()
+    finally:
+        recipe.cleanup()
+
+
+def run_train(cfg: TrainConfig) -> int:
+    """Entry point of `scr-ft train`: validate, then train here or start the processes."""
+    cfg.validate()
+    # cheap checks first, in the parent: nothing is spawned for a bad path or manifest
+    open_training_manifest(cfg.data)
+    check_pretrained(cfg.pretrained)
+    if launched_externally():
+        run_worker(cfg)
+        return 0
+    cfg.gpus = resolve_processes(cfg)
+    if cfg.gpus == 1:
+        run_worker(cfg)
+        return 0
+    path = Path(cfg.output_dir) / LAUNCH_CONFIG
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(cfg.to_json())
+    cmd = [
+        sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={cfg.gpus}",
+        "-m", "scr_ft.train", "--from-config", str(path),
+    ]
+    env = dict(os.environ)
+    if cfg.cpu:
+        env["ACCELERATE_USE_CPU"] = "1"  # with torchrun this gives real gloo DDP on CPU
+    log.info("starting %d processes: %s", cfg.gpus, " ".join(cmd))
+    return subprocess.run(cmd, env=env).returncode

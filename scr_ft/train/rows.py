@@ -1,0 +1,129 @@
+"""Row sources for training: manifest JPEGs (decoded per step) or the latent cache.
+
+Images are fed to the VAE in [-1, 1], RGB, channels first: the scaling SD's VAE was trained with.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from ..errors import ManifestError
+from ..manifest import Manifest
+from .data import ShardLRU
+
+TRAIN_COLUMNS = {"image": pa.binary(), "caption": pa.string()}
+
+
+def open_training_manifest(path: str | Path) -> Manifest:
+    """Open a manifest and check, before any model is loaded, that it can feed training.
+
+    Raises:
+        ManifestError: missing folder, incomplete or empty manifest, or columns of the wrong type.
+    """
+    root = Path(path)
+    if not root.is_dir():
+        raise ManifestError(f"--data {root}: no such folder (build one with `scr-ft build-dataset`)")
+    manifest = Manifest(root)
+    if manifest.num_rows == 0 or not manifest.shard_paths:
+        raise ManifestError(f"--data {root}: the manifest has 0 rows; nothing to train on")
+    for shard in manifest.shard_paths:
+        if not shard.is_file():
+            raise ManifestError(f"--data {root}: shard {shard} is listed in manifest.json but missing")
+    schema = pq.read_schema(manifest.shard_paths[0])
+    problems = []
+    for name, typ in TRAIN_COLUMNS.items():
+        if name not in schema.names:
+            problems.append(f"column {name!r} is missing")
+        elif not schema.field(name).type.equals(typ) and not (
+            typ == pa.binary() and schema.field(name).type == pa.large_binary()
+        ):
+            problems.append(f"column {name!r} has type {schema.field(name).type}, expected {typ}")
+    if problems:
+        raise ManifestError(
+            f"--data {root}: {manifest.shard_paths[0].name} does not have the training schema: "
+            + "; ".join(problems)
+        )
+    return manifest
+
+
+def shard_sizes(manifest: Manifest) -> list[int]:
+    return [int(s["rows"]) for s in manifest.summary["shards"]]
+
+
+def decode_image(jpeg: bytes, resolution: int) -> torch.Tensor:
+    """JPEG bytes -> float tensor (3, res, res) in [-1, 1], RGB; resize short side, centre crop."""
+    import cv2
+
+    bgr = cv2.imdecode(np.frombuffer(jpeg, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError("undecodable JPEG in the manifest")
+    h, w = bgr.shape[:2]
+    if (h, w) != (resolution, resolution):
+        scale = resolution / min(h, w)
+        size = (max(resolution, round(w * scale)), max(resolution, round(h * scale)))
+        interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_CUBIC
+        bgr = cv2.resize(bgr, size, interpolation=interp)
+        h, w = bgr.shape[:2]
+        top, left = (h - resolution) // 2, (w - resolution) // 2
+        bgr = bgr[top : top + resolution, left : left + resolution]
+    rgb = np.ascontiguousarray(bgr[:, :, ::-1])
+    return torch.from_numpy(rgb).permute(2, 0, 1).float().div_(127.5).sub_(1.0)
+
+
+class ManifestImageRows:
+    """(shard, row) -> {"image": JPEG bytes, "caption": str}, shards read whole and kept in an LRU."""
+
+    def __init__(self, manifest: Manifest, lru_shards: int = 4):
+        self.manifest = manifest
+        self.shard_sizes = shard_sizes(manifest)
+        self._lru = ShardLRU(lambda i: manifest.read_shard(i, list(TRAIN_COLUMNS)), lru_shards)
+
+    def fetch(self, shard: int, rows: list[int]) -> list[dict[str, Any]]:
+        table = self._lru.get(shard).take(pa.array(rows, type=pa.int64()))
+        return table.to_pylist()
+
+
+class ImageTransform:
+    """Decode + resize the image and tokenize the caption (run in loader workers)."""
+
+    def __init__(self, tokenizer, resolution: int):
+        self.tokenizer, self.resolution = tokenizer, resolution
+
+    def __call__(self, row: dict[str, Any]) -> dict[str, torch.Tensor]:
+        ids = self.tokenizer(
+            row["caption"], padding="max_length", max_length=self.tokenizer.model_max_length,
+            truncation=True, return_tensors="pt",
+        ).input_ids[0]
+        return {"pixels": decode_image(row["image"], self.resolution), "input_ids": ids}
+
+
+def cached_transform(row: dict[str, Any]) -> dict[str, Any]:
+    return row  # cache rows are already tensors
+
+
+class LatentCacheRows:
+    """(shard, row) -> {"mean", "std", "text"} tensors from the cache's safetensors shards."""
+
+    def __init__(self, cache_dir: str | Path, sizes: list[int], lru_shards: int = 4):
+        from safetensors import safe_open
+
+        from .cache import cache_shard_path
+
+        self.shard_sizes = sizes
+        self._lru = ShardLRU(lambda i: safe_open(str(cache_shard_path(cache_dir, i)), "pt"), lru_shards)
+
+    def fetch(self, shard: int, rows: list[int]) -> list[dict[str, Any]]:
+        f = self._lru.get(shard)
+        mean, std, cap = f.get_slice("mean"), f.get_slice("std"), f.get_slice("caption_index")
+        text = f.get_slice("text")
+        out = []
+        for r in rows:
+            c = int(cap[r : r + 1][0])
+            out.append({"mean": mean[r : r + 1][0], "std": std[r : r + 1][0], "text": text[c : c + 1][0]})
+        return out
