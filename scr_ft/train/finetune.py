@@ -91,6 +91,22 @@ def lr_lambda(cfg: TrainConfig):
     return factor
 
 
+def check_world_size(asked: int | None, env_world: int, joined: int) -> None:
+    """Stop when the process group is not what was asked for (never two rank-0 writers).
+
+    Raises:
+        LaunchError: naming the likely launcher trap.
+    """
+    asked = env_world if asked is None else asked
+    if joined != asked or joined != env_world:
+        raise LaunchError(
+            f"asked for {asked} processes (--gpus x --nodes), the launcher set WORLD_SIZE={env_world}, "
+            f"but this process joined a group of {joined}. Typical causes: `accelerate launch --multi_gpu` "
+            "without CUDA (start CPU runs with `scr-ft train --cpu --gpus N`), or `accelerate launch --cpu` "
+            "(it runs one process)."
+        )
+
+
 def _resolve_precision(cfg: TrainConfig) -> str:
     if cfg.mixed_precision is not None:
         return cfg.mixed_precision
@@ -156,15 +172,8 @@ class FinetuneRecipe:
             # caching or a slow shared filesystem can keep ranks apart for long: don't time out
             kwargs_handlers=[InitProcessGroupKwargs(timeout=timedelta(hours=2))],
         )
-        env_world = int(os.environ.get("WORLD_SIZE", "1"))
-        asked = cfg.world_size() if cfg.gpus else env_world
-        if acc.num_processes != asked or acc.num_processes != env_world:
-            raise LaunchError(
-                f"asked for {asked} processes (--gpus x --nodes), the launcher set WORLD_SIZE={env_world}, "
-                f"but this process joined a group of {acc.num_processes}. Typical cause: "
-                "`accelerate launch --multi_gpu` without CUDA (start CPU runs with `scr-ft train --cpu "
-                "--gpus N`), or `accelerate launch --cpu` (runs one process)."
-            )
+        check_world_size(cfg.world_size() if cfg.gpus else None, int(os.environ.get("WORLD_SIZE", "1")),
+                         acc.num_processes)
         if not cfg.cpu and acc.device.type != "cuda":
             raise LaunchError("no CUDA device is visible to this process; pass --cpu to train on CPU")
         return acc
@@ -177,6 +186,9 @@ class FinetuneRecipe:
         root = logging.getLogger("scr_ft")
         root.addHandler(handler)
         root.setLevel(logging.INFO)
+        if self.rank != 0:  # one voice on the console; every rank still logs to its own file
+            for h in logging.getLogger().handlers:
+                h.setLevel(logging.WARNING)
         self._log_handler = handler
         random.seed(self.cfg.seed + self.rank)
         torch.manual_seed(self.cfg.seed + self.rank)  # only for anything outside our own generators

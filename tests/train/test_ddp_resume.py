@@ -1,0 +1,76 @@
+"""Real 2-process gloo DDP runs through the user's entry point, and bit-identical resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from safetensors.torch import load_file
+
+from scr_ft.train.checkpoint import list_checkpoints
+
+
+def _train(cwd: Path, data: Path, model: Path, out: str, *extra: str) -> subprocess.CompletedProcess:
+    cmd = [
+        sys.executable, "-m", "scr_ft.train", "--data", str(data), "--pretrained", str(model),
+        "--output-dir", str(cwd / out), "--cpu", "--gpus", "2", "--batch-size", "8", "--micro-batch-size", "2",
+        "--resolution", "64", "--num-workers", "1", "--checkpoint-every", "3", "--log-every", "1",
+        "--report-to", "none", "--lr-warmup-steps", "2", "--shuffle-buffer", "8", *extra,
+    ]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return proc
+
+
+def _unet(ckpt: Path) -> dict:
+    return load_file(str(ckpt / "unet" / "diffusion_pytorch_model.safetensors"))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, tiny_model, manifest):
+    root = tmp_path_factory.mktemp("ddp")
+    _train(root, manifest, tiny_model, "full", "--max-steps", "6")
+    _train(root, manifest, tiny_model, "split", "--max-steps", "3")
+    resumed = _train(root, manifest, tiny_model, "split", "--max-steps", "6", "--resume", "latest")
+    return root, resumed
+
+
+def test_two_real_ddp_processes(runs):
+    root, _ = runs
+    derived = json.loads((root / "full" / "run.json").read_text())["derived"]
+    assert derived["world_size"] == 2
+    assert derived["grad_accum"] == 2  # 8 = 2 processes x micro-batch 2 x 2 accumulation steps
+    assert sorted(p.name for p in (root / "full" / "logs").iterdir()) == ["rank_00000.log", "rank_00001.log"]
+    ckpt = root / "full" / "checkpoint-6"
+    assert sorted(p.name for p in (ckpt / "rng").iterdir()) == [
+        "rank_00000.json", "rank_00000.safetensors", "rank_00001.json", "rank_00001.safetensors"]
+    state = json.loads((ckpt / "trainer_state.json").read_text())
+    assert state["world_size"] == 2 and state["samples_per_rank"] == 6 * 4
+
+
+def test_resume_is_bit_identical(runs):
+    root, resumed = runs
+    full, split = _unet(root / "full" / "checkpoint-6"), _unet(root / "split" / "checkpoint-6")
+    assert full.keys() == split.keys()
+    different = [k for k in full if not (full[k] == split[k]).all()]
+    assert not different, f"{len(different)} tensors differ after resume, e.g. {different[:3]}"
+    # the training changed the weights at all (so the equality above is not vacuous)
+    start = _unet(root / "split" / "checkpoint-3")
+    assert any(not (start[k] == full[k]).all() for k in full)
+    # the loss curve of the resumed run continues the uninterrupted one exactly
+    read = lambda p: [(r["step"], r["loss"], r["lr"]) for r in map(json.loads, p.read_text().splitlines())]
+    assert read(root / "full" / "metrics.jsonl") == read(root / "split" / "metrics.jsonl")
+    assert [s for s, _ in list_checkpoints(root / "split")] == [3, 6]
+
+
+def test_checkpoint_unet_loads_with_diffusers(runs):
+    from diffusers import UNet2DConditionModel
+
+    root, _ = runs
+    unet = UNet2DConditionModel.from_pretrained(root / "full" / "checkpoint-6", subfolder="unet")
+    assert unet.config.down_block_types[-1] == "DownBlock2D"

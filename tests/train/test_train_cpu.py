@@ -1,0 +1,152 @@
+"""Single-process CPU training on the tiny pipeline: learning, frozen parts, clipping, NaN guard."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from scr_ft.train import cli as train_cli
+from scr_ft.train import finetune
+from scr_ft.train.checkpoint import list_checkpoints
+from scr_ft.train.config import TrainConfig
+from scr_ft.train.errors import TrainingDiverged
+from scr_ft.train.launch import run_train
+
+
+def tiny_cfg(manifest: Path, model: Path, out: Path, **kw) -> TrainConfig:
+    base = dict(data=str(manifest), pretrained=str(model), output_dir=str(out), cpu=True, gpus=1,
+                batch_size=8, resolution=64, num_workers=0, checkpoint_every=100, log_every=1,
+                report_to="none", max_steps=4)
+    return TrainConfig(**{**base, **kw})
+
+
+def run_recipe(cfg: TrainConfig) -> finetune.FinetuneRecipe:
+    recipe = finetune.FinetuneRecipe(cfg)
+    recipe.setup()
+    try:
+        recipe.train()
+    finally:
+        recipe.cleanup()
+    return recipe
+
+
+@torch.no_grad()
+def fixed_eval_loss(unet, model_dir: Path, manifest: Path) -> float:
+    """Denoising loss on fixed rows, noise and timesteps: comparable across weights."""
+    from scr_ft.manifest import Manifest
+    from scr_ft.train.components import load_frozen, load_noise_scheduler
+    from scr_ft.train.rows import decode_image
+
+    frozen = load_frozen(str(model_dir), torch.device("cpu"))
+    sched = load_noise_scheduler(str(model_dir))
+    rows = Manifest(manifest).read_shard(0, ["image", "caption"]).to_pylist()[:8]
+    pixels = torch.stack([decode_image(r["image"], 64) for r in rows])
+    ids = frozen.tokenizer([r["caption"] for r in rows], padding="max_length", max_length=77,
+                           truncation=True, return_tensors="pt").input_ids
+    latents = frozen.vae.encode(pixels).latent_dist.mean * frozen.vae.config.scaling_factor
+    text = frozen.text_encoder(ids)[0]
+    total = 0.0
+    for i in range(4):
+        gen = torch.Generator().manual_seed(100 + i)
+        total += finetune.denoising_loss(unet.eval(), sched, latents, text, gen).item()
+    return total / 4
+
+
+def test_loss_decreases_and_frozen_parts_unchanged(tmp_path, tiny_model, manifest):
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from transformers import CLIPTextModel
+
+    cfg = tiny_cfg(manifest, tiny_model, tmp_path / "run", max_steps=25, learning_rate=1e-3,
+                   checkpoint_every=25)
+    recipe = run_recipe(cfg)
+    before = fixed_eval_loss(UNet2DConditionModel.from_pretrained(tiny_model, subfolder="unet"), tiny_model, manifest)
+    after_unet = UNet2DConditionModel.from_pretrained(tmp_path / "run" / "checkpoint-25", subfolder="unet")
+    after = fixed_eval_loss(after_unet, tiny_model, manifest)
+    assert after < 0.8 * before, (before, after)
+    # only the U-Net is in the optimizer; VAE and text encoder are bitwise the files we loaded
+    opt_params = {id(p) for g in recipe.optimizer.param_groups for p in g["params"]}
+    assert opt_params == {id(p) for p in recipe.acc.unwrap_model(recipe.unet).parameters()}
+    for live, name, cls in ((recipe.frozen.vae, "vae", AutoencoderKL),
+                            (recipe.frozen.text_encoder, "text_encoder", CLIPTextModel)):
+        assert not live.training and not any(p.requires_grad for p in live.parameters())
+        ref = cls.from_pretrained(tiny_model, subfolder=name).state_dict()
+        assert all(torch.equal(ref[k], v) for k, v in live.state_dict().items())
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == list(range(1, 26))
+    assert {"loss", "lr", "images_per_s", "grad_norm"} <= set(rows[0])
+    assert (tmp_path / "run" / "loss.png").stat().st_size > 1000
+
+
+def test_grad_clipping_really_clips(tmp_path, tiny_model, manifest):
+    seen = []
+
+    def hook(optimizer, args, kwargs):
+        grads = [p.grad for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
+        seen.append(torch.linalg.vector_norm(torch.stack([g.norm() for g in grads])).item())
+
+    from torch.optim.optimizer import register_optimizer_step_pre_hook
+
+    handle = register_optimizer_step_pre_hook(hook)
+    try:
+        run_recipe(tiny_cfg(manifest, tiny_model, tmp_path / "run", max_steps=2, max_grad_norm=0.01))
+    finally:
+        handle.remove()
+    logged = [json.loads(line)["grad_norm"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert len(seen) == 2 and all(n <= 0.01 * 1.001 for n in seen), seen
+    assert all(n > 0.1 for n in logged)  # the log shows the norm before clipping
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, tiny_model, manifest, monkeypatch, capsys):
+    calls = {"n": 0}
+    real = finetune.denoising_loss
+
+    def poisoned(*args, **kwargs):
+        calls["n"] += 1
+        loss = real(*args, **kwargs)
+        return loss * float("nan") if calls["n"] >= 3 else loss
+
+    monkeypatch.setattr(finetune, "denoising_loss", poisoned)
+    cfg = tiny_cfg(manifest, tiny_model, tmp_path / "run", max_steps=5, checkpoint_every=2)
+    with pytest.raises(TrainingDiverged, match="step 3.*checkpoint-2"):
+        run_train(cfg)
+    assert [s for s, _ in list_checkpoints(tmp_path / "run")] == [2]
+    weights = load_file(str(tmp_path / "run" / "checkpoint-2" / "unet" / "diffusion_pytorch_model.safetensors"))
+    assert all(torch.isfinite(v).all() for v in weights.values())
+
+
+def _cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="scr-ft")
+    train_cli.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def test_nan_guard_exit_code(tmp_path, tiny_model, manifest, monkeypatch, capsys):
+    monkeypatch.setattr(finetune, "denoising_loss", lambda *a, **k: torch.tensor(float("inf"), requires_grad=True))
+    rc = _cli(["train", "--data", str(manifest), "--pretrained", str(tiny_model), "--output-dir",
+               str(tmp_path / "run"), "--cpu", "--max-steps", "2", "--batch-size", "4", "--resolution", "64",
+               "--num-workers", "0", "--report-to", "none"])
+    assert rc == train_cli.EXIT_DIVERGED
+    assert "loss is inf at step 1" in capsys.readouterr().err
+
+
+def test_ema_and_min_snr_and_noise_offset_run(tmp_path, tiny_model, manifest):
+    from diffusers import UNet2DConditionModel
+
+    cfg = tiny_cfg(manifest, tiny_model, tmp_path / "run", max_steps=2, ema=True, ema_decay=0.5,
+                   snr_gamma=5.0, noise_offset=0.05, lr_scheduler="cosine", lr_warmup_steps=1)
+    run_recipe(cfg)
+    ckpt = tmp_path / "run" / "checkpoint-2"
+    ema = UNet2DConditionModel.from_pretrained(ckpt, subfolder="unet_ema")
+    raw = UNet2DConditionModel.from_pretrained(ckpt, subfolder="unet")
+    init = UNet2DConditionModel.from_pretrained(tiny_model, subfolder="unet")
+    name = "conv_in.weight"
+    e, r, i = (dict(m.named_parameters())[name] for m in (ema, raw, init))
+    assert not torch.equal(e, r) and not torch.equal(e, i)  # between the start and the trained weights
+    assert json.loads((ckpt / "unet_ema" / "config.json").read_text()).keys() == \
+        json.loads((ckpt / "unet" / "config.json").read_text()).keys()
