@@ -1,0 +1,131 @@
+"""`scr-ft <command>`: a thin layer over importable functions, one subcommand per stage."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from . import __version__
+
+DEMO_RECIPE = "data_recipes/demo.yaml"
+
+
+def _add_recipe_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("recipe", help="recipe YAML (see data_recipes/)")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                   help="edit the recipe, e.g. seed=3 sources.0.max_clips=100 (value parsed as YAML)")
+
+
+def cmd_build_dataset(args: argparse.Namespace) -> int:
+    from .config import load_recipe
+    from .pipeline.build import build_dataset, format_summary
+
+    recipe = load_recipe(args.recipe, args.overrides)
+    out = args.out or f"manifests/{recipe.name}"
+    summary = build_dataset(recipe, out, workers=args.workers, resume=args.resume, overwrite=args.overwrite,
+                            retry_failed=args.retry_failed, progress=not args.quiet)
+    print(format_summary(summary))
+    print(f"manifest: {out}  (scr-ft inspect {out})")
+    return 0
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from .inspect import inspect_manifest
+
+    report = inspect_manifest(args.manifest, out_dir=args.out, samples=args.samples, seed=args.seed,
+                              verify=args.verify)
+    print(report.text)
+    return 1 if report.problems else 0
+
+
+def cmd_make_sample_data(args: argparse.Namespace) -> int:
+    from .sample_data import make_sample_data
+
+    roots = make_sample_data(args.out)
+    for source, path in roots.items():
+        print(f"{source}: {path}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Every stage that exists, on generated sample data: make-sample-data -> build-dataset -> inspect."""
+    from .config import load_recipe
+    from .inspect import inspect_manifest
+    from .pipeline.build import build_dataset, format_summary
+    from .sample_data import make_sample_data
+
+    recipe_path = Path(args.recipe)
+    if not recipe_path.is_file():
+        print(f"error: {recipe_path} not found: run `scr-ft demo` from the scr-ft checkout or pass --recipe",
+              file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    print(f"[1/3] sample data -> {out / 'sample_data'}")
+    make_sample_data(out / "sample_data")
+    os.environ["SCR_FT_SAMPLE_DATA"] = str((out / "sample_data").resolve())  # demo.yaml reads it
+    recipe = load_recipe(recipe_path)
+    print(f"[2/3] build-dataset {recipe_path} -> {out / 'manifest'}")
+    summary = build_dataset(recipe, out / "manifest", workers=args.workers, overwrite=True)
+    print(format_summary(summary))
+    print(f"[3/3] inspect {out / 'manifest'}")
+    print(inspect_manifest(out / "manifest").text)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="scr-ft", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"scr-ft {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("build-dataset", help="sample clips into sharded Parquet manifests",
+                       description="Sample frames from the middle third of each clip of the recipe's sources, "
+                                   "caption them with the embodiment prefix, and write sharded Parquet.")
+    _add_recipe_args(p)
+    p.add_argument("--out", help="manifest folder (default: manifests/<recipe name>)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (0: inline, no per-clip timeout)")
+    p.add_argument("--resume", action="store_true", help="finish a killed build: complete shards are kept")
+    p.add_argument("--retry-failed", action="store_true", help="redo the shards that recorded failed clips")
+    p.add_argument("--overwrite", action="store_true", help="delete an existing build in --out first")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_build_dataset)
+
+    p = sub.add_parser("inspect", help="counts, caption lengths and a contact sheet of a manifest")
+    p.add_argument("manifest", help="manifest folder")
+    p.add_argument("--out", help="where the PNGs go (default: <manifest>/inspect)")
+    p.add_argument("--samples", type=int, default=24, help="images on the contact sheet")
+    p.add_argument("--seed", type=int, default=0, help="which random samples")
+    p.add_argument("--verify", action="store_true", help="also check every shard's sha256")
+    p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("make-sample-data", help="write small clips in the three datasets' real layouts")
+    p.add_argument("out", nargs="?", default="sample_data", help="folder (default: sample_data)")
+    p.set_defaults(func=cmd_make_sample_data)
+
+    p = sub.add_parser("demo", help="run every stage on generated sample data (minutes on a CPU)")
+    p.add_argument("--out", default="demo", help="folder for everything the demo writes (default: demo)")
+    p.add_argument("--recipe", default=DEMO_RECIPE, help=f"data recipe (default: {DEMO_RECIPE})")
+    p.add_argument("--workers", type=int, default=2)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .errors import ManifestError, RecipeError
+    from .pipeline.build import BuildError
+    from .sources import SourceError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (RecipeError, ManifestError, BuildError, SourceError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: complete shards are kept; rerun with --resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,215 @@
+"""`DataRecipe`: what build-dataset samples, typed and validated. Defaults are the paper's settings."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+import yaml
+
+from ..errors import RecipeError
+from .parse import apply_overrides, from_dict
+
+
+@dataclass(kw_only=True)
+class SourceConfig:
+    kind: str  # registry key: epic_kitchens_100 | ssv2 | bridge_v2
+    media: str  # root folder of the source's media (relative paths: to the recipe file)
+    embodiment: str = ""  # caption prefix; default per kind ("Human hand" / "Robot hand")
+    max_clips: int | None = None  # a seeded random subset of this many clips (None: all)
+    frames_per_clip: int | None = None  # overrides the recipe's frames_per_clip for this source
+    caption_template: str | None = None  # overrides the recipe's caption_template
+
+    default_embodiment: ClassVar[str] = "Human hand"
+    path_fields: ClassVar[tuple[str, ...]] = ("media",)
+
+    def paths(self) -> list[tuple[str, str]]:
+        """(field, path) pairs that must exist, for validation."""
+        out = []
+        for name in self.path_fields:
+            value = getattr(self, name)
+            for p in value if isinstance(value, list) else [value]:
+                out.append((name, p))
+        return out
+
+
+@dataclass(kw_only=True)
+class EpicKitchensConfig(SourceConfig):
+    annotations: str | list[str]  # EPIC_100_train.csv (15 columns); a list concatenates files
+    frames_from: Literal["auto", "video", "rgb_frames"] = "auto"  # auto: MP4 if present, else frames
+    participants: list[str] | None = None  # keep only these participant ids (e.g. [P01, P02])
+    path_fields: ClassVar[tuple[str, ...]] = ("media", "annotations")
+
+
+@dataclass(kw_only=True)
+class SSv2Config(SourceConfig):
+    annotations: str | list[str]  # labels/train.json: [{id, label, template, placeholders}]
+    path_fields: ClassVar[tuple[str, ...]] = ("media", "annotations")
+
+
+@dataclass(kw_only=True)
+class BridgeConfig(SourceConfig):
+    camera: str = "images0"  # which view folder of each trajectory
+    default_embodiment: ClassVar[str] = "Robot hand"
+
+
+SOURCE_CONFIGS: dict[str, type[SourceConfig]] = {
+    "epic_kitchens_100": EpicKitchensConfig,
+    "ssv2": SSv2Config,
+    "bridge_v2": BridgeConfig,
+}
+
+
+@dataclass(kw_only=True)
+class DataRecipe:
+    name: str  # names the manifest
+    sources: list[SourceConfig]
+    seed: int = 0  # frame choice is a pure function of (seed, source, clip_id)
+    frames_per_clip: int = 4  # paper: four random frames per clip ...
+    window: Literal["middle_third", "whole"] = "middle_third"  # ... from the middle third
+    short_clip: Literal["widen", "skip"] = "widen"  # window shorter than frames_per_clip (see README)
+    image_size: int = 256  # stored JPEG side: short-side resize, then centre crop
+    jpeg_quality: int = 95
+    caption_template: str = "{embodiment} {text}"  # fields: embodiment, text, source, clip_id
+    clips_per_shard: int = 256  # ~1000 rows / ~20 MB per shard at the defaults
+    clip_timeout_s: float = 300.0  # a clip taking longer is killed and recorded as failed
+
+    def to_dict(self) -> dict[str, Any]:
+        def clean(obj: Any) -> Any:
+            if dataclasses.is_dataclass(obj):
+                return {f.name: clean(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
+            if isinstance(obj, list):
+                return [clean(v) for v in obj]
+            return obj
+
+        return clean(self)
+
+    def sha256(self) -> str:
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+
+    def frames_for(self, source: SourceConfig) -> int:
+        return source.frames_per_clip or self.frames_per_clip
+
+    def template_for(self, source: SourceConfig) -> str:
+        return source.caption_template or self.caption_template
+
+
+# $VAR, ${VAR}, or ${VAR:-default} (the default is used when VAR is unset or empty)
+_ENV = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}|\$([A-Za-z_][A-Za-z0-9_]*)")
+
+
+def _expand(value: str, key: str, problems: list[str]) -> str:
+    def sub(m: re.Match) -> str:
+        var, default = m.group(1) or m.group(3), m.group(2)
+        if os.environ.get(var):
+            return os.environ[var]
+        if default is not None:
+            return default
+        problems.append(f"{key}: environment variable ${var} is not set")
+        return m.group(0)
+
+    return os.path.expanduser(_ENV.sub(sub, value))
+
+
+def parse_recipe(data: Any, origin: str, base_dir: Path, check_paths: bool = True) -> DataRecipe:
+    """Validate plain data into a DataRecipe; raises RecipeError listing every problem."""
+    problems: list[str] = []
+    if not isinstance(data, dict):
+        raise RecipeError(origin, [f"top level must be a mapping, got {type(data).__name__}"])
+    raw_sources = data.get("sources")
+    if not isinstance(raw_sources, list) or not raw_sources:
+        problems.append("sources: required, a non-empty list of sources")
+        raw_sources = []
+    sources: list[SourceConfig] = []
+    for i, raw in enumerate(raw_sources):
+        key = f"sources[{i}]"
+        kind = raw.get("kind") if isinstance(raw, dict) else None
+        if kind not in SOURCE_CONFIGS:
+            problems.append(f"{key}.kind: must be one of {', '.join(SOURCE_CONFIGS)}, got {kind!r}")
+            continue
+        cfg = from_dict(SOURCE_CONFIGS[kind], raw, key, problems)
+        if cfg is None:
+            continue
+        if not cfg.embodiment:
+            cfg.embodiment = cfg.default_embodiment
+        for name, _ in cfg.paths():
+            value = getattr(cfg, name)
+            if isinstance(value, list):
+                value = [_resolve_path(v, f"{key}.{name}[{j}]", base_dir, problems) for j, v in enumerate(value)]
+            elif isinstance(value, str):
+                value = _resolve_path(value, f"{key}.{name}", base_dir, problems)
+            setattr(cfg, name, value)
+        if check_paths:
+            for name, p in cfg.paths():
+                if isinstance(p, str) and not os.path.exists(p):
+                    problems.append(f"{key}.{name}: path does not exist: {p}")
+        if cfg.max_clips is not None and cfg.max_clips < 1:
+            problems.append(f"{key}.max_clips: must be >= 1, got {cfg.max_clips}")
+        if cfg.frames_per_clip is not None and cfg.frames_per_clip < 1:
+            problems.append(f"{key}.frames_per_clip: must be >= 1, got {cfg.frames_per_clip}")
+        if cfg.caption_template is not None:
+            _check_template(cfg.caption_template, f"{key}.caption_template", problems)
+        sources.append(cfg)
+    top = {k: v for k, v in data.items() if k != "sources"}
+    top["sources"] = []
+    recipe = from_dict(DataRecipe, top, "", problems)
+    if recipe is not None:
+        recipe.sources = sources
+        _check_range(recipe.frames_per_clip, "frames_per_clip", 1, 1000, problems)
+        _check_range(recipe.image_size, "image_size", 16, 4096, problems)
+        _check_range(recipe.jpeg_quality, "jpeg_quality", 1, 100, problems)
+        _check_range(recipe.clips_per_shard, "clips_per_shard", 1, 10**7, problems)
+        if isinstance(recipe.clip_timeout_s, float) and recipe.clip_timeout_s <= 0:
+            problems.append(f"clip_timeout_s: must be > 0, got {recipe.clip_timeout_s}")
+        if isinstance(recipe.caption_template, str):
+            _check_template(recipe.caption_template, "caption_template", problems)
+        if isinstance(recipe.name, str) and not re.fullmatch(r"[A-Za-z0-9_.-]+", recipe.name):
+            problems.append(f"name: use letters, digits, '_', '.', '-' only, got {recipe.name!r}")
+    if problems:
+        raise RecipeError(origin, problems)
+    return recipe
+
+
+def _resolve_path(value: str, key: str, base_dir: Path, problems: list[str]) -> str:
+    if not isinstance(value, str):
+        return value
+    expanded = _expand(value, key, problems)
+    return str((base_dir / expanded).resolve()) if not os.path.isabs(expanded) else expanded
+
+
+def _check_range(value: Any, key: str, lo: int, hi: int, problems: list[str]) -> None:
+    if isinstance(value, int) and not lo <= value <= hi:
+        problems.append(f"{key}: must be in [{lo}, {hi}], got {value}")
+
+
+def _check_template(template: str, key: str, problems: list[str]) -> None:
+    try:
+        template.format(embodiment="", text="", source="", clip_id="")
+    except (KeyError, IndexError, ValueError) as e:
+        problems.append(f"{key}: bad template {template!r} ({e}); fields: embodiment, text, source, clip_id")
+        return
+    if "{text}" not in template:
+        problems.append(f"{key}: template {template!r} must contain {{text}}")
+
+
+def load_recipe(path: str | os.PathLike, overrides: list[str] | None = None, check_paths: bool = True) -> DataRecipe:
+    """Read a recipe YAML (safe_load), apply `key=value` overrides, validate, resolve paths."""
+    path = Path(path)
+    if not path.is_file():
+        raise RecipeError(str(path), ["file not found"])
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise RecipeError(str(path), [f"not valid YAML: {e}"]) from e
+    if overrides:
+        try:
+            data = apply_overrides(data if isinstance(data, dict) else {}, overrides)
+        except ValueError as e:
+            raise RecipeError(str(path), [str(e)]) from e
+    return parse_recipe(data, str(path), path.resolve().parent, check_paths=check_paths)

@@ -1,0 +1,183 @@
+"""Run shard tasks on this machine: N worker processes watched by the parent.
+
+Native decoders can hang or crash on a bad file, where no Python timeout reaches them. So the
+parent hears a heartbeat before every clip; a worker silent for longer than `clip_timeout_s`, or
+one that dies, is replaced, and its shard is redone with that clip recorded as failed
+(`timeout` / `worker_crashed`). A shard is written only when it is complete, so redoing it
+loses nothing. `workers=0` runs inline in this process (no timeout; for debugging).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from ..config.recipe import DataRecipe, parse_recipe
+from ..pipeline.shard import ShardTask, run_shard
+
+_POLL_S = 0.2
+_SHARD_RETRIES = 2  # for errors outside any clip (e.g. a failed write)
+
+
+@dataclass
+class ShardFailure:
+    index: int
+    error: str
+
+
+def _worker(recipe_data: dict, out_dir: str, tasks: mp.Queue, events: mp.Queue, wid: int) -> None:
+    # The recipe crosses the process boundary as plain data, re-validated here (paths are absolute).
+    recipe = parse_recipe(recipe_data, "<worker>", base_dir=None, check_paths=False)
+    sources: dict = {}
+    while (task := tasks.get()) is not None:
+        try:
+            stats = run_shard(recipe, out_dir, task, lambda pos: events.put(("clip", wid, task.index, pos)), sources)
+            events.put(("done", wid, task.index, stats))
+        except Exception:  # noqa: BLE001 - reported to the parent, which retries the shard
+            events.put(("error", wid, task.index, traceback.format_exc()))
+
+
+class LocalExecutor:
+    def __init__(self, workers: int = 1, clip_timeout_s: float | None = None):
+        if workers < 0:
+            raise ValueError(f"workers must be >= 0, got {workers}")
+        self.workers = workers
+        self.clip_timeout_s = clip_timeout_s
+
+    def run(
+        self,
+        recipe: DataRecipe,
+        out_dir: str,
+        tasks: list[ShardTask],
+        on_clip_done: Callable[[int], None] = lambda n: None,
+        on_shard_done: Callable[[dict[str, Any]], None] = lambda s: None,
+    ) -> list[ShardFailure]:
+        if self.workers == 0 or not tasks:
+            return self._run_inline(recipe, out_dir, tasks, on_clip_done, on_shard_done)
+        return _Pool(self, recipe, out_dir, on_clip_done, on_shard_done).run(tasks)
+
+    def _run_inline(self, recipe, out_dir, tasks, on_clip_done, on_shard_done) -> list[ShardFailure]:
+        failures, sources = [], {}
+        for task in tasks:
+            try:
+                stats = run_shard(recipe, out_dir, task, lambda pos: on_clip_done(1) if pos else None, sources)
+                on_clip_done(1)
+                on_shard_done(stats)
+            except Exception:  # noqa: BLE001
+                failures.append(ShardFailure(task.index, traceback.format_exc()))
+        return failures
+
+
+class _Pool:
+    """Book-keeping of the parent: which worker holds which shard, and when it last spoke."""
+
+    def __init__(self, ex: LocalExecutor, recipe: DataRecipe, out_dir: str, on_clip_done, on_shard_done):
+        self.ctx = mp.get_context("spawn")  # no fork: decoders' threads and locks do not survive it
+        self.timeout = ex.clip_timeout_s or recipe.clip_timeout_s
+        self.recipe_data, self.out_dir = recipe.to_dict(), out_dir
+        self.n = ex.workers
+        self.on_clip_done, self.on_shard_done = on_clip_done, on_shard_done
+        self.events: mp.Queue = self.ctx.Queue()
+        self.procs: dict[int, tuple[mp.Process, mp.Queue]] = {}
+        self.busy: dict[int, tuple[ShardTask, int, float]] = {}  # wid -> (task, clip pos, last heard)
+        self.heard: set[int] = set()  # workers that reached a clip: a death before that is not a clip's fault
+        self.progress: dict[int, int] = {}  # shard -> clips counted by the progress bar
+        self.next_wid = 0
+
+    def _spawn(self) -> int:
+        wid, self.next_wid = self.next_wid, self.next_wid + 1
+        q = self.ctx.Queue()
+        p = self.ctx.Process(target=_worker, args=(self.recipe_data, self.out_dir, q, self.events, wid), daemon=True)
+        p.start()
+        self.procs[wid] = (p, q)
+        return wid
+
+    def _replace(self, wid: int) -> None:
+        proc, q = self.procs.pop(wid)
+        if proc.is_alive():
+            proc.kill()
+        proc.join(5)
+        q.close()
+        self._spawn()
+
+    def _count(self, index: int, done_upto: int) -> None:
+        seen = self.progress.get(index, 0)
+        if done_upto > seen:
+            self.on_clip_done(done_upto - seen)
+            self.progress[index] = done_upto
+
+    def run(self, tasks: list[ShardTask]) -> list[ShardFailure]:
+        pending = list(tasks)
+        retries: dict[int, int] = {}
+        failures: list[ShardFailure] = []
+        for _ in range(min(self.n, len(tasks))):
+            self._spawn()
+        try:
+            while pending or self.busy:
+                for wid in [w for w in self.procs if w not in self.busy]:
+                    if not pending:
+                        break
+                    task = pending.pop(0)
+                    self.procs[wid][1].put(task)
+                    self.busy[wid] = (task, 0, time.monotonic())
+                try:
+                    kind, wid, index, payload = self.events.get(timeout=_POLL_S)
+                except queue.Empty:
+                    kind = None
+                if kind is not None:
+                    self.heard.add(wid)
+                if kind == "clip" and wid in self.busy:
+                    task = self.busy[wid][0]
+                    self.busy[wid] = (task, payload, time.monotonic())
+                    self._count(index, payload)
+                elif kind == "done" and wid in self.busy:
+                    task = self.busy.pop(wid)[0]
+                    self._count(index, len(task.clips))
+                    self.on_shard_done(payload)
+                elif kind == "error" and wid in self.busy:
+                    self._retry(self.busy.pop(wid)[0], payload, pending, retries, failures)
+                self._watch(pending, retries, failures)
+        finally:
+            for proc, q in self.procs.values():
+                if proc.is_alive():
+                    q.put(None)
+            for proc, _ in self.procs.values():
+                proc.join(5)
+                if proc.is_alive():
+                    proc.kill()
+        return failures
+
+    @staticmethod
+    def _retry(task: ShardTask, error: str, pending, retries: dict[int, int], failures) -> None:
+        retries[task.index] = retries.get(task.index, 0) + 1
+        if retries[task.index] > _SHARD_RETRIES:
+            failures.append(ShardFailure(task.index, error))
+        else:
+            pending.insert(0, task)
+
+    def _watch(self, pending: list[ShardTask], retries: dict[int, int], failures: list[ShardFailure]) -> None:
+        """Replace hung or dead workers; their shard is redone with the culprit clip marked failed."""
+        now = time.monotonic()
+        for wid, (task, pos, heard) in list(self.busy.items()):
+            proc = self.procs[wid][0]
+            if not proc.is_alive() and wid not in self.heard:
+                del self.busy[wid]
+                self._replace(wid)
+                self._retry(task, f"worker exited with code {proc.exitcode} before its first clip "
+                                  "(see the traceback above)", pending, retries, failures)
+                continue
+            if not proc.is_alive():
+                reason = ("worker_crashed", f"the worker died (exit code {proc.exitcode}) on this clip")
+            elif now - heard > self.timeout:
+                reason = ("timeout", f"no progress for {self.timeout:g} s (clip_timeout_s)")
+            else:
+                continue
+            task.forced[pos] = reason
+            del self.busy[wid]
+            self._replace(wid)
+            pending.insert(0, task)

@@ -1,0 +1,6 @@
+"""Manifest format: schema, reader."""
+
+from .reader import Manifest
+from .schema import ERROR_SCHEMA, FORMAT_VERSION, ROW_SCHEMA
+
+__all__ = ["Manifest", "ROW_SCHEMA", "ERROR_SCHEMA", "FORMAT_VERSION"]

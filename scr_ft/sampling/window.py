@@ -1,0 +1,60 @@
+"""Frame choice, a pure function of (seed, source, clip_id, clip length).
+
+Rule (documented in the README):
+  - `middle_third`: positions [n // 3, n - n // 3) of a clip of n frames (n = 9 -> 3..5).
+  - If that window holds fewer than k = frames_per_clip frames, `short_clip: widen` grows it
+    symmetrically (one frame each side in turn, start side first) until it holds k frames or the
+    whole clip; a clip with fewer than k frames yields all of them. `short_clip: skip` records the
+    clip as skipped (`too_short`) instead.
+  - Then k distinct positions uniformly at random without replacement, returned sorted.
+The generator is seeded from sha256 of "seed/source/clip_id", so the choice never depends on
+worker count, shard size, or order of processing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from ..errors import ClipSkipped
+
+
+def clip_rng(seed: int, source: str, clip_id: str) -> np.random.Generator:
+    digest = hashlib.sha256(f"{seed}/{source}/{clip_id}".encode()).digest()
+    return np.random.default_rng(int.from_bytes(digest[:8], "little"))
+
+
+def window_bounds(num_frames: int, window: str, k: int, short_clip: str = "widen") -> tuple[int, int]:
+    """[lo, hi) positions to sample from."""
+    if num_frames <= 0:
+        raise ValueError("a clip needs at least one frame")
+    if window == "whole":
+        lo, hi = 0, num_frames
+    elif window == "middle_third":
+        lo, hi = num_frames // 3, num_frames - num_frames // 3
+    else:
+        raise ValueError(f"unknown window {window!r}")
+    if hi - lo < k:
+        if short_clip == "skip":
+            raise ClipSkipped("too_short", f"{num_frames} frames: window [{lo}, {hi}) holds fewer than {k}")
+        grow_lo = True
+        while hi - lo < k and (lo > 0 or hi < num_frames):
+            if grow_lo and lo > 0:
+                lo -= 1
+            elif hi < num_frames:
+                hi += 1
+            else:
+                lo -= 1
+            grow_lo = not grow_lo
+    return lo, hi
+
+
+def sample_positions(
+    num_frames: int, k: int, rng: np.random.Generator, window: str = "middle_third", short_clip: str = "widen"
+) -> list[int]:
+    lo, hi = window_bounds(num_frames, window, k, short_clip)
+    n = hi - lo
+    if n <= k:
+        return list(range(lo, hi))
+    return sorted(int(lo + p) for p in rng.choice(n, size=k, replace=False))

@@ -1,0 +1,33 @@
+"""A source lists its clips (cheap, no media opened) and reads the frames a sampler chooses."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+
+from ..config.recipe import SourceConfig
+from ..types import Clip, Frame
+
+# Given the clip's frame count, return the 0-based positions to read (see sampling.window).
+ChoosePositions = Callable[[int], list[int]]
+
+
+class SourceError(ValueError):
+    """The source's annotations cannot be read at all (wrong columns, not JSON...): fails the build early."""
+
+
+class Source:
+    kind: str = ""
+
+    def __init__(self, cfg: SourceConfig):
+        self.cfg = cfg
+
+    def list_clips(self) -> Iterator[Clip]:
+        """Every clip, in a deterministic order (same files -> same order)."""
+        raise NotImplementedError
+
+    def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
+        """Open the clip's media, count its frames, decode the chosen positions.
+
+        Raises ClipError (with a reason code) when the media is missing, truncated or corrupt.
+        """
+        raise NotImplementedError

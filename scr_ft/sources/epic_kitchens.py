@@ -1,0 +1,156 @@
+"""EPIC-KITCHENS-100: the 15-column narration CSVs; frames from the MP4s or the rgb_frames tars.
+
+Frame numbers in the annotations are 1-based on a nominal grid (60 fps for EPIC-55 videos such
+as P01_01, 50 fps for the extension, P01_101). Frame tars and folders are on that grid; the MP4s
+run at their own rate (59.94 fps for most EPIC-55 videos), so annotation frame n is converted
+to time t = (n - 1) / grid_fps and read as video frame round(t * video_fps) by seeking.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import tarfile
+from collections.abc import Iterator
+
+from ..errors import ClipError
+from ..media import VideoReader, decode_image, read_image_file
+from ..types import Clip, Frame
+from .base import ChoosePositions, Source, SourceError
+
+COLUMNS = (
+    "narration_id participant_id video_id narration_timestamp start_timestamp stop_timestamp "
+    "start_frame stop_frame narration verb verb_class noun noun_class all_nouns all_noun_classes"
+).split()
+
+
+def grid_fps(video_id: str) -> int:
+    """Annotation frame grid: 50 fps for the extension's three-digit video ids, 60 for EPIC-55."""
+    return 50 if len(video_id.split("_")[-1]) == 3 else 60
+
+
+class _TarFrames:
+    """Member lookup of one frame tar, kept open while consecutive clips use the same video."""
+
+    def __init__(self, path: str):
+        self.path = path
+        try:
+            self.tar = tarfile.open(path)
+            self.members = {os.path.basename(m.name): m for m in self.tar.getmembers() if m.isfile()}
+        except (tarfile.TarError, OSError, EOFError) as e:
+            raise ClipError("unreadable_frames", f"{path}: {e}") from e
+
+    def read(self, name: str):
+        member = self.members.get(name)
+        if member is None:
+            raise ClipError("frame_out_of_range", f"{self.path}: no member {name}")
+        try:
+            data = self.tar.extractfile(member).read()
+        except (tarfile.TarError, OSError) as e:
+            raise ClipError("unreadable_frames", f"{self.path}:{name}: {e}") from e
+        return decode_image(data, f"{self.path}:{name}")
+
+
+class EpicKitchensSource(Source):
+    kind = "epic_kitchens_100"
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        self._tar: _TarFrames | None = None
+
+    def list_clips(self) -> Iterator[Clip]:
+        files = self.cfg.annotations if isinstance(self.cfg.annotations, list) else [self.cfg.annotations]
+        keep = set(self.cfg.participants) if self.cfg.participants else None
+        clips = []
+        for path in files:
+            clips.extend(self._read_csv(path, keep))
+        clips.sort(key=lambda c: (c.meta.get("video_id", ""), c.meta.get("start_frame", 0), c.clip_id))
+        return iter(clips)
+
+    def _read_csv(self, path: str, keep: set[str] | None) -> list[Clip]:
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            header = reader.fieldnames or []
+            missing = [c for c in COLUMNS if c not in header]
+            if missing:
+                raise SourceError(
+                    f"{path}: not an EPIC-KITCHENS-100 annotation CSV, missing columns {missing} "
+                    f"(expected the 15 columns {','.join(COLUMNS)})"
+                )
+            clips = []
+            for row in reader:
+                line = reader.line_num
+                if keep is not None and row["participant_id"] not in keep:
+                    continue
+                clips.append(self._clip_from_row(row, f"{os.path.basename(path)}:{line}"))
+            return clips
+
+    def _clip_from_row(self, row: dict, where: str) -> Clip:
+        pid, vid = row.get("participant_id") or "", row.get("video_id") or ""
+        clip = Clip(
+            source=self.kind,
+            clip_id=row.get("narration_id") or f"<{where}>",
+            media_path=f"{pid}/videos/{vid}.MP4",
+            text=(row.get("narration") or "").strip(),
+            meta={"video_id": vid, "participant_id": pid, "row": where},
+        )
+        try:
+            start, stop = int(row["start_frame"]), int(row["stop_frame"])
+        except (TypeError, ValueError):
+            clip.reject = ("failed", "malformed_row",
+                           f"{where}: start_frame/stop_frame {row.get('start_frame')!r}/{row.get('stop_frame')!r} "
+                           "are not integers")
+            return clip
+        clip.meta.update(start_frame=start, stop_frame=stop)
+        if not pid or not vid or not row.get("narration_id"):
+            clip.reject = ("failed", "malformed_row", f"{where}: empty narration_id, participant_id or video_id")
+        elif start < 1 or stop < start:
+            clip.reject = ("failed", "invalid_range", f"{where}: start_frame {start}, stop_frame {stop}")
+        elif not clip.text:
+            clip.reject = ("skipped", "no_language", f"{where}: empty narration")
+        return clip
+
+    def _media(self, clip: Clip) -> tuple[str, str]:
+        pid, vid = clip.meta["participant_id"], clip.meta["video_id"]
+        root = self.cfg.media
+        video = next((p for p in (f"{root}/{pid}/videos/{vid}.MP4", f"{root}/{pid}/videos/{vid}.mp4")
+                      if os.path.isfile(p)), None)
+        tar, folder = f"{root}/{pid}/rgb_frames/{vid}.tar", f"{root}/{pid}/rgb_frames/{vid}"
+        mode = self.cfg.frames_from
+        if mode in ("auto", "video") and video:
+            return "video", video
+        if mode in ("auto", "rgb_frames"):
+            if os.path.isfile(tar):
+                return "tar", tar
+            if os.path.isdir(folder):
+                return "folder", folder
+        looked = {"video": [f"{pid}/videos/{vid}.MP4"], "rgb_frames": [f"{pid}/rgb_frames/{vid}.tar", folder]}
+        tried = looked.get(mode, looked["video"] + looked["rgb_frames"])
+        raise ClipError("missing_media", f"{clip.meta['row']}: no media for {vid} under {root} (tried {tried})")
+
+    def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
+        start, stop = clip.meta["start_frame"], clip.meta["stop_frame"]
+        grid = grid_fps(clip.meta["video_id"])
+        clip.meta["num_frames"] = stop - start + 1
+        positions = choose(stop - start + 1)
+        numbers = [start + p for p in positions]
+        kind, path = self._media(clip)
+        clip.media_path = os.path.relpath(path, self.cfg.media)
+        if kind == "video":
+            with VideoReader(path) as video:
+                targets = [round((n - 1) / grid * video.fps) for n in numbers]
+                images = video.read_at(targets)
+            media_frames = targets
+        else:
+            names = [f"frame_{n:010d}.jpg" for n in numbers]
+            if kind == "tar":
+                if self._tar is None or self._tar.path != path:
+                    self._tar = _TarFrames(path)
+                images = {n: self._tar.read(name) for n, name in zip(numbers, names)}
+            else:
+                images = {n: read_image_file(os.path.join(path, name)) for n, name in zip(numbers, names)}
+            media_frames = numbers
+        return [
+            Frame(position=p, frame_index=n, timestamp_s=(n - start) / grid, media_frame=m, image_bgr=images[m])
+            for p, n, m in zip(positions, numbers, media_frames)
+        ]
