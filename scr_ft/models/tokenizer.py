@@ -41,14 +41,13 @@ def find_bpe_file() -> Path:
 
 def _bytes_to_unicode() -> dict[int, str]:
     # GPT-2/CLIP byte-level alphabet: printable bytes map to themselves, the rest to code points
-    # from 256 upward, so every byte string has a whitespace-free unicode spelling.
+    # from 256 upward. Token ids follow this dict's order: printable bytes first, then the rest.
     printable = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1))
     printable += list(range(ord("®"), ord("ÿ") + 1))
-    table, extra = {}, 0
+    table = {b: chr(b) for b in printable}
+    extra = 0
     for b in range(256):
-        if b in printable:
-            table[b] = chr(b)
-        else:
+        if b not in table:
             table[b] = chr(256 + extra)
             extra += 1
     return table

@@ -74,10 +74,9 @@ def encode_shard(
         dist = frozen.vae.encode(pixels.to(device, dtype=dtype)).latent_dist
         means.append(dist.mean.to(torch.float16).cpu())
         stds.append(dist.std.to(torch.float16).cpu())
-    return {
-        "mean": torch.cat(means), "std": torch.cat(stds), "caption_index": caption_index,
-        "text": torch.cat(texts),
-    }
+    tensors = {"mean": torch.cat(means), "std": torch.cat(stds), "caption_index": caption_index,
+               "text": torch.cat(texts)}
+    return {k: v.contiguous() for k, v in tensors.items()}
 
 
 def build_cache(

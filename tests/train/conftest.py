@@ -48,6 +48,12 @@ def write_manifest(root: Path, rows_per_shard: list[int], image_size: int = 64, 
 
 
 @pytest.fixture(scope="session")
+def make_manifest():
+    """The factory itself: make_manifest(root, rows_per_shard, image_size=64)."""
+    return write_manifest
+
+
+@pytest.fixture(scope="session")
 def tiny_model(tmp_path_factory) -> Path:
     from scr_ft.models import build_tiny_pipeline
 
