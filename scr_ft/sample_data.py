@@ -214,6 +214,6 @@ def make_sample_data(root: str | os.PathLike) -> dict[str, Path]:
     dated = bridge / "toykitchen1" / "2023-05-01_10-00-00"
     (dated / "collection_metadata.json").parent.mkdir(parents=True, exist_ok=True)
     (dated / "collection_metadata.json").write_text(json.dumps({"camera_topics": ["/cam0/image_raw"]}))
-    for name, frames, instruction in BRIDGE_SAMPLE:
-        write_bridge_traj(dated / "raw" / "traj_group0" / name, frames, instruction)
+    for i, (name, frames, instruction) in enumerate(BRIDGE_SAMPLE):
+        write_bridge_traj(dated / "raw" / "traj_group0" / name, frames, instruction, hue=95 + 12 * i)
     return {"epic_kitchens_100": epic, "ssv2": ssv2, "bridge_v2": bridge}

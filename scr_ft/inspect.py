@@ -1,0 +1,132 @@
+"""`scr-ft inspect`: what a manifest holds, in numbers and pictures.
+
+Writes `contact_sheet.png` (random samples with their captions) and `caption_lengths.png` (a
+histogram of caption length in words, per source) and returns a text report.
+"""
+
+from __future__ import annotations
+
+import textwrap
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.compute as pc
+
+from .manifest import Manifest
+
+_SOURCE_COLOURS = {"epic_kitchens_100": (60, 140, 230), "ssv2": (80, 190, 90), "bridge_v2": (220, 120, 60)}
+
+
+@dataclass
+class InspectReport:
+    text: str
+    contact_sheet: Path | None
+    caption_histogram: Path | None
+    problems: list[str] = field(default_factory=list)
+
+
+def inspect_manifest(root: str | Path, out_dir: str | Path | None = None, samples: int = 24, seed: int = 0,
+                     verify: bool = False) -> InspectReport:
+    manifest = Manifest(root)
+    out = Path(out_dir) if out_dir else Path(root) / "inspect"
+    out.mkdir(parents=True, exist_ok=True)
+    s = manifest.summary
+    lines = [f"manifest {root}: {s['name']}, format v{s['format_version']}, {s['total_rows']} rows, "
+             f"{len(s['shards'])} shards, {s['image_size']} px, {s['frames_per_clip']} frames/clip "
+             f"({s['window']}), seed {s['seed']}"]
+    lines.append(f"{'source':<20}{'clips':>9}{'ok':>9}{'rows':>10}  skipped / failed (by reason)")
+    for source, c in s["per_source"].items():
+        reasons = "; ".join(f"{kind} {r}={n}" for kind in ("skipped", "failed") for r, n in sorted(c[kind].items()))
+        lines.append(f"{source:<20}{c['clips']:>9}{c['clips_ok']:>9}{c['rows']:>10}  {reasons or '-'}")
+    errors = manifest.errors()
+    failed = errors.filter(pc.equal(errors.column("status"), "failed"))
+    for row in failed.slice(0, 5).to_pylist():
+        lines.append(f"  failed {row['source']} {row['clip_id']}: {row['reason']}: {row['detail']}")
+    if failed.num_rows > 5:
+        lines.append(f"  ... {failed.num_rows - 5} more failed clips in {Path(root) / 'errors'}")
+
+    meta = manifest.table(["source", "caption", "image_sha256"])
+    captions, sources = meta.column("caption").to_pylist(), meta.column("source").to_pylist()
+    problems = manifest.verify() if verify else []
+    if meta.num_rows != manifest.num_rows:
+        problems.append(f"shards hold {meta.num_rows} rows, manifest.json says {manifest.num_rows}")
+    duplicates = meta.num_rows - len(set(meta.column("image_sha256").to_pylist()))
+    lengths = [len(c.split()) for c in captions]
+    if lengths:
+        lines.append(f"caption length (words): min {min(lengths)}, median {int(np.median(lengths))}, "
+                     f"max {max(lengths)}; {len(set(captions))} distinct captions; {duplicates} duplicate images")
+    sheet = hist = None
+    if lengths:
+        hist = out / "caption_lengths.png"
+        cv2.imwrite(str(hist), caption_histogram(lengths, sources))
+        sheet = out / "contact_sheet.png"
+        cv2.imwrite(str(sheet), contact_sheet(manifest, samples, seed))
+        lines.append(f"contact sheet: {sheet}\ncaption histogram: {hist}")
+    lines += [f"PROBLEM: {p}" for p in problems]
+    if verify and not problems:
+        lines.append("verify: every shard matches its sha256 and row count")
+    return InspectReport("\n".join(lines), sheet, hist, problems)
+
+
+def _pick_rows(manifest: Manifest, samples: int, seed: int) -> list[tuple[int, int]]:
+    counts = [sh["rows"] for sh in manifest.summary["shards"]]
+    total = sum(counts)
+    chosen = np.sort(np.random.default_rng(seed).choice(total, size=min(samples, total), replace=False))
+    starts = np.cumsum([0] + counts)
+    shards = np.searchsorted(starts, chosen, side="right") - 1
+    return [(int(s), int(g - starts[s])) for s, g in zip(shards, chosen)]
+
+
+def contact_sheet(manifest: Manifest, samples: int = 24, seed: int = 0, tile: int = 192, cols: int = 6) -> np.ndarray:
+    """A grid of random samples (seeded), each with its source colour bar and wrapped caption."""
+    picks = _pick_rows(manifest, samples, seed)
+    by_shard: dict[int, list[int]] = {}
+    for shard, offset in picks:
+        by_shard.setdefault(shard, []).append(offset)
+    rows = []
+    for shard, offsets in sorted(by_shard.items()):
+        table = manifest.read_shard(shard, ["image", "caption", "source", "clip_id"]).take(offsets)
+        rows.extend(table.to_pylist())
+    caption_h, font = 46, cv2.FONT_HERSHEY_SIMPLEX
+    cols = max(1, min(cols, len(rows)))
+    grid_rows = (len(rows) + cols - 1) // cols
+    sheet = np.full((grid_rows * (tile + caption_h), cols * tile, 3), 255, np.uint8)
+    for i, row in enumerate(rows):
+        y, x = (i // cols) * (tile + caption_h), (i % cols) * tile
+        img = cv2.imdecode(np.frombuffer(row["image"], np.uint8), cv2.IMREAD_COLOR)
+        sheet[y : y + tile, x : x + tile] = cv2.resize(img, (tile, tile), interpolation=cv2.INTER_AREA)
+        sheet[y + tile : y + tile + 4, x : x + tile] = _SOURCE_COLOURS.get(row["source"], (128, 128, 128))
+        for j, text in enumerate(textwrap.wrap(row["caption"], 34)[:3]):
+            cv2.putText(sheet, text, (x + 3, y + tile + 17 + 12 * j), font, 0.33, (20, 20, 20), 1, cv2.LINE_AA)
+    return sheet
+
+
+def caption_histogram(lengths: list[int], sources: list[str], width: int = 640, height: int = 320) -> np.ndarray:
+    """Stacked bars of caption length (words) per source, drawn with OpenCV."""
+    img = np.full((height, width, 3), 255, np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    top, bottom, left = 30, height - 40, 40
+    max_len = max(lengths)
+    per_source = {s: Counter(n for n, src in zip(lengths, sources) if src == s) for s in dict.fromkeys(sources)}
+    totals = Counter(lengths)
+    peak = max(totals.values())
+    bar_w = max(2, (width - left - 20) // (max_len + 1))
+    for n in range(max_len + 1):
+        y = bottom
+        for source, counter in per_source.items():
+            h = int((bottom - top) * counter.get(n, 0) / peak)
+            if h:
+                cv2.rectangle(img, (left + n * bar_w, y - h), (left + (n + 1) * bar_w - 2, y),
+                              _SOURCE_COLOURS.get(source, (128, 128, 128)), -1)
+                y -= h
+        if n % max(1, (max_len + 1) // 10) == 0:
+            cv2.putText(img, str(n), (left + n * bar_w, bottom + 15), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.line(img, (left, bottom), (width - 10, bottom), (0, 0, 0), 1)
+    cv2.putText(img, f"caption length (words); peak {peak} rows", (left, 18), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    for i, source in enumerate(per_source):
+        cv2.putText(img, source, (width - 170, 40 + 16 * i), font, 0.4,
+                    _SOURCE_COLOURS.get(source, (128, 128, 128)), 1, cv2.LINE_AA)
+    return img
