@@ -70,7 +70,7 @@ def test_bad_inputs_are_counted_by_reason_and_lose_nothing(sample_copy, tmp_path
     missing = " ".join(details["missing_media"])
     assert "P09_01" in missing and "2002.webm" in missing
     assert "EPIC_100_train.csv:10" in details["malformed_row"][0] and "'abc'" in details["malformed_row"][0]
-    assert "traj9/images0/im_" in details["corrupt_image"][0] and "truncated JPEG" in details["corrupt_image"][0]
+    assert "traj9/images0/im_" in details["corrupt_image"][0]
     assert "decoded" in details["truncated_video"][0] and "2001.webm" in details["truncated_video"][0]
     assert "P08_01.MP4" in details["unreadable_video"][0]
 

@@ -15,7 +15,8 @@ def decode_image(data: bytes, what: str) -> np.ndarray:
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise ClipError("corrupt_image", f"{what}: not a decodable image")
-    # OpenCV decodes a truncated JPEG into a grey-padded image with only a warning: check the end marker.
+    # OpenCV 4.x decodes a truncated JPEG into a grey-padded image with only a warning (5.x refuses it):
+    # check the end marker so both behave alike.
     if data[:2] == b"\xff\xd8" and _EOI not in data[-1024:]:
         raise ClipError("corrupt_image", f"{what}: truncated JPEG (no end-of-image marker)")
     return img
