@@ -2,4 +2,4 @@
 
 from .config import BatchPlan, TrainConfig, plan_batch
 
-__all__ = ["TrainConfig", "BatchPlan", "plan_batch"]
+__all__ = ["BatchPlan", "TrainConfig", "plan_batch"]

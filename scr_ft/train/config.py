@@ -185,10 +185,9 @@ def plan_batch(cfg: TrainConfig, world_size: int, on_gpu: bool) -> BatchPlan:
     if cfg.micro_batch_size is not None:
         micro = cfg.micro_batch_size
         if per_rank % micro:
-            raise RecipeError("train config", [
-                f"micro_batch_size: {micro} must divide the per-process batch {per_rank} "
-                f"(batch_size {cfg.batch_size} / {world_size} processes)"
-            ])
+            msg = (f"micro_batch_size: {micro} must divide the per-process batch {per_rank} "
+                   f"(batch_size {cfg.batch_size} / {world_size} processes)")
+            raise RecipeError("train config", [msg])
     else:
         # Largest divisor of the per-process batch under a cap that fits SD-1.5 at 256 px in bf16
         # on an 80 GB card without checkpointing (GPU), or keeps a CPU step short.

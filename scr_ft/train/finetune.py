@@ -108,8 +108,19 @@ def check_world_size(asked: int | None, env_world: int, joined: int) -> None:
 
 
 def _resolve_precision(cfg: TrainConfig) -> str:
+    """--mixed-precision, else the launcher's (accelerate config), else bf16 on CUDA; they must agree.
+
+    Raises:
+        LaunchError: the launcher config and --mixed-precision disagree.
+    """
+    launcher = os.environ.get("ACCELERATE_MIXED_PRECISION")
     if cfg.mixed_precision is not None:
+        if launcher and launcher != cfg.mixed_precision:
+            raise LaunchError(f"--mixed-precision {cfg.mixed_precision} but the accelerate launch config "
+                              f"says {launcher}: make them agree")
         return cfg.mixed_precision
+    if launcher:
+        return launcher
     if not cfg.cpu and torch.cuda.is_available() and torch.cuda.is_bf16_supported():
         return "bf16"
     return "no"

@@ -93,4 +93,4 @@ def run_train(cfg: TrainConfig) -> int:
     if cfg.cpu:
         env["ACCELERATE_USE_CPU"] = "1"  # with torchrun this gives real gloo DDP on CPU
     log.info("starting %d processes: %s", cfg.gpus, " ".join(cmd))
-    return subprocess.run(cmd, env=env).returncode
+    return subprocess.run(cmd, env=env, check=False).returncode

@@ -78,7 +78,7 @@ def test_training_on_cache_matches_images(cached, tiny_model, tmp_path, monkeypa
     from accelerate.state import AcceleratorState
 
     data, _ = cached
-    plain, plain_losses = _one_step(data, tiny_model, tmp_path / "plain", cache=False)
+    _, plain_losses = _one_step(data, tiny_model, tmp_path / "plain", cache=False)
     AcceleratorState._reset_state(reset_partial_state=True)
     calls = []
     monkeypatch.setattr(finetune, "build_cache", lambda *a, **k: calls.append(1))  # must not re-encode

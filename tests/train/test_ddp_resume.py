@@ -22,7 +22,7 @@ def _train(cwd: Path, data: Path, model: Path, out: str, *extra: str) -> subproc
         "--report-to", "none", "--lr-warmup-steps", "2", "--shuffle-buffer", "8", *extra,
     ]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
-    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600, check=False)
     assert proc.returncode == 0, proc.stderr[-4000:]
     return proc
 
@@ -54,7 +54,7 @@ def test_two_real_ddp_processes(runs):
 
 
 def test_resume_is_bit_identical(runs):
-    root, resumed = runs
+    root, _ = runs
     full, split = _unet(root / "full" / "checkpoint-6"), _unet(root / "split" / "checkpoint-6")
     assert full.keys() == split.keys()
     different = [k for k in full if not (full[k] == split[k]).all()]

@@ -19,9 +19,9 @@ from scr_ft.train.launch import run_train
 
 
 def tiny_cfg(manifest: Path, model: Path, out: Path, **kw) -> TrainConfig:
-    base = dict(data=str(manifest), pretrained=str(model), output_dir=str(out), cpu=True, gpus=1,
-                batch_size=8, resolution=64, num_workers=0, checkpoint_every=100, log_every=1,
-                report_to="none", max_steps=4)
+    base = {"data": str(manifest), "pretrained": str(model), "output_dir": str(out), "cpu": True, "gpus": 1,
+            "batch_size": 8, "resolution": 64, "num_workers": 0, "checkpoint_every": 100, "log_every": 1,
+            "report_to": "none", "max_steps": 4}
     return TrainConfig(**{**base, **kw})
 
 

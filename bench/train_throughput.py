@@ -1,0 +1,148 @@
+"""Throughput of `scr-ft train` (latent cache) vs a plain loop that runs the VAE and CLIP every step.
+
+    python bench/train_throughput.py                      # tiny model, CPU, ~2 minutes
+    python bench/train_throughput.py --resolution 128 --steps 30 --pretrained PATH
+
+The plain loop is what a diffusers-style text-to-image trainer does: decode JPEG, encode it with
+the VAE, encode the caption with CLIP, then the U-Net step. Both sides train the same model on the
+same manifest with the same batch, loader workers and precision, in this one process; only
+the first `--warmup` steps are excluded from timing. Prints steps/s, images/s and the ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def make_manifest(root: Path, rows: int, size: int) -> Path:
+    from scr_ft.train.synthetic import write_synthetic_manifest as write_manifest
+
+    per_shard = 64
+    return write_manifest(root, [min(per_shard, rows - i) for i in range(0, rows, per_shard)], image_size=size)
+
+
+def plain_loop(model: str, data: str, steps: int, batch: int, resolution: int, workers: int, warmup: int) -> list[float]:
+    """VAE + CLIP + U-Net every step; returns per-step seconds after warmup."""
+    from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
+    from transformers import CLIPTextModel, CLIPTokenizer
+
+    from scr_ft.manifest import Manifest
+    from scr_ft.train.rows import decode_image
+
+    tok = CLIPTokenizer.from_pretrained(model, subfolder="tokenizer")
+    vae = AutoencoderKL.from_pretrained(model, subfolder="vae").requires_grad_(False).eval()
+    text_encoder = CLIPTextModel.from_pretrained(model, subfolder="text_encoder").requires_grad_(False).eval()
+    unet = UNet2DConditionModel.from_pretrained(model, subfolder="unet").train()
+    sched = DDPMScheduler.from_pretrained(model, subfolder="scheduler")
+    opt = torch.optim.AdamW(unet.parameters(), lr=1e-4)
+    rows = Manifest(data).table(["image", "caption"]).to_pylist()
+
+    class Rows(torch.utils.data.Dataset):
+        def __len__(self):
+            return len(rows)
+
+        def __getitem__(self, i):
+            ids = tok(rows[i]["caption"], padding="max_length", max_length=77, truncation=True,
+                      return_tensors="pt").input_ids[0]
+            return decode_image(rows[i]["image"], resolution), ids
+
+    loader = torch.utils.data.DataLoader(Rows(), batch_size=batch, shuffle=True, num_workers=workers,
+                                         drop_last=True, persistent_workers=workers > 0)
+    times, it, done = [], iter(loader), 0
+    while done < steps:
+        t0 = time.perf_counter()
+        try:
+            pixels, ids = next(it)
+        except StopIteration:
+            it = iter(loader)
+            continue
+        with torch.no_grad():
+            latents = vae.encode(pixels).latent_dist.sample() * vae.config.scaling_factor
+            text = text_encoder(ids)[0]
+        noise = torch.randn_like(latents)
+        t = torch.randint(0, sched.config.num_train_timesteps, (latents.shape[0],))
+        pred = unet(sched.add_noise(latents, noise, t), t, encoder_hidden_states=text).sample
+        loss = torch.nn.functional.mse_loss(pred.float(), noise.float())
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(unet.parameters(), 1.0)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        done += 1
+        if done > warmup:
+            times.append(time.perf_counter() - t0)
+    return times
+
+
+def scr_ft_run(model: str, data: str, out: Path, steps: int, batch: int, resolution: int, workers: int,
+               warmup: int, cache: bool) -> list[float]:
+    """`scr-ft train` in this process; per-step seconds from its metrics.jsonl (log_every=1)."""
+    from accelerate.state import AcceleratorState
+
+    from scr_ft.train.config import TrainConfig
+    from scr_ft.train.launch import run_train
+
+    cfg = TrainConfig(data=data, pretrained=model, output_dir=str(out), cpu=not torch.cuda.is_available(),
+                      gpus=1, max_steps=steps, batch_size=batch, micro_batch_size=batch, resolution=resolution,
+                      num_workers=workers, checkpoint_every=10**6, log_every=1, report_to="none",
+                      cache_latents=cache, mixed_precision="no")
+    run_train(cfg)
+    AcceleratorState._reset_state(reset_partial_state=True)
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    return [batch / r["images_per_s"] for r in rows[warmup:]]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--pretrained", help="diffusers folder (default: a fresh `scr-ft tiny-model`)")
+    p.add_argument("--rows", type=int, default=256)
+    p.add_argument("--resolution", type=int, default=128)
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--steps", type=int, default=25)
+    p.add_argument("--warmup", type=int, default=5)
+    p.add_argument("--workers", type=int, default=0, help="loader workers, both sides")
+    args = p.parse_args()
+    torch.manual_seed(0)
+    tmp = Path(tempfile.mkdtemp(prefix="scr_ft_bench_"))
+    model = args.pretrained
+    if model is None:
+        from scr_ft.models import build_tiny_pipeline
+
+        model = str(tmp / "tiny")
+        build_tiny_pipeline(model)
+    data = str(make_manifest(tmp / "manifest", args.rows, args.resolution))
+    common = (args.steps, args.batch, args.resolution, args.workers, args.warmup)
+
+    from scr_ft.train.cache import cache_latents
+
+    t0 = time.perf_counter()
+    cache_latents(data, model, args.resolution, batch=32, cpu=not torch.cuda.is_available())
+    cache_s = time.perf_counter() - t0
+    results = {
+        "plain loop (VAE+CLIP every step)": plain_loop(model, data, *common),
+        "scr-ft train (no cache)": scr_ft_run(model, data, tmp / "nocache", *common, cache=False),
+        "scr-ft train --cache-latents": scr_ft_run(model, data, tmp / "cache", *common, cache=True),
+    }
+    base = None
+    device = torch.cuda.get_device_name() if torch.cuda.is_available() else f"CPU x{torch.get_num_threads()} threads"
+    print(f"\n{device}; {args.rows} rows at {args.resolution} px, batch {args.batch}, "
+          f"{args.steps - args.warmup} timed steps, {args.workers} loader workers")
+    print(f"{'':36} {'steps/s':>8} {'images/s':>9} {'ratio':>6}")
+    for name, times in results.items():
+        sps = 1.0 / statistics.median(times)
+        base = base or sps
+        print(f"{name:36} {sps:8.2f} {sps * args.batch:9.1f} {sps / base:6.2f}x")
+    print(f"one-off cache build: {cache_s:.1f} s for {args.rows} rows ({args.rows / cache_s:.1f} rows/s)")
+
+
+if __name__ == "__main__":
+    main()
