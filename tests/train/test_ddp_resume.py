@@ -74,3 +74,15 @@ def test_checkpoint_unet_loads_with_diffusers(runs):
     root, _ = runs
     unet = UNet2DConditionModel.from_pretrained(root / "full" / "checkpoint-6", subfolder="unet")
     assert unet.config.down_block_types[-1] == "DownBlock2D"
+
+
+def test_ddp_builds_the_cache_on_every_rank(tmp_path, tiny_model, make_manifest):
+    data = make_manifest(tmp_path / "m", [8, 8, 8])
+    _train(tmp_path, data, tiny_model, "run", "--max-steps", "1", "--cache-latents", "--ema")
+    (cache,) = (data / "latent_cache").iterdir()
+    assert sorted(p.name for p in cache.iterdir()) == [
+        "cache.json", "shard-00000.safetensors", "shard-00001.safetensors", "shard-00002.safetensors"]
+    rank1 = (tmp_path / "run" / "logs" / "rank_00001.log").read_text()
+    assert "cached shard 2/3" in rank1  # rank 1 encoded its own shard (i % world == rank)
+    assert (tmp_path / "run" / "checkpoint-1" / "unet_ema" / "config.json").is_file()
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["derived"]["cached_latents"] is True

@@ -1,0 +1,63 @@
+"""Every shipped launch file parses, agrees with the recipe, and uses only real `train` flags."""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+import yaml
+
+from scr_ft.train.cli import add_train_arguments, config_from_args
+from scr_ft.train.config import TrainConfig
+
+JOBS = Path(__file__).resolve().parents[2] / "jobs"
+
+
+def _train_flags() -> set[str]:
+    p = argparse.ArgumentParser()
+    add_train_arguments(p)
+    return {opt for a in p._actions for opt in a.option_strings}
+
+
+def test_paper_recipe_yaml_is_the_paper():
+    cfg = TrainConfig.from_yaml(JOBS / "train_paper.yaml")
+    (cfg.data, cfg.output_dir) = ("d", "o")
+    cfg.validate()
+    assert (cfg.max_steps, cfg.batch_size, cfg.learning_rate, cfg.resolution) == (5000, 512, 1e-4, 256)
+
+
+@pytest.mark.parametrize("path", sorted((JOBS / "accelerate").glob("*.yaml")), ids=lambda p: p.name)
+def test_accelerate_configs(path):
+    text = path.read_text()
+    assert text.startswith("#") and "accelerate launch --config_file jobs/accelerate/" in text
+    cfg = yaml.safe_load(text)
+    assert cfg["distributed_type"] == "MULTI_GPU" and cfg["use_cpu"] is False
+    assert cfg["mixed_precision"] == TrainConfig.from_yaml(JOBS / "train_paper.yaml").mixed_precision
+    assert cfg["num_processes"] % cfg["num_machines"] == 0
+    assert 512 % cfg["num_processes"] == 0  # the paper's global batch splits evenly
+    from accelerate.commands.config.config_args import load_config_from_file
+
+    assert load_config_from_file(str(path)).num_processes == cfg["num_processes"]  # accelerate reads it
+
+
+@pytest.mark.parametrize("name", ["torchrun.sh", "slurm_train.sbatch"])
+def test_shell_launchers(name):
+    path = JOBS / name
+    assert subprocess.run(["bash", "-n", str(path)], check=False).returncode == 0
+    text = path.read_text()
+    assert "-m scr_ft.train" in text and "--resume latest" in text
+    used = set(re.findall(r"(?<![\w-])(--[a-z][a-z-]+)", text.split("-m scr_ft.train", 1)[1]))
+    assert used <= _train_flags(), used - _train_flags()
+
+
+def test_documented_commands_parse():
+    """The commands in the YAML headers parse with the real train parser."""
+    p = argparse.ArgumentParser()
+    add_train_arguments(p)
+    args = p.parse_args(["--config", str(JOBS / "train_paper.yaml"), "--data", "m", "--output-dir", "r",
+                         "--gpus", "8", "--nodes", "2", "--resume", "latest"])
+    cfg = config_from_args(args)
+    assert cfg.world_size() == 16 and cfg.cache_latents
