@@ -75,7 +75,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="scr-ft", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="scr-ft",
+        description="Fine-tune Stable Diffusion into a visual representation for robot control (SCR-FT). "
+                    "Start with `scr-ft demo`; `scr-ft COMMAND --help` explains each stage.",
+    )
     parser.add_argument("--version", action="version", version=f"scr-ft {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -108,6 +112,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recipe", default=DEMO_RECIPE, help=f"data recipe (default: {DEMO_RECIPE})")
     p.add_argument("--workers", type=int, default=2)
     p.set_defaults(func=cmd_demo)
+
+    from .train.cli import register as register_train  # train, cache-latents, tiny-model
+
+    register_train(sub)
     return parser
 
 

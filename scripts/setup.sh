@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# One-command setup: a virtual environment in .venv with scr-ft and everything its tests need.
+#   bash scripts/setup.sh
+# torch is installed first and pinned (SCR_FT_TORCH overrides it, e.g. a CUDA build on a GPU
+# machine): installing the package first would let pip pull a multi-GB default build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PYTHON=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip
+.venv/bin/python -m pip install -q "${SCR_FT_TORCH:-torch==2.13.0}"
+.venv/bin/python -m pip install -q -e ".[dev,train]"
+echo "scr-ft installed in .venv: . .venv/bin/activate && scr-ft --help"
