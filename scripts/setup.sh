@@ -10,4 +10,7 @@ PYTHON=${PYTHON:-python3}
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q "${SCR_FT_TORCH:-torch==2.13.0}"
 .venv/bin/python -m pip install -q -e ".[dev,train]"
+# the tiny test pipeline reads the CLIP BPE vocabulary shipped in this wheel; --no-deps keeps its
+# torchvision requirement (and the torch upgrade it would pull) out
+.venv/bin/python -m pip install -q --no-deps open_clip_torch
 echo "scr-ft installed in .venv: . .venv/bin/activate && scr-ft --help"
