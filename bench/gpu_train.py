@@ -26,7 +26,7 @@ GFLOP_PER_IMAGE = 537.0  # U-Net fwd+bwd, 32x32 latent
 
 
 def bench_micro(unet, sched, opt, micro: int, steps: int, warmup: int, dtype) -> dict:
-    from scr_ft.train.finetune import denoising_loss
+    from scr_ft.train.objective import denoising_loss
 
     dev = torch.device("cuda")
     latents = torch.randn(micro, 4, 32, 32, device=dev)

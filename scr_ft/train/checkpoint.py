@@ -5,6 +5,7 @@
       unet_ema/                   only with --ema, same format
       optimizer.pt                AdamW state (tensors only; loaded with weights_only=True)
       scheduler.json              LR scheduler state
+      grad_scaler.json            fp16 loss-scaler state (fp16 runs only)
       rng/rank_00000.safetensors  torch CPU (+CUDA) generator state of every rank
       rng/rank_00000.json         Python `random` state of every rank
       trainer_state.json          step, data position, batch plan, resolved config; written last
@@ -113,6 +114,8 @@ class Checkpointer:
                 ema.save_pretrained(model, tmp / "unet_ema")
             torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
             write_json_atomic(tmp / "scheduler.json", lr_scheduler.state_dict())
+            if acc.scaler is not None:  # fp16 loss scale: part of the exact state
+                write_json_atomic(tmp / "grad_scaler.json", acc.scaler.state_dict())
             write_json_atomic(tmp / STATE_FILE, {**state, "step": step, "world_size": acc.num_processes})
         acc.wait_for_everyone()
         if acc.is_main_process:
@@ -152,6 +155,8 @@ class Checkpointer:
         state = self.read_state(path)
         optimizer.load_state_dict(torch.load(path / "optimizer.pt", map_location="cpu", weights_only=True))
         lr_scheduler.load_state_dict(json.loads((path / "scheduler.json").read_text()))
+        if self.acc.scaler is not None and (path / "grad_scaler.json").is_file():
+            self.acc.scaler.load_state_dict(json.loads((path / "grad_scaler.json").read_text()))
         if ema is not None:
             if (path / "unet_ema").is_dir():
                 ema.load_pretrained(path / "unet_ema", self.acc.device)

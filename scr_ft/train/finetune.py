@@ -10,7 +10,6 @@ uninterrupted one bit for bit, and no RNG stream has to be replayed.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
 import os
@@ -22,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 
 from ..io import write_json_atomic
 from .cache import build_cache, default_cache_dir, finalize_cache, read_cache_info
@@ -33,62 +31,18 @@ from .data import TrainStream, make_loader
 from .ema import EMA
 from .errors import LaunchError, TrainingDiverged
 from .metrics import MetricsLog, plot_loss
-from .rows import ImageTransform, LatentCacheRows, ManifestImageRows, cached_transform, open_training_manifest
+from .objective import denoising_loss, lr_lambda, step_generator
+from .rows import (
+    ImageTransform,
+    LatentCacheRows,
+    ManifestImageRows,
+    cached_transform,
+    lru_size,
+    open_training_manifest,
+    shard_sizes,
+)
 
 log = logging.getLogger("scr_ft.train")
-
-
-def step_generator(seed: int, rank: int, step: int, micro: int, device: torch.device) -> torch.Generator:
-    """A generator private to one micro-batch of one rank: distinct per rank, reproducible on resume."""
-    digest = hashlib.sha256(f"scr-ft:{seed}:{rank}:{step}:{micro}".encode()).digest()
-    return torch.Generator(device=device).manual_seed(int.from_bytes(digest[:8], "little") & (2**63 - 1))
-
-
-def denoising_loss(unet, noise_scheduler, latents, text, gen, snr_gamma=None, noise_offset=0.0) -> torch.Tensor:
-    """E ||target - unet(x_t, t, c)||^2 with t uniform over the train timesteps (the paper's objective).
-
-    The target follows the scheduler's prediction_type (epsilon for SD-1.5).
-    """
-    b, c = latents.shape[:2]
-    noise = torch.randn(latents.shape, generator=gen, device=latents.device)
-    if noise_offset:
-        noise = noise + noise_offset * torch.randn((b, c, 1, 1), generator=gen, device=latents.device)
-    num_t = noise_scheduler.config.num_train_timesteps
-    t = torch.randint(0, num_t, (b,), generator=gen, device=latents.device)
-    noisy = noise_scheduler.add_noise(latents, noise, t)
-    kind = noise_scheduler.config.prediction_type
-    if kind == "epsilon":
-        target = noise
-    elif kind == "v_prediction":
-        target = noise_scheduler.get_velocity(latents, noise, t)
-    elif kind == "sample":
-        target = latents
-    else:
-        raise ValueError(f"scheduler prediction_type {kind!r} is not supported")
-    pred = unet(noisy, t, encoder_hidden_states=text).sample
-    per_image = F.mse_loss(pred.float(), target.float(), reduction="none").mean(dim=(1, 2, 3))
-    if snr_gamma:
-        ac = noise_scheduler.alphas_cumprod.to(latents.device)[t].float()
-        snr = ac / (1 - ac)
-        clipped = torch.clamp(snr, max=snr_gamma)
-        # min-SNR-gamma: weight = min(SNR, gamma) / SNR in epsilon space; /(SNR+1) for v; raw for x0
-        weight = {"epsilon": clipped / snr, "v_prediction": clipped / (snr + 1), "sample": clipped}[kind]
-        per_image = per_image * weight
-    return per_image.mean()
-
-
-def lr_lambda(cfg: TrainConfig):
-    warm, total, kind = cfg.lr_warmup_steps, cfg.max_steps, cfg.lr_scheduler
-
-    def factor(step: int) -> float:  # step = optimizer steps already taken
-        if warm and step < warm:
-            return (step + 1) / warm
-        if kind == "constant":
-            return 1.0
-        progress = min(1.0, (step - warm) / max(1, total - warm))
-        return 1.0 - progress if kind == "linear" else 0.5 * (1.0 + math.cos(math.pi * progress))
-
-    return factor
 
 
 def check_world_size(asked: int | None, env_world: int, joined: int) -> None:
@@ -249,10 +203,11 @@ class FinetuneRecipe:
                         "from here differs from the uninterrupted run", self.world, plan.micro_batch,
                         saved.get("world_size"), saved.get("micro_batch"))
         if self.cache_info is not None:
-            source = LatentCacheRows(self.cache_dir, self.cache_info["shard_sizes"])
+            sizes = self.cache_info["shard_sizes"]
+            source = LatentCacheRows(self.cache_dir, sizes, lru_size(sizes, cfg.shuffle_buffer))
             transform = cached_transform
         else:
-            source = ManifestImageRows(self.manifest)
+            source = ManifestImageRows(self.manifest, lru_size(shard_sizes(self.manifest), cfg.shuffle_buffer))
             transform = ImageTransform(self.frozen.tokenizer, cfg.resolution)
         stream = TrainStream(source, transform, plan.micro_batch, cfg.seed, self.rank, self.world,
                              start_sample=start_sample, shuffle_buffer=cfg.shuffle_buffer)

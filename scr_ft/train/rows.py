@@ -56,6 +56,12 @@ def shard_sizes(manifest: Manifest) -> list[int]:
     return [int(s["rows"]) for s in manifest.summary["shards"]]
 
 
+def lru_size(sizes: list[int], shuffle_buffer: int, cap: int = 16) -> int:
+    """Shards a shuffle buffer spans, plus the one being entered and one spare."""
+    typical = max(1, sorted(sizes)[len(sizes) // 2])
+    return max(2, min(cap, -(-shuffle_buffer // typical) + 2))
+
+
 def decode_image(jpeg: bytes, resolution: int) -> torch.Tensor:
     """JPEG bytes -> float tensor (3, res, res) in [-1, 1], RGB; resize short side, centre crop."""
     import cv2
@@ -80,6 +86,7 @@ class ManifestImageRows:
     """(shard, row) -> {"image": JPEG bytes, "caption": str}, shards read whole and kept in an LRU."""
 
     def __init__(self, manifest: Manifest, lru_shards: int = 4):
+        # lru_shards should cover the shards one shuffle buffer spans (see lru_size)
         self.manifest = manifest
         self.shard_sizes = shard_sizes(manifest)
         self._lru = ShardLRU(lambda i: manifest.read_shard(i, list(TRAIN_COLUMNS)), lru_shards)

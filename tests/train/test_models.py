@@ -47,7 +47,7 @@ def test_real_sd15_unet_one_step_256px():
     from diffusers import DDPMScheduler, UNet2DConditionModel
 
     from scr_ft.models.tiny import SD15_SCHEDULER
-    from scr_ft.train.finetune import denoising_loss
+    from scr_ft.train.objective import denoising_loss
 
     torch.manual_seed(0)
     unet = UNet2DConditionModel.from_config(json.loads(SD15_UNET_CONFIG.read_text()))

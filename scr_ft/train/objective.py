@@ -1,0 +1,64 @@
+"""The training objective and schedules: SD's denoising loss, per-micro-batch generators, LR shape."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import torch
+import torch.nn.functional as F
+
+from .config import TrainConfig
+
+
+def step_generator(seed: int, rank: int, step: int, micro: int, device: torch.device) -> torch.Generator:
+    """A generator private to one micro-batch of one rank: distinct per rank, reproducible on resume."""
+    digest = hashlib.sha256(f"scr-ft:{seed}:{rank}:{step}:{micro}".encode()).digest()
+    return torch.Generator(device=device).manual_seed(int.from_bytes(digest[:8], "little") & (2**63 - 1))
+
+
+def denoising_loss(unet, noise_scheduler, latents, text, gen, snr_gamma=None, noise_offset=0.0) -> torch.Tensor:
+    """E ||target - unet(x_t, t, c)||^2 with t uniform over the train timesteps (the paper's objective).
+
+    The target follows the scheduler's prediction_type (epsilon for SD-1.5).
+    """
+    b, c = latents.shape[:2]
+    noise = torch.randn(latents.shape, generator=gen, device=latents.device)
+    if noise_offset:
+        noise = noise + noise_offset * torch.randn((b, c, 1, 1), generator=gen, device=latents.device)
+    num_t = noise_scheduler.config.num_train_timesteps
+    t = torch.randint(0, num_t, (b,), generator=gen, device=latents.device)
+    noisy = noise_scheduler.add_noise(latents, noise, t)
+    kind = noise_scheduler.config.prediction_type
+    if kind == "epsilon":
+        target = noise
+    elif kind == "v_prediction":
+        target = noise_scheduler.get_velocity(latents, noise, t)
+    elif kind == "sample":
+        target = latents
+    else:
+        raise ValueError(f"scheduler prediction_type {kind!r} is not supported")
+    pred = unet(noisy, t, encoder_hidden_states=text).sample
+    per_image = F.mse_loss(pred.float(), target.float(), reduction="none").mean(dim=(1, 2, 3))
+    if snr_gamma:
+        ac = noise_scheduler.alphas_cumprod.to(latents.device)[t].float()
+        snr = ac / (1 - ac)
+        clipped = torch.clamp(snr, max=snr_gamma)
+        # min-SNR-gamma: weight = min(SNR, gamma) / SNR in epsilon space; /(SNR+1) for v; raw for x0
+        weight = {"epsilon": clipped / snr, "v_prediction": clipped / (snr + 1), "sample": clipped}[kind]
+        per_image = per_image * weight
+    return per_image.mean()
+
+
+def lr_lambda(cfg: TrainConfig):
+    warm, total, kind = cfg.lr_warmup_steps, cfg.max_steps, cfg.lr_scheduler
+
+    def factor(step: int) -> float:  # step = optimizer steps already taken
+        if warm and step < warm:
+            return (step + 1) / warm
+        if kind == "constant":
+            return 1.0
+        progress = min(1.0, (step - warm) / max(1, total - warm))
+        return 1.0 - progress if kind == "linear" else 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return factor
