@@ -48,9 +48,11 @@ def inspect_manifest(root: str | Path, out_dir: str | Path | None = None, sample
     if failed.num_rows > 5:
         lines.append(f"  ... {failed.num_rows - 5} more failed clips in {Path(root) / 'errors'}")
 
+    problems = manifest.verify() if verify else []
+    if problems:  # do not read shards that fail their checksum
+        return InspectReport("\n".join(lines + [f"PROBLEM: {p}" for p in problems]), None, None, problems)
     meta = manifest.table(["source", "caption", "image_sha256"])
     captions, sources = meta.column("caption").to_pylist(), meta.column("source").to_pylist()
-    problems = manifest.verify() if verify else []
     if meta.num_rows != manifest.num_rows:
         problems.append(f"shards hold {meta.num_rows} rows, manifest.json says {manifest.num_rows}")
     duplicates = meta.num_rows - len(set(meta.column("image_sha256").to_pylist()))

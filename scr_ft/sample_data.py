@@ -206,8 +206,8 @@ def make_sample_data(root: str | os.PathLike) -> dict[str, Path]:
     write_frame_tar(epic / "P02" / "rgb_frames" / "P02_101.tar", range(1, 301), hue=40)
     write_frame_folder(epic / "P03" / "rgb_frames" / "P03_03", range(1, 161), hue=70)
     write_epic_csv(root / "EPIC_100_train.csv", [epic_row(*r) for r in EPIC_SAMPLE])
-    for clip_id, _, _, _, seconds, codec in SSV2_SAMPLE:
-        write_video(ssv2 / f"{clip_id}.webm", int(seconds * 12), 12, 427, 240, codec=codec, hue=120)
+    for i, (clip_id, _, _, _, seconds, codec) in enumerate(SSV2_SAMPLE):
+        write_video(ssv2 / f"{clip_id}.webm", int(seconds * 12), 12, 427, 240, codec=codec, hue=125 + 9 * i)
     labels = root / "labels"
     labels.mkdir(parents=True, exist_ok=True)
     (labels / "train.json").write_text(json.dumps([ssv2_entry(*e[:4]) for e in SSV2_SAMPLE], indent=1))

@@ -1,0 +1,54 @@
+"""The CLI as a user runs it: demo, build-dataset errors, inspect pictures."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+
+from scr_ft.cli import main
+from tests.conftest import demo_recipe_dict, write_recipe
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_demo_runs_every_data_stage(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--recipe", str(REPO / "data_recipes" / "demo.yaml"),
+                 "--workers", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "demo: 60 rows in 4 shards" in out and "skipped no_language=1" in out
+    assert "0 duplicate images" in out
+    sheet = cv2.imread(str(tmp_path / "demo" / "manifest" / "inspect" / "contact_sheet.png"))
+    assert sheet is not None and sheet.shape[1] == 6 * 192 and sheet.shape[0] >= 4 * 192
+    assert cv2.imread(str(tmp_path / "demo" / "manifest" / "inspect" / "caption_lengths.png")) is not None
+
+
+def test_bad_recipe_exits_2_naming_key_and_file(tmp_path, sample_root):
+    data = demo_recipe_dict(sample_root, frame_per_clip=4)
+    path = write_recipe(tmp_path / "typo.yaml", data)
+    proc = subprocess.run([sys.executable, "-m", "scr_ft.cli", "build-dataset", str(path), "--out",
+                           str(tmp_path / "m")], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert str(path) in proc.stderr and "frame_per_clip: unknown key" in proc.stderr
+    assert "Traceback" not in proc.stderr and not (tmp_path / "m").exists()
+
+
+def test_build_then_inspect_verify_detects_a_changed_shard(tmp_path, sample_root, capsys):
+    path = write_recipe(tmp_path / "r.yaml", demo_recipe_dict(sample_root))
+    assert main(["build-dataset", str(path), "--out", str(tmp_path / "m"), "--workers", "0", "--quiet"]) == 0
+    assert main(["inspect", str(tmp_path / "m"), "--verify", "--samples", "5"]) == 0
+    assert "every shard matches" in capsys.readouterr().out
+    shard = tmp_path / "m" / "shards" / "shard-00002.parquet"
+    shard.write_bytes(shard.read_bytes()[:-1] + b"\0")
+    assert main(["inspect", str(tmp_path / "m"), "--verify"]) == 1
+    assert "shard-00002.parquet: sha256 differs" in capsys.readouterr().out
+    assert main(["build-dataset", str(path), "--out", str(tmp_path / "m")]) == 2  # refuses to clobber
+
+
+def test_help_lists_every_stage():
+    proc = subprocess.run([sys.executable, "-m", "scr_ft.cli", "--help"], capture_output=True, text=True)
+    for command in ("build-dataset", "inspect", "make-sample-data", "demo"):
+        assert command in proc.stdout
+    proc = subprocess.run([sys.executable, "-m", "scr_ft.cli", "build-dataset", "--help"], capture_output=True,
+                          text=True)
+    assert "--resume" in proc.stdout and "--retry-failed" in proc.stdout and "KEY=VALUE" in proc.stdout
