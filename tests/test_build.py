@@ -82,7 +82,7 @@ def test_same_rows_for_any_worker_count_and_shard_size(sample_root, tmp_path):
     assert [s["sha256"] for s in a["shards"]] == [s["sha256"] for s in b["shards"]]
     assert _rows(tmp_path / "a") == _rows(tmp_path / "c")
     assert len(a["shards"]) == 6 and len(c["shards"]) == 3
-    d = build_dataset(_recipe(sample_root, tmp_path, seed=1), tmp_path / "d", workers=0, progress=False)
+    build_dataset(_recipe(sample_root, tmp_path, seed=1), tmp_path / "d", workers=0, progress=False)
     assert set(_rows(tmp_path / "d")) != set(_rows(tmp_path / "a"))
 
 
