@@ -84,3 +84,19 @@ def test_epic_5994_fps_video_is_read_by_time_after_seeking(tmp_path):
         grid, fps = (50, 50.0) if "P06" in row["clip_id"] else (60, 60000 / 1001)
         assert row["media_frame"] == round((row["frame_index"] - 1) / grid * fps)
         assert _decoded(row) == row["media_frame"], row["sample_id"]
+
+
+def test_fixture_videos_are_what_they_claim(sample_root):
+    """The seek tests mean something only if the MP4 really has B-frames and the WebMs are VP8/VP9."""
+    import av
+
+    with av.open(str(sample_root / "EPIC-KITCHENS" / "P01" / "videos" / "P01_01.MP4")) as c:
+        stream = c.streams.video[0]
+        assert stream.codec_context.name == "h264" and float(stream.average_rate) == pytest.approx(59.94, abs=0.01)
+        kinds = {int(frame.pict_type) for frame in c.decode(stream)}
+    assert {1, 2, 3} <= kinds  # AVPictureType: I, P and B frames
+    codecs = set()
+    for webm in (sample_root / "20bn-something-something-v2").glob("*.webm"):
+        with av.open(str(webm)) as c:
+            codecs.add(c.streams.video[0].codec_context.name)
+    assert codecs == {"vp8", "vp9"}
