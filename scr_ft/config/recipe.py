@@ -19,7 +19,7 @@ from .parse import apply_overrides, from_dict
 
 @dataclass(kw_only=True)
 class SourceConfig:
-    kind: str  # registry key: epic_kitchens_100 | ssv2 | bridge_v2
+    kind: str  # registry key: epic_kitchens_100 | ssv2 | bridge_v2 | lerobot | mcap
     media: str  # root folder of the source's media (relative paths: to the recipe file)
     embodiment: str = ""  # caption prefix; default per kind ("Human hand" / "Robot hand")
     max_clips: int | None = None  # a seeded random subset of this many clips (None: all)
@@ -37,6 +37,9 @@ class SourceConfig:
             for p in value if isinstance(value, list) else [value]:
                 out.append((name, p))
         return out
+
+    def check(self, key: str, problems: list[str]) -> None:
+        """Rules between this kind's own fields; appends one message per problem (none by default)."""
 
 
 @dataclass(kw_only=True)
@@ -59,10 +62,57 @@ class BridgeConfig(SourceConfig):
     default_embodiment: ClassVar[str] = "Robot hand"
 
 
+@dataclass(kw_only=True)
+class LeRobotConfig(SourceConfig):
+    # media: the dataset root, the folder holding meta/info.json (format v3.0 or v2.1)
+    repo_id: str | None = None  # the name lerobot is given for the local root (default: the folder name)
+    cameras: list[str] | None = None  # video feature keys, one clip per episode and camera (default: first observation.images.*)
+    episodes: list[int] | None = None  # keep only these episode indices (default: all)
+    default_embodiment: ClassVar[str] = "Robot hand"
+
+    def check(self, key: str, problems: list[str]) -> None:
+        if self.cameras is not None and not self.cameras:
+            problems.append(f"{key}.cameras: an empty list selects nothing; omit it for the first camera")
+
+
+@dataclass(kw_only=True)
+class McapConfig(SourceConfig):
+    # media: one .mcap file, or a folder searched recursively for *.mcap (sorted)
+    image_topic: str | None = None  # e.g. /camera/color/image_raw/compressed (default: the file's only image topic)
+    clips: Literal["file", "windows", "language_topic", "sidecar"] = "file"  # how a recording is cut into clips
+    window_s: float = 10.0  # clips: windows - window length; a tail shorter than half a window is dropped
+    language_topic: str | None = None  # clips: language_topic - std_msgs/msg/String (or JSON {"data"}) instructions
+    sidecar: str = "{stem}.segments.json"  # clips: sidecar - JSON [{start_ns, stop_ns, text}] beside each recording
+    text: str | None = None  # clips: file / windows - the caption text of every clip ...
+    text_metadata: str | None = None  # ... or "name/key" of an MCAP metadata record that holds it
+    allow_truncated: bool = False  # read the readable part of a truncated file (else the clip fails: truncated_mcap)
+    default_embodiment: ClassVar[str] = "Robot hand"
+
+    def check(self, key: str, problems: list[str]) -> None:
+        if self.clips == "language_topic" and not self.language_topic:
+            problems.append(f"{key}.language_topic: required with clips: language_topic (e.g. /instruction)")
+        if self.clips in ("file", "windows"):
+            given = [k for k in ("text", "text_metadata") if getattr(self, k)]
+            if len(given) != 1:
+                problems.append(f"{key}: clips: {self.clips} takes its caption from exactly one of text "
+                                f"(a fixed string) or text_metadata (name/key of a metadata record), got {given or 'neither'}")
+        if self.text_metadata is not None and "/" not in self.text_metadata:
+            problems.append(f"{key}.text_metadata: expected name/key, got {self.text_metadata!r}")
+        if isinstance(self.window_s, float) and self.window_s <= 0:
+            problems.append(f"{key}.window_s: must be > 0, got {self.window_s}")
+        if isinstance(self.sidecar, str):
+            try:
+                self.sidecar.format(stem="x")
+            except (KeyError, IndexError, ValueError) as e:
+                problems.append(f"{key}.sidecar: bad name template {self.sidecar!r} ({e}); its one field is {{stem}}")
+
+
 SOURCE_CONFIGS: dict[str, type[SourceConfig]] = {
     "epic_kitchens_100": EpicKitchensConfig,
     "ssv2": SSv2Config,
     "bridge_v2": BridgeConfig,
+    "lerobot": LeRobotConfig,
+    "mcap": McapConfig,
 }
 
 
@@ -155,6 +205,7 @@ def parse_recipe(data: Any, origin: str, base_dir: Path, check_paths: bool = Tru
             problems.append(f"{key}.frames_per_clip: must be >= 1, got {cfg.frames_per_clip}")
         if cfg.caption_template is not None:
             _check_template(cfg.caption_template, f"{key}.caption_template", problems)
+        cfg.check(key, problems)
         sources.append(cfg)
     top = {k: v for k, v in data.items() if k != "sources"}
     top["sources"] = []

@@ -26,7 +26,11 @@ STATS_DIR = "stats"
 SHARD_PATTERN = "shard-{index:05d}.parquet"
 STATS_PATTERN = "shard-{index:05d}.json"
 
-SOURCES = ("epic_kitchens_100", "ssv2", "bridge_v2")
+SOURCES = ("epic_kitchens_100", "ssv2", "bridge_v2", "lerobot", "mcap")
+
+# Where a robot-log frame came from, beyond media_path/media_frame. Null for the sources that have
+# no such notion (EPIC-KITCHENS, SS-v2, Bridge raw); sources fill them through Clip.meta (see shard.py).
+PROVENANCE_COLUMNS = ("stream", "episode_index", "log_time_ns", "media_truncated")
 
 ROW_SCHEMA = pa.schema(
     [
@@ -45,6 +49,10 @@ ROW_SCHEMA = pa.schema(
         pa.field("media_path", pa.string(), nullable=False),  # relative to the source's media root
         pa.field("media_frame", pa.int64(), nullable=False),  # frame read from the media file
         pa.field("clip_num_frames", pa.int64(), nullable=False),
+        pa.field("stream", pa.string(), nullable=True),  # LeRobot camera key / MCAP image topic
+        pa.field("episode_index", pa.int64(), nullable=True),  # LeRobot episode_index
+        pa.field("log_time_ns", pa.int64(), nullable=True),  # MCAP message log time (ns, the file's clock)
+        pa.field("media_truncated", pa.bool_(), nullable=True),  # MCAP: read from the readable part of a cut file
     ],
     metadata={"scr_ft_format_version": str(FORMAT_VERSION)},
 )

@@ -9,6 +9,7 @@ from typing import Any
 
 from ..config.recipe import DataRecipe, SourceConfig
 from ..errors import ClipError, ClipSkipped
+from ..manifest.schema import PROVENANCE_COLUMNS
 from ..manifest.writer import write_shard
 from ..media import encode_jpeg, resize_center_crop
 from ..sampling import clip_rng, sample_positions
@@ -33,8 +34,11 @@ def clip_rows(recipe: DataRecipe, cfg: SourceConfig, source: Source, clip: Clip)
         embodiment=cfg.embodiment, text=clip.text, source=clip.source, clip_id=clip.clip_id
     ).strip()
     num_frames = int(clip.meta["num_frames"])  # set by the source once it has counted
+    # provenance: per clip in meta["provenance"], per frame in meta["frame_provenance"][position]
+    clip_prov, frame_prov = clip.meta.get("provenance", {}), clip.meta.get("frame_provenance", {})
     rows = []
     for frame in frames:
+        prov = {**clip_prov, **frame_prov.get(frame.position, {})}
         jpeg = encode_jpeg(resize_center_crop(frame.image_bgr, recipe.image_size), recipe.jpeg_quality)
         rows.append({
             "sample_id": f"{clip.source}:{clip.clip_id}:{frame.frame_index}",
@@ -52,6 +56,7 @@ def clip_rows(recipe: DataRecipe, cfg: SourceConfig, source: Source, clip: Clip)
             "media_path": clip.media_path,
             "media_frame": frame.media_frame,
             "clip_num_frames": num_frames,
+            **{name: prov.get(name) for name in PROVENANCE_COLUMNS},
         })
     return rows
 
