@@ -1,7 +1,8 @@
 """Throughput of `scr-ft train` (latent cache) vs a plain loop that runs the VAE and CLIP every step.
 
     python bench/train_throughput.py                      # tiny model, CPU, ~2 minutes
-    python bench/train_throughput.py --resolution 128 --steps 30 --pretrained PATH
+    python bench/train_throughput.py --resolution 256 --steps 30 --pretrained PATH
+    python bench/train_throughput.py --full-size --resolution 256 --batch 1 --rows 16 --steps 6 --warmup 2
 
 The plain loop is what a diffusers-style text-to-image trainer does: decode JPEG, encode it with
 the VAE, encode the caption with CLIP, then the U-Net step. Both sides train the same model on the
@@ -104,6 +105,8 @@ def scr_ft_run(model: str, data: str, out: Path, steps: int, batch: int, resolut
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--pretrained", help="diffusers folder (default: a fresh `scr-ft tiny-model`)")
+    p.add_argument("--full-size", action="store_true",
+                   help="benchmark a random pipeline with SD-1.5's real sizes (needs ~16 GB RAM on CPU)")
     p.add_argument("--rows", type=int, default=256)
     p.add_argument("--resolution", type=int, default=128)
     p.add_argument("--batch", type=int, default=16)
@@ -118,7 +121,7 @@ def main() -> None:
         from scr_ft.models import build_tiny_pipeline
 
         model = str(tmp / "tiny")
-        build_tiny_pipeline(model)
+        build_tiny_pipeline(model, full_size=args.full_size)
     data = str(make_manifest(tmp / "manifest", args.rows, args.resolution))
     common = (args.steps, args.batch, args.resolution, args.workers, args.warmup)
 

@@ -2,4 +2,4 @@
 
 from .tiny import SD15_UNET_CONFIG, build_tiny_pipeline, sd15_unet_config
 
-__all__ = ["build_tiny_pipeline", "sd15_unet_config", "SD15_UNET_CONFIG"]
+__all__ = ["SD15_UNET_CONFIG", "build_tiny_pipeline", "sd15_unet_config"]

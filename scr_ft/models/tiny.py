@@ -14,11 +14,10 @@ from typing import Any
 SD15_UNET_CONFIG = Path(__file__).with_name("sd15_unet_config.json")
 
 # SD-1.5's scheduler/scheduler_config.json: the DDPM betas the U-Net was trained with.
-SD15_SCHEDULER = dict(
-    num_train_timesteps=1000, beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear",
-    set_alpha_to_one=False, steps_offset=1, skip_prk_steps=True,
-    prediction_type="epsilon",
-)
+SD15_SCHEDULER = {
+    "num_train_timesteps": 1000, "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear",
+    "set_alpha_to_one": False, "steps_offset": 1, "skip_prk_steps": True, "prediction_type": "epsilon",
+}
 SD15_DOWN = ("CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D")
 SD15_UP = ("UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D")
 
@@ -28,7 +27,8 @@ def sd15_unet_config() -> dict[str, Any]:
     return json.loads(SD15_UNET_CONFIG.read_text())
 
 
-def build_tiny_pipeline(out_dir: str | Path | None = None, seed: int = 0, width: int = 32):
+def build_tiny_pipeline(out_dir: str | Path | None = None, seed: int = 0, width: int = 32,
+                        full_size: bool = False):
     """Build (and save to `out_dir`, diffusers layout) a tiny random SD-like pipeline.
 
     Args:
@@ -36,17 +36,21 @@ def build_tiny_pipeline(out_dir: str | Path | None = None, seed: int = 0, width:
             `tokenizer/`, `scheduler/`; nothing is written when None.
         seed: initialisation seed, so two builds are identical.
         width: channels of the first U-Net level (SD-1.5: 320); later levels double, as in SD.
+        full_size: instead use SD-1.5's real U-Net, VAE and CLIP ViT-L/14 text-encoder sizes
+            (random weights, ~4.3 GB in fp32): for benchmarks whose cost balance must match SD.
 
     Returns:
         The `StableDiffusionPipeline` (safety checker omitted).
     """
     import torch
-    from diffusers import AutoencoderKL, PNDMScheduler, StableDiffusionPipeline, UNet2DConditionModel
+    from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
     from .tokenizer import EOS, MAX_LENGTH, build_clip_tokenizer
 
     torch.manual_seed(seed)
+    if full_size:
+        return _save(_full_size_parts(), out_dir)
     text_dim = 32
     unet = UNet2DConditionModel(
         sample_size=8,
@@ -86,6 +90,35 @@ def build_tiny_pipeline(out_dir: str | Path | None = None, seed: int = 0, width:
             pad_token_id=tokenizer.pad_token_id,
         )
     )
+    return _save((unet, vae, text_encoder, tokenizer), out_dir)
+
+
+def _full_size_parts():
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    from .tokenizer import EOS, MAX_LENGTH, build_clip_tokenizer
+
+    tokenizer = build_clip_tokenizer()
+    unet = UNet2DConditionModel.from_config(sd15_unet_config())
+    vae = AutoencoderKL(  # SD-1.5's vae/config.json
+        in_channels=3, out_channels=3, down_block_types=("DownEncoderBlock2D",) * 4,
+        up_block_types=("UpDecoderBlock2D",) * 4, block_out_channels=(128, 256, 512, 512),
+        layers_per_block=2, latent_channels=4, norm_num_groups=32, sample_size=512, scaling_factor=0.18215,
+    )
+    text_encoder = CLIPTextModel(CLIPTextConfig(  # CLIP ViT-L/14's text tower, as in SD-1.5
+        vocab_size=len(tokenizer), hidden_size=768, intermediate_size=3072, num_hidden_layers=12,
+        num_attention_heads=12, max_position_embeddings=MAX_LENGTH, hidden_act="quick_gelu",
+        projection_dim=768, bos_token_id=tokenizer.bos_token_id,
+        eos_token_id=tokenizer.convert_tokens_to_ids(EOS), pad_token_id=tokenizer.pad_token_id,
+    ))
+    return unet, vae, text_encoder, tokenizer
+
+
+def _save(parts, out_dir):
+    from diffusers import PNDMScheduler, StableDiffusionPipeline
+
+    unet, vae, text_encoder, tokenizer = parts
     pipe = StableDiffusionPipeline(
         vae=vae, text_encoder=text_encoder, tokenizer=tokenizer, unet=unet,
         scheduler=PNDMScheduler(**SD15_SCHEDULER), safety_checker=None, feature_extractor=None,

@@ -56,7 +56,8 @@ def _bytes_to_unicode() -> dict[int, str]:
 def clip_vocab_and_merges(bpe_path: str | Path | None = None) -> tuple[dict[str, int], list[str]]:
     """The CLIP token->id table and the merge list, in the order CLIP assigns ids."""
     path = Path(bpe_path) if bpe_path else find_bpe_file()
-    lines = gzip.open(path, "rt", encoding="utf-8").read().split("\n")
+    with gzip.open(path, "rt", encoding="utf-8") as fh:
+        lines = fh.read().split("\n")
     merges = lines[1 : NUM_MERGES + 1]  # line 0 is a version header
     symbols = list(_bytes_to_unicode().values())
     tokens = symbols + [s + "</w>" for s in symbols] + ["".join(m.split()) for m in merges] + [BOS, EOS]

@@ -126,6 +126,13 @@ class Checkpointer:
         acc.wait_for_everyone()
         return final
 
+    def clean_partial(self) -> None:
+        """Remove half-written checkpoints left by a crash during a save (main process only)."""
+        if self.acc.is_main_process and self.run_dir.is_dir():
+            for p in self.run_dir.glob(f".{CKPT_PREFIX}*.tmp"):
+                shutil.rmtree(p, ignore_errors=True)
+                log.warning("removed the incomplete checkpoint %s", p)
+
     def _prune(self) -> None:
         if self.total_limit is None:
             return

@@ -90,7 +90,7 @@ def cmd_cache_latents(args: argparse.Namespace) -> int:
 def cmd_tiny_model(args: argparse.Namespace) -> int:
     from ..models import build_tiny_pipeline
 
-    build_tiny_pipeline(args.out, seed=args.seed, width=args.width)
+    build_tiny_pipeline(args.out, seed=args.seed, width=args.width, full_size=args.full_size)
     print(args.out)
     return 0
 
@@ -119,4 +119,6 @@ def register(subparsers) -> None:
     t.add_argument("out", help="output folder (diffusers layout)")
     t.add_argument("--seed", type=int, default=0, help="initialisation seed")
     t.add_argument("--width", type=int, default=32, help="first U-Net level's channels (SD-1.5: 320)")
+    t.add_argument("--full-size", action="store_true",
+                   help="SD-1.5's real sizes instead (random weights, ~4.3 GB): for benchmarks only")
     t.set_defaults(func=cmd_tiny_model)

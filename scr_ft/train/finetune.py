@@ -116,6 +116,7 @@ class FinetuneRecipe:
         self.lr_scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lr_lambda(cfg))
         self.ema = EMA(self.unet, cfg.ema_decay) if cfg.ema else None
         self.checkpointer = Checkpointer(self.run_dir, self.acc, cfg.checkpoints_total_limit)
+        self.checkpointer.clean_partial()
         if self.resume_path:
             self.checkpointer.load(self.resume_path, self.optimizer, self.lr_scheduler, self.ema)
             self._warn_config_changes()

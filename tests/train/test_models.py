@@ -43,7 +43,7 @@ def test_tiny_pipeline_structure(tiny_model):
 
 
 def test_real_sd15_unet_one_step_256px():
-    """Full-size path: SD-1.5's U-Net config, random init, one AdamW step at 256 px, batch 1."""
+    """Full-size path: SD-1.5's U-Net config, random init, one optimizer step at 256 px, batch 1."""
     from diffusers import DDPMScheduler, UNet2DConditionModel
 
     from scr_ft.models.tiny import SD15_SCHEDULER
@@ -53,8 +53,9 @@ def test_real_sd15_unet_one_step_256px():
     unet = UNet2DConditionModel.from_config(json.loads(SD15_UNET_CONFIG.read_text()))
     assert sum(p.numel() for p in unet.parameters()) == 859_520_964
     sched = DDPMScheduler(**{k: v for k, v in SD15_SCHEDULER.items() if k not in ("skip_prk_steps", "set_alpha_to_one")})
-    # foreach=False: no fused temporaries, keeps peak memory at weights + grads + 2 moments (~14 GB)
-    opt = torch.optim.AdamW(unet.parameters(), lr=1e-4, foreach=False)
+    # Plain SGD: AdamW's two fp32 moments would add 6.9 GB to the 6.9 GB of weights + grads, too much
+    # for a shared CI box; the recipe's AdamW path is covered on the tiny model.
+    opt = torch.optim.SGD(unet.parameters(), lr=1e-4)
     latents = torch.randn(1, 4, 32, 32)  # 256 px / 8
     text = torch.randn(1, 77, 768)
     probe = unet.conv_in.weight.detach().clone()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -135,12 +136,19 @@ def test_nan_guard_exit_code(tmp_path, tiny_model, manifest, monkeypatch, capsys
     assert "loss is inf at step 1" in capsys.readouterr().err
 
 
-def test_ema_and_min_snr_and_noise_offset_run(tmp_path, tiny_model, manifest):
+def test_options_ema_min_snr_offset_bf16_checkpointing(tmp_path, tiny_model, manifest):
     from diffusers import UNet2DConditionModel
 
     cfg = tiny_cfg(manifest, tiny_model, tmp_path / "run", max_steps=2, ema=True, ema_decay=0.5,
-                   snr_gamma=5.0, noise_offset=0.05, lr_scheduler="cosine", lr_warmup_steps=1)
-    run_recipe(cfg)
+                   snr_gamma=5.0, noise_offset=0.05, lr_scheduler="cosine", lr_warmup_steps=1,
+                   mixed_precision="bf16", gradient_checkpointing=True, attention="eager",
+                   checkpoint_every=1, checkpoints_total_limit=1)
+    recipe = run_recipe(cfg)
+    assert recipe.acc.mixed_precision == "bf16" and recipe.frozen.vae.dtype == torch.bfloat16
+    assert all(p.dtype == torch.float32 for p in recipe.acc.unwrap_model(recipe.unet).parameters())  # fp32 master
+    losses = [json.loads(line)["loss"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert all(map(math.isfinite, losses))
+    assert [s for s, _ in list_checkpoints(tmp_path / "run")] == [2]  # --checkpoints-total-limit 1
     ckpt = tmp_path / "run" / "checkpoint-2"
     ema = UNet2DConditionModel.from_pretrained(ckpt, subfolder="unet_ema")
     raw = UNet2DConditionModel.from_pretrained(ckpt, subfolder="unet")
@@ -150,3 +158,17 @@ def test_ema_and_min_snr_and_noise_offset_run(tmp_path, tiny_model, manifest):
     assert not torch.equal(e, r) and not torch.equal(e, i)  # between the start and the trained weights
     assert json.loads((ckpt / "unet_ema" / "config.json").read_text()).keys() == \
         json.loads((ckpt / "unet" / "config.json").read_text()).keys()
+
+
+def test_resume_path_is_kept_whole(tmp_path):
+    from scr_ft.train.checkpoint import STATE_FILE, resolve_resume
+
+    ckpt = tmp_path / "elsewhere" / "checkpoint-7"
+    ckpt.mkdir(parents=True)
+    (ckpt / STATE_FILE).write_text("{}")
+    assert resolve_resume(tmp_path / "run", str(ckpt)) == ckpt.resolve()
+    assert resolve_resume(tmp_path / "run", "latest") is None  # nothing yet: start from step 0
+    (tmp_path / "run" / ".checkpoint-9.tmp").mkdir(parents=True)  # an interrupted save is ignored
+    assert resolve_resume(tmp_path / "run", "latest") is None
+    with pytest.raises(FileNotFoundError, match="not a complete checkpoint"):
+        resolve_resume(tmp_path / "run", str(tmp_path / "elsewhere"))
