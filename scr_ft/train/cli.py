@@ -41,8 +41,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS, help=help_text)
         else:
             convert = _optional(base) if type(None) in args else base
-            p.add_argument(flag, type=convert, default=argparse.SUPPRESS, help=help_text,
-                           metavar=f.name.upper())
+            choices = f.metadata.get("choices")
+            p.add_argument(flag, type=convert, default=argparse.SUPPRESS, help=help_text, choices=choices,
+                           metavar="{" + ",".join(choices) + "}" if choices else f.name.upper())
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:

@@ -47,15 +47,17 @@ class TrainConfig:
     adam_beta2: float = _f(0.999, "AdamW beta2")
     weight_decay: float = _f(1e-2, "AdamW decoupled weight decay")
     adam_epsilon: float = _f(1e-8, "AdamW epsilon")
-    lr_scheduler: str = _f("constant", f"learning-rate schedule after warmup: {', '.join(LR_SCHEDULES)}")
+    lr_scheduler: str = _f("constant", "learning-rate schedule after warmup", choices=LR_SCHEDULES)
     lr_warmup_steps: int = _f(0, "linear warmup steps (0: none)")
     max_grad_norm: float = _f(1.0, "clip the global gradient L2 norm to this (0: no clipping; pre-clip norm is logged)")
     resolution: int = _f(256, "training image side in pixels; images are resized+centre-cropped (paper: 256)")
     seed: int = _f(0, "seed for data order, noise and timesteps; each rank derives its own stream")
     # --- speed -----------------------------------------------------------------------------
-    mixed_precision: str | None = _f(None, "no | bf16 | fp16 (default: bf16 on CUDA with bf16 support, else no)")
+    mixed_precision: str | None = _f(
+        None, "unset: the launcher's, else bf16 on CUDA with bf16 support, else no", choices=PRECISIONS
+    )
     gradient_checkpointing: bool = _f(False, "recompute U-Net activations in backward: less memory, ~1/3 more compute")
-    attention: str = _f("sdpa", "attention kernel: sdpa (torch scaled_dot_product_attention) or eager")
+    attention: str = _f("sdpa", "attention kernel: torch scaled_dot_product_attention or eager", choices=ATTENTION)
     cache_latents: bool = _f(False, "encode the manifest once with the frozen VAE and text encoder, then train on the cache")
     cache_dir: str | None = _f(None, "latent cache folder (default: <data>/latent_cache/<fingerprint>)")
     num_workers: int = _f(4, "data-loader worker processes per rank (0: load in the training process)")
@@ -70,7 +72,7 @@ class TrainConfig:
     checkpoints_total_limit: int | None = _f(3, "keep only the newest this many checkpoints (none: keep all)")
     resume: str | None = _f(None, "latest (newest complete checkpoint in output_dir) or a checkpoint folder path")
     log_every: int = _f(10, "write a metrics.jsonl line (and TensorBoard scalars) every this many steps")
-    report_to: str = _f("tensorboard", "tensorboard (RUN/tensorboard through accelerate) or none")
+    report_to: str = _f("tensorboard", "tensorboard (RUN/tensorboard, through accelerate) or none", choices=TRACKERS)
 
     # ------------------------------------------------------------------------------------------
     @classmethod

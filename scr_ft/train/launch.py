@@ -57,6 +57,21 @@ def resolve_processes(cfg: TrainConfig) -> int:
     return want
 
 
+def check_tracker(cfg: TrainConfig) -> None:
+    """Fail before any model loads when the chosen tracker is not installed.
+
+    Raises:
+        LaunchError: --report-to tensorboard without tensorboard.
+    """
+    import importlib.util
+
+    if cfg.report_to == "tensorboard" and not any(
+        importlib.util.find_spec(m) for m in ("tensorboard", "tensorboardX")
+    ):
+        raise LaunchError("--report-to tensorboard needs tensorboard: pip install 'scr-ft[train]' "
+                          "(or pass --report-to none)")
+
+
 def run_worker(cfg: TrainConfig) -> dict:
     """Train in this process (one rank of the group, or the only one)."""
     from .finetune import FinetuneRecipe
@@ -75,6 +90,7 @@ def run_train(cfg: TrainConfig) -> int:
     # cheap checks first, in the parent: nothing is spawned for a bad path or manifest
     open_training_manifest(cfg.data)
     check_pretrained(cfg.pretrained)
+    check_tracker(cfg)
     if launched_externally():
         run_worker(cfg)
         return 0

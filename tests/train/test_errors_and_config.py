@@ -134,3 +134,14 @@ def test_cli_flags_yaml_and_help(tmp_path, capsys):
         _parser().parse_args(["train", "--help"])
     out = capsys.readouterr().out
     assert "GLOBAL batch" in out and "(default: 512)" in out and "--cache-latents" in out
+
+
+def test_missing_tensorboard_is_named(monkeypatch):
+    import importlib.util
+
+    from scr_ft.train.launch import check_tracker
+
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
+    with pytest.raises(LaunchError, match=r"scr-ft\[train\].*--report-to none"):
+        check_tracker(TrainConfig(report_to="tensorboard"))
+    check_tracker(TrainConfig(report_to="none"))
