@@ -4,11 +4,12 @@ from ..config.recipe import SourceConfig
 from .base import Source, SourceError
 from .bridge import BridgeSource
 from .epic_kitchens import EpicKitchensSource
+from .lerobot import LeRobotSource
 from .mcap_source import McapSource
 from .ssv2 import SSv2Source
 
 SOURCES: dict[str, type[Source]] = {
-    s.kind: s for s in (EpicKitchensSource, SSv2Source, BridgeSource, McapSource)
+    s.kind: s for s in (EpicKitchensSource, SSv2Source, BridgeSource, LeRobotSource, McapSource)
 }
 
 
