@@ -20,14 +20,14 @@ from pathlib import Path
 
 os.environ["HF_HUB_OFFLINE"] = "1"  # nothing may come from the hub
 
-import numpy as np  # noqa: E402
-import yaml  # noqa: E402
+import lerobot
+import numpy as np
+import yaml
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-import lerobot  # noqa: E402
-from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
-from scr_ft.config import load_recipe  # noqa: E402
-from scr_ft.pipeline import build_dataset  # noqa: E402
-from scr_ft.sample_data import decode_index, make_frame  # noqa: E402
+from scr_ft.config import load_recipe
+from scr_ft.pipeline import build_dataset
+from scr_ft.sample_data import decode_index, make_frame
 
 W, H, FPS = 96, 72, 10
 EPISODES = [(24, "put the cup in the sink"), (31, "open the top drawer"), (18, "")]  # (frames, task)
