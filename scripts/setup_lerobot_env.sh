@@ -6,11 +6,11 @@
 # source test (tests/test_lerobot_source.py) runs its lerobot half with this env's python.
 # Cost, measured on a 2-core x86_64 machine from PyPI: ~7 GB on disk (the CUDA torch build pip
 # resolves), several minutes; see the README section "LeRobot datasets".
-# LEROBOT_SPEC overrides the pin (e.g. "lerobot==0.4.3"); PYTHON picks the interpreter.
+# LEROBOT_SPEC overrides the pin (e.g. "lerobot==0.4.3"), LEROBOT_ENV the folder, PYTHON the interpreter.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
-ENV=.venv-lerobot
+ENV=${LEROBOT_ENV:-.venv-lerobot}  # where the environment goes
 [ -x "$ENV/bin/python" ] || "$PYTHON" -m venv "$ENV"
 "$ENV/bin/python" -m pip install -q --upgrade pip
 "$ENV/bin/python" -m pip install -q "${LEROBOT_SPEC:-lerobot==0.4.4}"

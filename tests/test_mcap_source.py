@@ -256,6 +256,18 @@ def test_truncated_recording_fails_unless_the_recipe_allows_its_readable_part(tm
         assert row["media_truncated"] is True and _decoded(row) == row["media_frame"]
         assert row["log_time_ns"] == times[row["media_frame"]] and n // 3 <= row["frame_index"] < n - n // 3
 
+    # no summary to name the image topics: two image topics are still ambiguous, one is found
+    no_topic = {k: v for k, v in source.items() if k != "image_topic"}
+    _, rows, errors = _build(tmp_path, [{**no_topic, "allow_truncated": True}], name="no_topic")
+    assert rows == [] and [e["reason"] for e in errors] == ["ambiguous_topic"]
+    assert "/camera/side/compressed" in errors[0]["detail"] and TOPIC in errors[0]["detail"]
+    proto_times = write_foxglove_protobuf(tmp_path / "proto.mcap", 40)
+    data = (tmp_path / "proto.mcap").read_bytes()
+    (tmp_path / "proto.mcap").write_bytes(data[: len(data) // 2])
+    _, rows, errors = _build(tmp_path, [{**no_topic, "media": "proto.mcap", "allow_truncated": True}], name="proto")
+    assert errors == [] and rows and all(r["stream"] == TOPIC and r["media_truncated"] for r in rows)
+    assert all(_decoded(r) == r["media_frame"] and r["log_time_ns"] == proto_times[r["media_frame"]] for r in rows)
+
 
 def test_unknown_encodings_and_broken_files_are_reported_by_reason(tmp_path):
     logs = tmp_path / "logs"

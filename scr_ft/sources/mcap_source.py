@@ -407,22 +407,24 @@ class McapSource(Source):
         with _Recording(path, self.cfg.allow_truncated) as rec:
             topic = self.cfg.image_topic
             found = rec.image_topics()
-            if topic is None and not rec.truncated:
+            if topic is None and rec.summary is not None:
                 if len(found) != 1:
                     raise ClipError("ambiguous_topic" if found else "no_image_topic",  # both: fix the recipe
                                     f"{path}: set image_topic; image topics: {sorted(found) or 'none'}")
                 topic = next(iter(found))
-            keys, stamped = {}, []
+            per_topic: dict[str, tuple[dict, list]] = {}
             for seq, (schema, channel, msg) in enumerate(rec.records({topic} if topic else None)):
                 key = _schema_key(schema, channel)
-                if topic is None:  # truncated file without summary: the first image topic seen
-                    if key not in IMAGE_SCHEMAS:
-                        continue
-                    topic = channel.topic
-                elif channel.topic != topic:
-                    continue
+                if topic is None and key not in IMAGE_SCHEMAS:
+                    continue  # no summary to name the image topics: every image-typed channel is a candidate
+                keys, stamped = per_topic.setdefault(channel.topic, ({}, []))
                 keys[key] = True
                 stamped.append((msg.log_time, seq))
+        if topic is None and len(per_topic) > 1:
+            raise ClipError("ambiguous_topic", f"{path}: set image_topic; image topics: {sorted(per_topic)}")
+        if topic is None and per_topic:
+            topic = next(iter(per_topic))
+        keys, stamped = per_topic.get(topic, ({}, []))
         if not stamped:
             raise ClipError("no_frames", f"{path}: no messages on {topic or 'any image topic'} "
                                          f"(image topics in the summary: {sorted(found) or 'none'})")
