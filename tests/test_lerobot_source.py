@@ -157,7 +157,8 @@ def test_datasets_written_by_lerobot_build_in_its_environment(tmp_path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(REPO)}
     env.pop("VIRTUAL_ENV", None)
     proc = subprocess.run([str(LEROBOT_PYTHON), str(REPO / "tests" / "lerobot_env" / "build_with_lerobot.py"),
-                           str(out), str(v21)], env=env, cwd=REPO, capture_output=True, text=True, timeout=900)
+                           str(out), str(v21)], env=env, cwd=REPO, capture_output=True, text=True, timeout=900,
+                          check=False)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-6000:]
     facts = json.loads((out / "facts.json").read_text())
     assert facts["info"]["codebase_version"] == "v3.0" and facts["lerobot_version"].startswith("0.4")
