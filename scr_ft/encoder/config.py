@@ -1,0 +1,139 @@
+"""The representation config (`scr_encoder.json`) and the paper's per-benchmark presets.
+
+Layer names follow the U-Net's execution order: `down_0..3`, `mid`, `up_0..3`; each names the
+output of that diffusers block (a down block's output is taken after its downsampler, so on
+SD-1.5 at 256 px `down_1` is 8x8x640 and `down_2`, `down_3`, `mid` are 4x4x1280).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+CONFIG_FILE = "scr_encoder.json"
+CONFIG_VERSION = 1
+LAYER_ORDER = ("down_0", "down_1", "down_2", "down_3", "mid", "up_0", "up_1", "up_2", "up_3")
+PAPER_LAYERS = ("down_1", "down_2", "down_3", "mid")
+LATENT_POLICIES = ("mean", "sample")
+NOISE_POLICIES = ("fixed", "random")
+
+
+def _f(default: Any, help: str) -> Any:
+    if isinstance(default, (list, tuple, dict)):
+        return field(default_factory=lambda: type(default)(default), metadata={"help": help})
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class EncoderConfig:
+    layers: tuple[str, ...] = _f(PAPER_LAYERS, "U-Net block outputs to concatenate, any of " + ", ".join(LAYER_ORDER))
+    timestep: int = _f(0, "diffusion timestep: latents are noised to t and the U-Net is told t (0: no noise)")
+    spatial_size: int = _f(8, "every selected map is bilinearly resized to this side before concatenation")
+    prompt: str = _f("", "text prompt for the U-Net's cross-attention ('' is the unconditional prompt)")
+    resolution: int = _f(256, "images are resized (shorter side) and centre-cropped to this side")
+    latent: str = _f("mean", "VAE posterior: mean (deterministic) or sample (as the paper's training code)")
+    noise: str = _f("fixed", "fixed: one seeded noise map shared by every image (features are a function "
+                             "of the image alone); random: fresh noise on every call")
+    seed: int = _f(0, "seed of the fixed noise map and of posterior samples")
+    attention: bool = _f(False, "also return word-level cross-attention maps of the prompt (SCR-attn)")
+    compression_dim: int = _f(2048, "flattened size after the compression layer (paper's table)")
+
+    def __post_init__(self) -> None:
+        self.layers = tuple(self.layers)
+
+    def validate(self) -> None:
+        """Raises: ValueError naming every bad field and how to fix it."""
+        p = []
+        bad = [x for x in self.layers if x not in LAYER_ORDER]
+        if bad or not self.layers:
+            p.append(f"layers: {list(bad) or 'empty'} not valid; choose from {', '.join(LAYER_ORDER)}")
+        if len(set(self.layers)) != len(self.layers):
+            p.append(f"layers: {list(self.layers)} repeats a layer")
+        if not isinstance(self.timestep, int) or not 0 <= self.timestep < 1000:
+            p.append(f"timestep: must be an integer in [0, 1000), got {self.timestep!r}")
+        if self.spatial_size < 1:
+            p.append(f"spatial_size: must be >= 1, got {self.spatial_size}")
+        if self.resolution < 8 or self.resolution % 8:
+            p.append(f"resolution: must be a positive multiple of 8 (the VAE downsamples x8), got {self.resolution}")
+        if self.latent not in LATENT_POLICIES:
+            p.append(f"latent: {self.latent!r} is not one of {', '.join(LATENT_POLICIES)}")
+        if self.noise not in NOISE_POLICIES:
+            p.append(f"noise: {self.noise!r} is not one of {', '.join(NOISE_POLICIES)}")
+        if self.compression_dim < 1:
+            p.append(f"compression_dim: must be >= 1, got {self.compression_dim}")
+        if p:
+            raise ValueError("encoder config: " + "; ".join(p))
+
+    def ordered_layers(self) -> tuple[str, ...]:
+        """The selected layers in the order the U-Net computes them (the concatenation order)."""
+        return tuple(x for x in LAYER_ORDER if x in self.layers)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["layers"] = list(self.layers)
+        return d
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> EncoderConfig:
+        """Raises: ValueError on an unknown key."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"encoder config: unknown key(s) {unknown} (valid: {', '.join(sorted(known))})")
+        return cls(**values)
+
+
+# The paper's Table "Hyperparameters". Every benchmark uses mid + down[1-3]; prompt "Yes" rows
+# take the task's own text at run time, so their preset prompt is a placeholder the caller replaces.
+PRESETS: dict[str, dict[str, Any]] = {
+    "metaworld": {"timestep": 200, "compression_dim": 3072},
+    "franka_kitchen": {"timestep": 0, "compression_dim": 2048},
+    "imagenav": {"timestep": 0, "compression_dim": 2048},
+    "ovmm": {"timestep": 100, "attention": True, "compression_dim": 2048},
+    "referring_expressions": {"timestep": 0, "compression_dim": 8192},
+    "grasp_prediction": {"timestep": 0, "compression_dim": 8192},
+}
+# Which presets expect a task prompt (paper: "Prompt: Yes"); `prompt=` supplies it.
+PROMPTED = ("ovmm", "referring_expressions")
+DEFAULT_PRESET = "franka_kitchen"
+
+
+def preset_config(name: str, **overrides: Any) -> EncoderConfig:
+    """Raises: ValueError for an unknown preset name."""
+    if name not in PRESETS:
+        raise ValueError(f"preset {name!r} unknown; choose from {', '.join(PRESETS)}")
+    cfg = EncoderConfig.from_dict({**PRESETS[name], **overrides})
+    cfg.validate()
+    return cfg
+
+
+def write_encoder_file(out_dir: str | Path, default_preset: str = DEFAULT_PRESET) -> Path:
+    """Write `scr_encoder.json`: the default config plus every preset, fully resolved."""
+    doc = {
+        "format_version": CONFIG_VERSION,
+        "default_preset": default_preset,
+        "config": preset_config(default_preset).to_dict(),
+        "presets": {name: preset_config(name).to_dict() for name in PRESETS},
+        "prompted_presets": list(PROMPTED),
+    }
+    path = Path(out_dir) / CONFIG_FILE
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+    return path
+
+
+def read_encoder_file(folder: str | Path) -> dict[str, Any] | None:
+    """The parsed `scr_encoder.json` of a folder, or None when it has none.
+
+    Raises:
+        ValueError: a format version this scr-ft does not read.
+    """
+    path = Path(folder) / CONFIG_FILE
+    if not path.is_file():
+        return None
+    doc = json.loads(path.read_text())
+    if doc.get("format_version") != CONFIG_VERSION:
+        raise ValueError(f"{path}: format_version {doc.get('format_version')!r}, this scr-ft reads {CONFIG_VERSION}")
+    return doc

@@ -1,0 +1,330 @@
+"""SCREncoder: the Stable Control Representation read from any diffusers SD folder.
+
+    image -> resize 256 + centre crop -> [-1, 1] -> VAE posterior (mean, or a sample) x scaling factor
+          -> noised to t with the model's DDPM schedule (t = 0: no noise) -> U-Net(z_t, t, prompt)
+          -> outputs of the selected blocks (forward hooks; the forward stops after the last one)
+          -> each bilinearly resized to spatial_size -> concatenated on channels
+
+On SD-1.5 with the paper's layers (down_1..3 + mid) the output is `[B, 4480, 8, 8]`.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .attention import AttentionMaps, aggregate, record_cross_attention, word_spans
+from .config import DEFAULT_PRESET, LAYER_ORDER, EncoderConfig, preset_config, read_encoder_file
+from .preprocess import to_pixels
+
+log = logging.getLogger(__name__)
+
+DTYPES = {"fp32": torch.float32, "float32": torch.float32, "fp16": torch.float16, "float16": torch.float16,
+          "bf16": torch.bfloat16, "bfloat16": torch.bfloat16}
+
+
+class _EarlyExit(Exception):
+    """Raised by the hook of the last needed block: nothing after it is computed."""
+
+
+def _block(unet, name: str) -> nn.Module:
+    if name == "mid":
+        return unet.mid_block
+    kind, i = name.split("_")
+    return (unet.down_blocks if kind == "down" else unet.up_blocks)[int(i)]
+
+
+def block_channels(unet_config: Any) -> dict[str, int]:
+    """Output channels of every block, from the U-Net config alone."""
+    out = list(unet_config["block_out_channels"])
+    rev = out[::-1]
+    ch = {f"down_{i}": c for i, c in enumerate(out)}
+    ch["mid"] = out[-1]
+    ch.update({f"up_{i}": c for i, c in enumerate(rev)})
+    return ch
+
+
+def resolve_dtype(dtype: Any, device: torch.device) -> torch.dtype:
+    """None -> fp16 on CUDA, fp32 elsewhere; strings 'fp16'/'bf16'/'fp32' or torch dtypes.
+
+    Raises:
+        ValueError: an unknown dtype name.
+    """
+    if dtype is None:
+        return torch.float16 if device.type == "cuda" else torch.float32
+    if isinstance(dtype, torch.dtype):
+        return dtype
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype {dtype!r} unknown; use one of fp32, fp16, bf16")
+    return DTYPES[dtype]
+
+
+def build_compression_layer(in_channels: int, out_dim: int, spatial_size: int) -> nn.Sequential:
+    """Conv3x3(in -> c, no bias, padding 1) -> GroupNorm(1 group, c) -> ReLU -> Flatten.
+
+    c = out_dim / spatial_size^2, so the flattened output has exactly `out_dim` numbers (paper's
+    table: 2048 = 32 x 8 x 8, 3072 = 48 x 8 x 8, 8192 = 128 x 8 x 8). The spatial grid is kept;
+    only channels shrink (the OVRL-v2 / VC-1 "compression layer").
+
+    Raises:
+        ValueError: out_dim is not a multiple of spatial_size^2.
+    """
+    cells = spatial_size * spatial_size
+    if out_dim % cells:
+        raise ValueError(f"out_dim {out_dim} must be a multiple of spatial_size^2 = {cells} "
+                         f"(e.g. {max(1, round(out_dim / cells)) * cells})")
+    c = out_dim // cells
+    return nn.Sequential(
+        nn.Conv2d(in_channels, c, kernel_size=3, padding=1, bias=False),
+        nn.GroupNorm(1, c),
+        nn.ReLU(inplace=True),
+        nn.Flatten(),
+    )
+
+
+class SCREncoder(nn.Module):
+    """Frozen SD parts + a representation config. Call it on a batch of images."""
+
+    def __init__(self, unet, vae, text_encoder, tokenizer, scheduler, config: EncoderConfig):
+        super().__init__()
+        config.validate()
+        self.unet, self.vae, self.text_encoder = unet, vae, text_encoder
+        self.tokenizer, self.scheduler, self.config = tokenizer, scheduler, config
+        for m in (unet, vae, text_encoder):
+            m.requires_grad_(False)
+            m.eval()
+        self._text_cache: dict[tuple, torch.Tensor] = {}
+        self._fixed_noise: torch.Tensor | None = None
+        self._random = torch.Generator().manual_seed(config.seed)
+
+    # ------------------------------------------------------------------------------------------
+    @classmethod
+    def from_pretrained(cls, path_or_hub_id: str | Path, preset: str | None = None, *, verify: bool = False,
+                        device: str | torch.device | None = None, dtype: Any = None,
+                        unet: str | Path | None = None, **overrides: Any) -> SCREncoder:
+        """Load from a diffusers SD folder or hub id (an scr-ft export or a plain SD-1.5).
+
+        Config precedence: the folder's `scr_encoder.json` default (the paper's franka_kitchen
+        settings when absent) < `preset` < keyword overrides (`layers=`, `timestep=`, `prompt=`, ...).
+
+        Args:
+            path_or_hub_id: local folder or Hugging Face repo id.
+            preset: one of `config.PRESETS` (franka_kitchen, metaworld, ovmm, ...).
+            verify: check `checksums.sha256` first; raises naming every file that differs.
+            device: default CUDA when available, else CPU.
+            dtype: fp32/fp16/bf16; default fp16 on CUDA, fp32 on CPU.
+            unet: a diffusers U-Net folder to use instead of the folder's `unet/` (e.g. a bare
+                `unet_ema` folder on top of the base SD-1.5).
+
+        Raises:
+            ValueError: bad config fields, unknown preset, or failed verification.
+        """
+        from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
+        from transformers import CLIPTextModel, CLIPTokenizer
+
+        src = str(path_or_hub_id)
+        local = Path(src).is_dir()
+        if verify:
+            from ..export.checksums import verify_checksums
+
+            folder = Path(src) if local else Path(_snapshot(src))
+            problems = verify_checksums(folder)
+            if problems:
+                raise ValueError(f"{src}: verification failed:\n  " + "\n  ".join(problems))
+        doc = read_encoder_file(src) if local else None
+        if preset is not None:
+            values = (doc or {}).get("presets", {}).get(preset) or preset_config(preset).to_dict()
+        elif doc is not None:
+            values = doc["config"]
+        else:
+            values = preset_config(DEFAULT_PRESET).to_dict()
+        config = EncoderConfig.from_dict({**values, **overrides})
+        config.validate()
+
+        device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        dtype = resolve_dtype(dtype, device)
+        if unet is not None:
+            unet_model = UNet2DConditionModel.from_pretrained(str(unet), use_safetensors=True)
+        else:
+            unet_model = UNet2DConditionModel.from_pretrained(src, subfolder="unet", use_safetensors=True)
+        vae = AutoencoderKL.from_pretrained(src, subfolder="vae", use_safetensors=True)
+        text_encoder = CLIPTextModel.from_pretrained(src, subfolder="text_encoder", use_safetensors=True)
+        tokenizer = CLIPTokenizer.from_pretrained(src, subfolder="tokenizer")
+        scheduler = DDPMScheduler.from_pretrained(src, subfolder="scheduler")  # the training schedule
+        enc = cls(unet_model, vae, text_encoder, tokenizer, scheduler, config)
+        return enc.to(device=device, dtype=dtype)
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def device(self) -> torch.device:
+        return next(self.unet.parameters()).device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return next(self.unet.parameters()).dtype
+
+    @property
+    def layer_channels(self) -> dict[str, int]:
+        """Channels of each selected layer, in concatenation order."""
+        ch = block_channels(self.unet.config)
+        return {name: ch[name] for name in self.config.ordered_layers()}
+
+    @property
+    def out_channels(self) -> int:
+        return sum(self.layer_channels.values())
+
+    @property
+    def output_shape(self) -> tuple[int, int, int]:
+        s = self.config.spatial_size
+        return self.out_channels, s, s
+
+    def compression_layer(self, out_dim: int | None = None) -> nn.Sequential:
+        """A fresh, trainable compression layer for this encoder's output (see build_compression_layer).
+
+        out_dim defaults to the config's compression_dim (the paper's per-benchmark value).
+        """
+        return build_compression_layer(self.out_channels, out_dim or self.config.compression_dim,
+                                       self.config.spatial_size)
+
+    # ------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def encode_prompt(self, prompt: str) -> torch.Tensor:
+        """CLIP last hidden state `[1, 77, D]` of a prompt (cached: a policy reuses one prompt)."""
+        key = (prompt, self.device, self.dtype)  # a later .to() must not reuse stale tensors
+        if key not in self._text_cache:
+            tok = self.tokenizer(prompt, padding="max_length", max_length=self.tokenizer.model_max_length,
+                                 truncation=True, return_tensors="pt")
+            self._text_cache[key] = self.text_encoder(tok.input_ids.to(self.device))[0].to(self.dtype)
+        return self._text_cache[key]
+
+    def _text(self, prompt: str | list[str] | None, batch: int) -> torch.Tensor:
+        prompt = self.config.prompt if prompt is None else prompt
+        if isinstance(prompt, str):
+            return self.encode_prompt(prompt).expand(batch, -1, -1)
+        if len(prompt) != batch:
+            raise ValueError(f"prompt: {len(prompt)} prompts for {batch} images")
+        return torch.cat([self.encode_prompt(p) for p in prompt])
+
+    def _noise(self, shape: torch.Size, fixed: bool) -> torch.Tensor:
+        # generated on CPU in fp32 so a seed gives the same noise on every device and dtype
+        if fixed:
+            if self._fixed_noise is None or self._fixed_noise.shape != shape[1:]:
+                gen = torch.Generator().manual_seed(self.config.seed)
+                self._fixed_noise = torch.randn(tuple(shape[1:]), generator=gen)
+            return self._fixed_noise.expand(shape).to(self.device)
+        return torch.randn(tuple(shape), generator=self._random).to(self.device)
+
+    @torch.no_grad()
+    def latents(self, images: Any) -> torch.Tensor:
+        """z_t: the (noised) scaled VAE latents `[B, 4, R/8, R/8]`, in the encoder's dtype."""
+        cfg = self.config
+        pixels = to_pixels(images, cfg.resolution, self.device, self.dtype)
+        dist = self.vae.encode(pixels).latent_dist
+        z = dist.mean.float()
+        if cfg.latent == "sample":
+            z = z + dist.std.float() * self._noise(z.shape, cfg.noise == "fixed")
+        z = z * self.vae.config.scaling_factor
+        if cfg.timestep > 0:
+            t = torch.full((z.shape[0],), cfg.timestep, dtype=torch.long)
+            noise = self._noise(z.shape, cfg.noise == "fixed")
+            z = self.scheduler.add_noise(z.cpu(), noise.cpu(), t).to(self.device)
+        return z.to(self.dtype)
+
+    def _run_unet(self, z: torch.Tensor, text: torch.Tensor, layers: tuple[str, ...],
+                  early_exit: bool) -> dict[str, torch.Tensor]:
+        maps: dict[str, torch.Tensor] = {}
+        last = max(layers, key=LAYER_ORDER.index)
+        handles = []
+
+        def hook_for(name):
+            def hook(module, args, output):
+                maps[name] = output[0] if isinstance(output, tuple) else output  # down blocks: (h, skips)
+                if early_exit and name == last:
+                    raise _EarlyExit
+
+            return hook
+
+        for name in layers:
+            handles.append(_block(self.unet, name).register_forward_hook(hook_for(name)))
+        t = torch.full((z.shape[0],), self.config.timestep, device=self.device, dtype=torch.long)
+        try:
+            self.unet(z, t, encoder_hidden_states=text, return_dict=False)  # the same t as the noise
+        except _EarlyExit:
+            pass
+        finally:
+            for h in handles:
+                h.remove()
+        return maps
+
+    @torch.no_grad()
+    def extract(self, images: Any, prompt: str | list[str] | None = None,
+                layers: tuple[str, ...] | None = None) -> dict[str, torch.Tensor]:
+        """The selected blocks' raw output maps (native resolution, encoder dtype), by layer name."""
+        layers = tuple(layers or self.config.ordered_layers())
+        z = self.latents(images)
+        return self._run_unet(z, self._text(prompt, z.shape[0]), layers, early_exit=True)
+
+    def _concat(self, maps: dict[str, torch.Tensor]) -> torch.Tensor:
+        s = self.config.spatial_size
+        parts = []
+        for name in self.config.ordered_layers():
+            m = maps[name].float()
+            if m.shape[-2:] != (s, s):
+                m = F.interpolate(m, size=(s, s), mode="bilinear", align_corners=False)
+            parts.append(m)
+        return torch.cat(parts, dim=1)
+
+    @torch.no_grad()
+    def forward(self, images: Any, prompt: str | list[str] | None = None,
+                return_attention: bool | None = None) -> torch.Tensor | tuple[torch.Tensor, AttentionMaps]:
+        """Images -> `[B, out_channels, spatial_size, spatial_size]` float32 features.
+
+        With `return_attention` (default: the config's `attention`, on in the ovmm preset), one
+        full U-Net pass also records the prompt's word-level cross-attention maps and the result
+        is `(features, AttentionMaps)`; how to fuse them is the policy's choice.
+        """
+        return_attention = self.config.attention if return_attention is None else return_attention
+        z = self.latents(images)
+        text = self._text(prompt, z.shape[0])
+        layers = self.config.ordered_layers()
+        if not return_attention:
+            return self._concat(self._run_unet(z, text, layers, early_exit=True))
+        p = self.config.prompt if prompt is None else prompt
+        if not isinstance(p, str):
+            raise ValueError("return_attention: needs one prompt (a str) for the whole batch")
+        with record_cross_attention(self.unet) as store:
+            maps = self._run_unet(z, text, layers, early_exit=False)  # attention of every layer
+        return self._concat(maps), self._word_maps(store, z.shape[-2:], p)
+
+    @torch.no_grad()
+    def attention_maps(self, images: Any, prompt: str | None = None) -> AttentionMaps:
+        """Word-level cross-attention maps of `prompt` over the images (full U-Net pass at t)."""
+        p = self.config.prompt if prompt is None else prompt
+        if not p:
+            raise ValueError("attention_maps: give a non-empty prompt (its words are what the maps show)")
+        z = self.latents(images)
+        with record_cross_attention(self.unet) as store:
+            self.unet(z, torch.full((z.shape[0],), self.config.timestep, device=self.device),
+                      encoder_hidden_states=self._text(p, z.shape[0]), return_dict=False)
+        return self._word_maps(store, z.shape[-2:], p)
+
+    def _word_maps(self, store: list[torch.Tensor], latent_hw, prompt: str) -> AttentionMaps:
+        tokens = aggregate(store, tuple(latent_hw))
+        words, spans = word_spans(self.tokenizer, prompt)
+        if words:
+            maps = torch.stack([tokens[:, span].sum(1) for span in spans], dim=1)
+        else:
+            maps = tokens[:, :0]
+        return AttentionMaps(words=words, maps=maps, tokens=tokens)
+
+
+def _snapshot(repo_id: str) -> str:
+    from huggingface_hub import snapshot_download
+
+    return snapshot_download(repo_id)
+
