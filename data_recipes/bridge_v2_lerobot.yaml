@@ -2,7 +2,7 @@
 #   export BRIDGE_LEROBOT_ROOT=/data/bridge_v2_lerobot    # the folder holding meta/info.json
 #   .venv-lerobot/bin/scr-ft build-dataset data_recipes/bridge_v2_lerobot.yaml --workers 16
 # Format v3.0 is read through lerobot (pip install 'scr-ft[lerobot]', or bash scripts/setup_lerobot_env.sh);
-# v2.1 roots are read from their files and need lerobot only for AV1 videos when OpenCV < 4.13.
+# v2.1 roots are read from their files, no lerobot needed (AV1 videos need opencv-python-headless 5.x then).
 # One clip per episode and camera; caption = "Robot hand " + the episode's task.
 name: bridge_v2_lerobot
 seed: 0

@@ -4,8 +4,8 @@
 # lerobot 0.4.x (format v3.0; the newest that installs on Python 3.11) pins torch<2.11, av<16,
 # diffusers<0.36 and huggingface-hub<0.36, so it cannot share .venv with the trainer. The LeRobot
 # source test (tests/test_lerobot_source.py) runs its lerobot half with this env's python.
-# Cost, measured on a 2-core x86_64 machine from PyPI: ~7 GB on disk (the CUDA torch build pip
-# resolves), several minutes; see the README section "LeRobot datasets".
+# Cost, measured on a 2-core x86_64 machine installing from PyPI: 8.3 GB on disk (pip resolves the
+# CUDA build of torch 2.10 and its nvidia-* wheels), 4.5 min with a cold pip cache, 3.7 min warm.
 # LEROBOT_SPEC overrides the pin (e.g. "lerobot==0.4.3"), LEROBOT_ENV the folder, PYTHON the interpreter.
 set -euo pipefail
 cd "$(dirname "$0")/.."

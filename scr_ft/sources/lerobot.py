@@ -8,8 +8,8 @@ Two on-disk formats, told apart by `codebase_version` in meta/info.json:
   - v2.1 (lerobot 0.3.x, which 0.4.x refuses): read from its files directly - meta/info.json,
     meta/episodes.jsonl, meta/tasks.jsonl, one parquet and one MP4 per episode. Frames are decoded
     with lerobot's pyav decoder when lerobot is installed, else with scr-ft's OpenCV reader (which
-    needs an OpenCV whose FFmpeg decodes the videos' codec: AV1 for lerobot's defaults, present in
-    OpenCV >= 4.13 wheels). `python -m lerobot.datasets.v30.convert_dataset_v21_to_v30` converts
+    needs an OpenCV whose FFmpeg decodes the videos' codec: AV1 for lerobot's defaults - the
+    opencv-python-headless 5.x wheels do, 4.12 does not). `python -m lerobot.datasets.v30.convert_dataset_v21_to_v30` converts
     v2.1 to v3.0 if you prefer one path.
 Hub downloads are never attempted: HF_HUB_OFFLINE=1 is set before lerobot is imported, and a root
 missing its files fails the build naming what is missing.
