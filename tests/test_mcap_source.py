@@ -276,8 +276,12 @@ def test_unknown_encodings_and_broken_files_are_reported_by_reason(tmp_path):
     write_ros2(logs / "depth.mcap", 10, kind="raw", encoding="16UC1", topic=TOPIC)
     (logs / "garbage.mcap").write_bytes(b"\x00" * 64)
     write_ros2(logs / "empty_topic.mcap", 10)
+    write_ros2(logs / "damaged.mcap", 30)
+    data = bytearray((logs / "damaged.mcap").read_bytes())
+    data[len(data) // 3 : len(data) // 3 + 64] = bytes(64)  # a zeroed run inside a chunk; the footer is intact
+    (logs / "damaged.mcap").write_bytes(bytes(data))
     sources = [{"kind": "mcap", "media": f"logs/{n}.mcap", "image_topic": TOPIC, "text": "x"}
-               for n in ("video", "depth", "garbage")]
+               for n in ("video", "depth", "garbage", "damaged")]
     sources.append({"kind": "mcap", "media": "logs/empty_topic.mcap", "image_topic": "/camera/wrist", "text": "x"})
     _, rows, errors = _build(tmp_path, sources)
     assert rows == []
@@ -285,6 +289,7 @@ def test_unknown_encodings_and_broken_files_are_reported_by_reason(tmp_path):
     assert reasons["video.mcap"][0] == "unsupported_encoding" and "foxglove.CompressedVideo" in reasons["video.mcap"][1]
     assert reasons["depth.mcap"][0] == "unsupported_encoding" and "16uc1" in reasons["depth.mcap"][1]
     assert reasons["garbage.mcap"][0] == "unreadable_mcap"
+    assert reasons["damaged.mcap"][0] == "corrupt_mcap"
     assert reasons["empty_topic.mcap"][0] == "no_frames" and TOPIC in reasons["empty_topic.mcap"][1]
 
 

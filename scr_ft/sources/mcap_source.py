@@ -171,7 +171,7 @@ class _Recording:
         except OSError as e:
             raise ClipError("missing_media", f"{path}: {e.strerror}") from e
         try:
-            self.reader = SeekingReader(self._file)
+            self.reader = SeekingReader(self._file, validate_crcs=True)  # a damaged chunk fails, not decodes
         except (McapError, EOFError, ValueError) as e:  # bad magic, empty file
             self.close()
             raise ClipError("unreadable_mcap", f"{path}: not an MCAP file ({type(e).__name__}: {e})") from e
@@ -196,8 +196,6 @@ class _Recording:
     def records(self, topics: set[str] | None, start: int | None = None, stop: int | None = None,
                 metadata_only: bool = False) -> Iterator[tuple[Any, Any, Any]]:
         """(schema, channel, message) in file order, log time in [start, stop); or (None, None, Metadata)."""
-        from mcap.exceptions import McapError
-
         try:
             if self.truncated:
                 yield from self._stream(topics, start, stop, metadata_only)
@@ -206,13 +204,9 @@ class _Recording:
             else:
                 yield from self.reader.iter_messages(topics=sorted(topics) if topics is not None else None,
                                                      log_time_order=False, starting_at=start, ending_before=stop)
-        except (McapError, EOFError, ValueError, OSError) as e:
+        except Exception as e:  # McapError, EndOfFile, and zstd/lz4 errors of a damaged chunk (own types)
             if self.truncated:
                 return  # the readable part ends here
-            raise ClipError("corrupt_mcap", f"{self.path}: {type(e).__name__}: {e}") from e
-        except Exception as e:  # zstd/lz4 errors on a damaged chunk have their own types
-            if self.truncated:
-                return
             raise ClipError("corrupt_mcap", f"{self.path}: {type(e).__name__}: {e}") from e
 
     def _stream(self, topics, start, stop, metadata_only):
@@ -221,7 +215,7 @@ class _Recording:
 
         self._file.seek(0)
         schemas, channels = {}, {}
-        for rec in StreamReader(self._file).records:
+        for rec in StreamReader(self._file, validate_crcs=True).records:
             if isinstance(rec, Schema):
                 schemas[rec.id] = rec
             elif isinstance(rec, Channel):
