@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -87,8 +88,6 @@ def plain_loop(model: str, data: str, steps: int, batch: int, resolution: int, w
 def scr_ft_run(model: str, data: str, out: Path, steps: int, batch: int, resolution: int, workers: int,
                warmup: int, cache: bool) -> list[float]:
     """`scr-ft train` in this process; per-step seconds from its metrics.jsonl (log_every=1)."""
-    from accelerate.state import AcceleratorState
-
     from scr_ft.train.config import TrainConfig
     from scr_ft.train.launch import run_train
 
@@ -97,9 +96,23 @@ def scr_ft_run(model: str, data: str, out: Path, steps: int, batch: int, resolut
                       num_workers=workers, checkpoint_every=10**6, log_every=1, report_to="none",
                       cache_latents=cache, mixed_precision="no")
     run_train(cfg)
-    AcceleratorState._reset_state(reset_partial_state=True)
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     return [batch / r["images_per_s"] for r in rows[warmup:]]
+
+
+VARIANTS = {
+    "plain": "plain loop (VAE+CLIP every step)",
+    "uncached": "scr-ft train (no cache)",
+    "cached": "scr-ft train --cache-latents",
+}
+
+
+def run_variant(args) -> list[float]:
+    common = (args.steps, args.batch, args.resolution, args.workers, args.warmup)
+    if args.variant == "plain":
+        return plain_loop(args.pretrained, args.data, *common)
+    out = Path(tempfile.mkdtemp(prefix=f"scr_ft_bench_{args.variant}_"))
+    return scr_ft_run(args.pretrained, args.data, out, *common, cache=args.variant == "cached")
 
 
 def main() -> None:
@@ -113,8 +126,14 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=25)
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--workers", type=int, default=0, help="loader workers, both sides")
+    p.add_argument("--variants", default="plain,uncached,cached", help="which loops to time, in order")
+    p.add_argument("--variant", help=argparse.SUPPRESS)  # one loop in a child process
+    p.add_argument("--data", help=argparse.SUPPRESS)
     args = p.parse_args()
     torch.manual_seed(0)
+    if args.variant:
+        print(json.dumps(run_variant(args)))
+        return
     tmp = Path(tempfile.mkdtemp(prefix="scr_ft_bench_"))
     model = args.pretrained
     if model is None:
@@ -123,27 +142,29 @@ def main() -> None:
         model = str(tmp / "tiny")
         build_tiny_pipeline(model, full_size=args.full_size)
     data = str(make_manifest(tmp / "manifest", args.rows, args.resolution))
-    common = (args.steps, args.batch, args.resolution, args.workers, args.warmup)
 
     from scr_ft.train.cache import cache_latents
 
     t0 = time.perf_counter()
     cache_latents(data, model, args.resolution, batch=32, cpu=not torch.cuda.is_available())
     cache_s = time.perf_counter() - t0
-    results = {
-        "plain loop (VAE+CLIP every step)": plain_loop(model, data, *common),
-        "scr-ft train (no cache)": scr_ft_run(model, data, tmp / "nocache", *common, cache=False),
-        "scr-ft train --cache-latents": scr_ft_run(model, data, tmp / "cache", *common, cache=True),
-    }
+    results = {}
+    for v in args.variants.split(","):
+        # each loop in a fresh process: no memory or global state carried between them
+        cmd = [sys.executable, __file__, "--variant", v, "--pretrained", model, "--data", data,
+               *(f"--{k}={getattr(args, k)}" for k in ("resolution", "batch", "steps", "warmup", "workers"))]
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        results[VARIANTS[v]] = json.loads(proc.stdout.strip().splitlines()[-1])
     base = None
     device = torch.cuda.get_device_name() if torch.cuda.is_available() else f"CPU x{torch.get_num_threads()} threads"
-    print(f"\n{device}; {args.rows} rows at {args.resolution} px, batch {args.batch}, "
-          f"{args.steps - args.warmup} timed steps, {args.workers} loader workers")
+    print(f"\n{device}; {'SD-1.5-size' if args.full_size else 'tiny'} model; {args.rows} rows at "
+          f"{args.resolution} px, batch {args.batch}, {args.steps - args.warmup} timed steps, "
+          f"{args.workers} loader workers")
     print(f"{'':36} {'steps/s':>8} {'images/s':>9} {'ratio':>6}")
     for name, times in results.items():
         sps = 1.0 / statistics.median(times)
         base = base or sps
-        print(f"{name:36} {sps:8.2f} {sps * args.batch:9.1f} {sps / base:6.2f}x")
+        print(f"{name:36} {sps:8.3f} {sps * args.batch:9.2f} {sps / base:6.2f}x")
     print(f"one-off cache build: {cache_s:.1f} s for {args.rows} rows ({args.rows / cache_s:.1f} rows/s)")
 
 

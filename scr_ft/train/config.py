@@ -153,6 +153,8 @@ class TrainConfig:
             p.append(f"mixed_precision: {self.mixed_precision!r} is not one of {', '.join(PRECISIONS)}")
         if self.cpu and self.mixed_precision == "fp16":
             p.append("mixed_precision: fp16 needs CUDA; use bf16 or no with --cpu")
+        if self.cache_dir and not self.cache_latents:
+            p.append("cache_dir: set but cache_latents is off; add --cache-latents to train on that cache")
         if p:
             raise RecipeError("train config", p)
 

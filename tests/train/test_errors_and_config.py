@@ -95,11 +95,13 @@ def test_paper_defaults():
 
 
 def test_validate_names_every_bad_key():
-    cfg = TrainConfig(data="d", output_dir="o", max_steps=0, resolution=100, lr_scheduler="step", learning_rate=-1)
+    cfg = TrainConfig(data="d", output_dir="o", max_steps=0, resolution=100, lr_scheduler="step", learning_rate=-1,
+                      cache_dir="c")
     with pytest.raises(RecipeError) as e:
         cfg.validate()
     text = str(e.value)
-    for key in ("max_steps", "resolution: must be a multiple of 8", "lr_scheduler", "learning_rate"):
+    for key in ("max_steps", "resolution: must be a multiple of 8", "lr_scheduler", "learning_rate",
+                "cache_dir: set but cache_latents is off"):
         assert key in text
     assert cfg.max_steps == 0  # validate changes nothing
 
