@@ -186,4 +186,5 @@ def test_datasets_written_by_lerobot_build_in_its_environment(tmp_path):
         assert row["caption"] == f"Franka arm {facts['episodes'][1][1]}"
         assert _decoded(row) == row["media_frame"] + (1000 if row["stream"] == WRIST else 0)
 
+    assert "cannot read this dataset's metadata offline" in (facts["incomplete_root_error"] or "")
     check_v21_manifest(out / "v21", cameras=(WRIST,))  # the same v2.1 files, decoded by lerobot's pyav reader there

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from scr_ft.config import load_recipe
 from scr_ft.pipeline import build_dataset
 from scr_ft.sample_data import decode_index, make_frame
+from scr_ft.sources import SourceError
 
 W, H, FPS = 96, 72, 10
 EPISODES = [(24, "put the cup in the sink"), (31, "open the top drawer"), (18, "")]  # (frames, task)
@@ -81,6 +83,15 @@ def main() -> None:
         item = ds[i]
         img = (item[MAIN].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)[..., ::-1]
         facts["lerobot_reads"][str(i)] = [int(item["index"]), decode_index(img), int(item["episode_index"])]
+    # an incomplete root must fail naming the problem, never fall back to the hub
+    broken = out / "v30_incomplete"
+    shutil.copytree(v30, broken)
+    (broken / "meta" / "tasks.parquet").unlink()
+    try:
+        build("broken", broken, out)
+        facts["incomplete_root_error"] = None
+    except SourceError as e:
+        facts["incomplete_root_error"] = str(e)
     if len(sys.argv) > 2:
         build("v21", Path(sys.argv[2]), out)
     (out / "facts.json").write_text(json.dumps(facts, indent=1))
