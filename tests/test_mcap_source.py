@@ -10,9 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
-pytest.importorskip("mcap_ros2.writer")
-pytest.importorskip("mcap_protobuf.writer")
-pytest.importorskip("foxglove_schemas_protobuf.CompressedImage_pb2")
+_NEEDS = "pip install 'scr-ft[mcap]' foxglove-schemas-protobuf (both in the dev extra)"
+pytest.importorskip("mcap_ros2.writer", reason=_NEEDS)
+pytest.importorskip("mcap_protobuf.writer", reason=_NEEDS)
+pytest.importorskip("foxglove_schemas_protobuf.CompressedImage_pb2", reason=_NEEDS)
 
 from scr_ft.config import load_recipe
 from scr_ft.errors import RecipeError
