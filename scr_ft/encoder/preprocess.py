@@ -1,8 +1,8 @@
 """Image input of the encoder, defined once.
 
 Accepted: uint8 `[B,H,W,3]` (or one `[H,W,3]`), numpy or torch, RGB; or float `[B,3,H,W]` in [0, 1].
-Each image is resized so its shorter side is `resolution` (bilinear, antialiased), centre-cropped
-to `resolution x resolution`, and scaled to [-1, 1], the range SD's VAE was trained on.
+Each image is centre-cropped to a square (its shorter side), resized to `resolution x resolution`
+(bilinear, antialiased), and scaled to [-1, 1], the range SD's VAE was trained on.
 """
 
 from __future__ import annotations
@@ -41,10 +41,10 @@ def to_pixels(images: Any, resolution: int, device: torch.device | str = "cpu",
     """
     x = _as_float_nchw(images).to(device)
     h, w = x.shape[-2:]
-    scale = resolution / min(h, w)
-    nh, nw = max(resolution, round(h * scale)), max(resolution, round(w * scale))
-    if (nh, nw) != (h, w):
-        x = F.interpolate(x, size=(nh, nw), mode="bilinear", align_corners=False, antialias=True)
-    top, left = (nh - resolution) // 2, (nw - resolution) // 2
-    x = x[..., top:top + resolution, left:left + resolution]
+    side = min(h, w)
+    # crop the central square first: cheaper, and no pixel outside it bleeds in through the filter
+    top, left = (h - side) // 2, (w - side) // 2
+    x = x[..., top:top + side, left:left + side]
+    if side != resolution:
+        x = F.interpolate(x, size=(resolution, resolution), mode="bilinear", align_corners=False, antialias=True)
     return (x.clamp(0, 1) * 2 - 1).to(dtype)

@@ -1,0 +1,176 @@
+"""The export's README.md: the repo's MODEL_CARD.md template filled from the run folder.
+
+Everything comes from files the run wrote (run.json, metrics.jsonl) and the manifest's
+manifest.json, so a card never states something the run did not record.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+TEMPLATE = Path(__file__).resolve().parents[2] / "MODEL_CARD.md"
+DEFAULT_LICENSE = "creativeml-openrail-m"  # SD-1.5's license; a fine-tune inherits it
+_PLACEHOLDER = re.compile(r"\{\{(\w+)\}\}")
+
+
+def render(template: str, values: dict[str, str]) -> str:
+    """Replace every `{{key}}`.
+
+    Raises:
+        KeyError: the template names a key that has no value (a typo would ship otherwise).
+    """
+    missing = sorted({m for m in _PLACEHOLDER.findall(template) if m not in values})
+    if missing:
+        raise KeyError(f"model card template: no value for {missing}")
+    return _PLACEHOLDER.sub(lambda m: values[m.group(1)], template)
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c).replace("|", "\\|") for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def data_section(manifest_dir: str | None) -> dict[str, Any]:
+    """name, format version, recipe hash, rows-per-source table and the dataset list."""
+    from ..errors import ManifestError
+    from ..manifest import Manifest
+
+    out = {"manifest_name": "unknown", "manifest_format_version": "?", "recipe_sha256": "n/a",
+           "datasets": [], "data_table": f"The training manifest `{manifest_dir}` was not found at export time."}
+    if not manifest_dir:
+        return out
+    try:
+        summary = Manifest(manifest_dir).summary
+    except (ManifestError, OSError) as e:
+        log.warning("model card: no data summary (%s)", e)
+        return out
+    per = summary.get("per_source", {})
+    total = sum(int(c.get("rows", 0)) for c in per.values()) or 1
+    rows = [[s, c.get("clips", c.get("clips_ok", "?")), c.get("rows", 0), f"{100 * c.get('rows', 0) / total:.1f} %"]
+            for s, c in sorted(per.items())]
+    rows.append(["**total**", sum(int(r[1]) for r in rows if isinstance(r[1], int)), summary.get("total_rows", total), ""])
+    out.update(manifest_name=summary.get("name") or Path(manifest_dir).name,
+               manifest_format_version=str(summary.get("format_version", "?")),
+               recipe_sha256=summary.get("recipe_sha256", "n/a"), datasets=sorted(per),
+               data_table=_table(["source", "clips", "rows (frames)", "share"], rows))
+    return out
+
+
+def training_section(config: dict[str, Any], derived: dict[str, Any], export_info: dict[str, Any]) -> str:
+    rows = [[f"`{k}`", f"`{v}`"] for k, v in export_info.items()]
+    rows += [[f"`{k}`", f"`{v}`"] for k, v in config.items() if k not in ("output_dir",)]
+    rows += [[f"`derived.{k}`", f"`{v}`"] for k, v in derived.items()]
+    return _table(["argument", "value"], rows)
+
+
+def loss_section(metrics: list[dict[str, Any]], png_name: str | None) -> str:
+    losses = [(r["step"], r["loss"]) for r in metrics if "loss" in r and "step" in r]
+    if not losses:
+        return "No loss was logged (the run folder has no metrics.jsonl)."
+    first, last = losses[0], losses[-1]
+    best = min(losses, key=lambda x: x[1])
+    text = (f"Denoising loss (MSE, mean over the global batch): {first[1]:.4f} at step {first[0]}, "
+            f"{last[1]:.4f} at step {last[0]}, lowest {best[1]:.4f} at step {best[0]} "
+            f"({len(losses)} logged steps).")
+    return text + (f"\n\n![training loss]({png_name})" if png_name else "")
+
+
+def representation_section(encoder_doc: dict[str, Any], unet_config: dict[str, Any]) -> tuple[str, str]:
+    """(presets table, output shape of the default preset) for the card."""
+    from ..encoder.model import block_channels
+
+    ch = block_channels(unet_config)
+    rows = []
+    for name, c in encoder_doc["presets"].items():
+        dim = sum(ch[x] for x in c["layers"])
+        rows.append([f"`{name}`" + (" (default)" if name == encoder_doc["default_preset"] else ""), c["timestep"],
+                     "task text" if name in encoder_doc.get("prompted_presets", []) else "empty",
+                     "yes" if c["attention"] else "no", " + ".join(c["layers"]),
+                     f"{dim} x {c['spatial_size']} x {c['spatial_size']}", c["compression_dim"]])
+    d = encoder_doc["config"]
+    shape = f"[B, {sum(ch[x] for x in d['layers'])}, {d['spatial_size']}, {d['spatial_size']}]"
+    text = (f"Images are resized to {d['resolution']} px and centre-cropped, encoded with the VAE "
+            f"(posterior {d['latent']}), noised to the preset's timestep with the model's DDPM schedule "
+            f"(the same t is given to the U-Net; t = 0 adds no noise), and the outputs of the listed "
+            f"U-Net blocks are bilinearly resized to {d['spatial_size']} x {d['spatial_size']} and "
+            "concatenated on channels. Presets follow the SCR paper's per-benchmark table:\n\n")
+    return text + _table(["preset", "timestep", "prompt", "attention maps", "layers", "features",
+                          "post-compression dim"], rows), shape
+
+
+def probe_section(results: Any) -> str:
+    """A JSON object of metric -> value, or a list of row objects, as a table."""
+    if results is None:
+        return "No probe results yet: run the probe, then re-export with `--probe-results RESULTS.json`."
+    if isinstance(results, dict) and all(not isinstance(v, (dict, list)) for v in results.values()):
+        return _table(["metric", "value"], [[k, v] for k, v in results.items()])
+    if isinstance(results, dict) and isinstance(results.get("results"), list):
+        results = results["results"]
+    if isinstance(results, list) and all(isinstance(r, dict) for r in results):
+        keys = list(dict.fromkeys(k for r in results for k in r))
+        return _table(keys, [[r.get(k, "") for k in keys] for r in results])
+    return "```json\n" + json.dumps(results, indent=2) + "\n```"
+
+
+def draw_loss_png(metrics: list[dict[str, Any]], out: str | Path, title: str = "") -> Path | None:
+    """Loss vs step as a PNG drawn with OpenCV (no plotting library needed); None without data."""
+    import cv2
+    import numpy as np
+
+    pts = [(r["step"], r["loss"]) for r in metrics if "loss" in r and "step" in r]
+    if not pts:
+        return None
+    w, h, ml, mr, mt, mb = 720, 420, 80, 20, 40, 50
+    img = np.full((h, w, 3), 255, np.uint8)
+    steps = np.array([p[0] for p in pts], float)
+    loss = np.array([p[1] for p in pts], float)
+    s0, s1 = steps.min(), max(steps.max(), steps.min() + 1)
+    l0, l1 = loss.min(), loss.max()
+    pad = (l1 - l0) * 0.05 or max(abs(l1) * 0.05, 1e-6)
+    l0, l1 = l0 - pad, l1 + pad
+    x = ml + (steps - s0) / (s1 - s0) * (w - ml - mr)
+    y = mt + (l1 - loss) / (l1 - l0) * (h - mt - mb)
+    cv2.rectangle(img, (ml, mt), (w - mr, h - mb), (0, 0, 0), 1)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for frac in (0.0, 0.5, 1.0):
+        yy = int(mt + frac * (h - mt - mb))
+        cv2.line(img, (ml - 4, yy), (ml, yy), (0, 0, 0), 1)
+        cv2.putText(img, f"{l1 - frac * (l1 - l0):.4g}", (4, yy + 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        xx = int(ml + frac * (w - ml - mr))
+        cv2.putText(img, f"{s0 + frac * (s1 - s0):.0f}", (xx - 10, h - mb + 18), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    line = np.stack([x, y], 1).round().astype(np.int32).reshape(-1, 1, 2)
+    cv2.polylines(img, [line], False, (180, 90, 20), 2, cv2.LINE_AA)
+    if len(pts) == 1:
+        cv2.circle(img, tuple(line[0, 0]), 4, (180, 90, 20), -1)
+    cv2.putText(img, "optimizer step", (w // 2 - 50, h - 10), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, f"denoising loss {title}".strip(), (ml, 25), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    out = Path(out)
+    if not cv2.imwrite(str(out), img):
+        raise OSError(f"could not write {out}")
+    return out
+
+
+def build_card(*, name: str, base_model: str, license: str, run_config: dict[str, Any], derived: dict[str, Any],
+               export_info: dict[str, Any], metrics: list[dict[str, Any]], loss_png: str | None,
+               probe_results: Any, encoder_doc: dict[str, Any], unet_config: dict[str, Any],
+               template: str | Path = TEMPLATE) -> str:
+    """The rendered README.md text (YAML front matter + body)."""
+    data = data_section(run_config.get("data"))
+    representation, feature_shape = representation_section(encoder_doc, unet_config)
+    datasets = "\n".join(f"- {d}" for d in data["datasets"]) or "- unknown"
+    values = {
+        "base_model": base_model, "license": license, "datasets": datasets, "name": name,
+        "manifest_name": data["manifest_name"], "manifest_format_version": data["manifest_format_version"],
+        "recipe_sha256": data["recipe_sha256"], "data_table": data["data_table"],
+        "training_args": training_section(run_config, derived, export_info),
+        "loss_curve": loss_section(metrics, loss_png), "probe_results": probe_section(probe_results),
+        "representation": representation, "feature_shape": feature_shape,
+    }
+    return render(Path(template).read_text(), values)

@@ -1,0 +1,33 @@
+"""Fixtures for encoder tests: the tiny random SD-like pipeline folder and a loaded encoder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="session")
+def tiny_pipe(tmp_path_factory) -> Path:
+    from scr_ft.models import build_tiny_pipeline
+
+    out = tmp_path_factory.mktemp("tiny_enc") / "pipe"
+    build_tiny_pipeline(out, seed=0)
+    return out
+
+
+@pytest.fixture(scope="session")
+def enc(tiny_pipe):
+    from scr_ft.encoder import SCREncoder
+
+    return SCREncoder.from_pretrained(tiny_pipe, device="cpu")
+
+
+@pytest.fixture(scope="session")
+def images() -> np.ndarray:
+    """Two distinct smooth RGB frames, 96 x 128 (non-square: exercises resize + centre crop)."""
+    yy, xx = np.mgrid[0:96, 0:128] / 96.0
+    a = np.stack([np.sin(4 * xx), np.cos(3 * yy), xx * yy], -1)
+    b = np.stack([np.cos(5 * yy), xx, np.sin(2 * (xx + yy))], -1)
+    return ((np.stack([a, b]) * 0.5 + 0.5) * 255).clip(0, 255).astype(np.uint8)
