@@ -130,6 +130,9 @@ def main(argv: list[str] | None = None) -> int:
     except (RecipeError, ManifestError, BuildError, SourceError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except ImportError as e:  # an optional extra is missing: the message names it
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted: complete shards are kept; rerun with --resume", file=sys.stderr)
         return 130
