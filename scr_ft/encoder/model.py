@@ -296,7 +296,7 @@ class SCREncoder(nn.Module):
             return self._concat(self._run_unet(z, text, layers, early_exit=True))
         p = self.config.prompt if prompt is None else prompt
         if not isinstance(p, str):
-            raise ValueError("return_attention: needs one prompt (a str) for the whole batch")
+            raise TypeError("return_attention: needs one prompt (a str) for the whole batch")
         with record_cross_attention(self.unet) as store:
             maps = self._run_unet(z, text, layers, early_exit=False)  # attention of every layer
         return self._concat(maps), self._word_maps(store, z.shape[-2:], p)

@@ -167,7 +167,7 @@ def check_reload(ckpt: Path, unet_source: str, exported: Path, dtype: torch.dtyp
     ref = UNet2DConditionModel.from_pretrained(str(ckpt), subfolder=unet_source, use_safetensors=True)
     new = UNet2DConditionModel.from_pretrained(str(exported), subfolder="unet", use_safetensors=True)
     with safe_open(str(exported / "unet" / "diffusion_pytorch_model.safetensors"), "pt") as f:
-        stored = {f.get_slice(k).get_dtype() for k in f.keys()}
+        stored = {f.get_slice(k).get_dtype() for k in f.keys()}  # noqa: SIM118 (safe_open is not iterable)
     want = {torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16"}[dtype]
     if stored != {want}:
         raise ExportError(f"{exported}/unet: stored dtypes {sorted(stored)}, expected {want}")
@@ -216,12 +216,10 @@ def export_checkpoint(run: str | Path, out: str | Path, *, checkpoint: int | Non
     Raises:
         ExportError: a bad argument, a missing part, or a failed reload check.
     """
-    from ..encoder.config import DEFAULT_PRESET, write_encoder_file
+    from ..encoder.config import DEFAULT_PRESET, PRESETS, write_encoder_file
     from ..train.config import PAPER_BASE_MODEL
     from ..train.metrics import METRICS_FILE, read_metrics
-    from .card import DEFAULT_LICENSE, TEMPLATE, build_card
-
-    from ..encoder.config import PRESETS
+    from .card import DEFAULT_LICENSE, TEMPLATE, build_card, draw_loss_png
 
     if dtype not in DTYPES:
         raise ExportError(f"--dtype {dtype!r}: choose one of {', '.join(DTYPES)}")
@@ -266,8 +264,6 @@ def export_checkpoint(run: str | Path, out: str | Path, *, checkpoint: int | Non
         del unet
         encoder_doc = json.loads(write_encoder_file(tmp, preset or DEFAULT_PRESET).read_text())
         metrics = read_metrics(run_dir / METRICS_FILE)
-        from .card import draw_loss_png
-
         png = draw_loss_png(metrics, tmp / "loss.png", title=f"({run_dir.name})")
         export_info = {"checkpoint": f"{ckpt.name} (step {step})", "exported_unet": unet_source,
                        "exported_dtype": dtype, "base_model_files": str(base)}

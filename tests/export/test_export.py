@@ -1,0 +1,188 @@
+"""Export round trip on the tiny model: train 2 steps -> export -> diffusers and SCREncoder load it."""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+
+from scr_ft.export import CHECKSUM_FILE, ExportError, export_checkpoint, verify_checksums
+from scr_ft.export import cli as export_cli
+
+
+def sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="scr-ft")
+    export_cli.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def unet_weights(folder: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(folder / "diffusion_pytorch_model.safetensors"))
+
+
+def test_round_trip_pipeline_loads_and_denoises(exported, trained_run, base_model):
+    from diffusers import StableDiffusionPipeline
+
+    for part in ("model_index.json", "unet/config.json", "unet/diffusion_pytorch_model.safetensors", "vae",
+                 "text_encoder", "tokenizer", "scheduler", "scr_encoder.json", "README.md", CHECKSUM_FILE):
+        assert (exported / part).exists(), part
+    pipe = StableDiffusionPipeline.from_pretrained(exported, safety_checker=None, requires_safety_checker=False)
+    out = pipe("Robot hand open the microwave", num_inference_steps=1, height=64, width=64,
+               output_type="np", generator=torch.Generator().manual_seed(0))
+    assert out.images.shape == (1, 64, 64, 3) and torch.isfinite(torch.from_numpy(out.images)).all()
+    # the U-Net is the newest checkpoint's raw U-Net (not the EMA, not the base)
+    got = unet_weights(exported / "unet")
+    ckpt = unet_weights(trained_run / "checkpoint-2" / "unet")
+    base = unet_weights(base_model / "unet")
+    assert got.keys() == ckpt.keys() and all(torch.equal(got[k], ckpt[k]) for k in got)
+    assert not all(torch.equal(got[k], base[k]) for k in got)
+
+
+def test_frozen_parts_are_byte_copies(exported, base_model):
+    base_files = [p.relative_to(base_model) for p in base_model.rglob("*") if p.is_file()
+                  and p.relative_to(base_model).parts[0] != "unet"]
+    assert len(base_files) >= 7
+    for rel in base_files:
+        assert sha(exported / rel) == sha(base_model / rel), rel
+
+
+def test_dtype_flag_casts_only_the_unet(tmp_path, trained_run, base_model):
+    out = tmp_path / "fp16"
+    res = export_checkpoint(trained_run, out, dtype="fp16", ema=True, checkpoint=1)
+    assert res.step == 1 and res.unet_source == "unet_ema" and res.max_abs_diff_vs_fp32 > 0
+    with safe_open(str(out / "unet" / "diffusion_pytorch_model.safetensors"), "pt") as f:
+        assert {f.get_slice(k).get_dtype() for k in f.keys()} == {"F16"}  # noqa: SIM118
+    ema = unet_weights(trained_run / "checkpoint-1" / "unet_ema")
+    got = unet_weights(out / "unet")
+    assert all(torch.equal(got[k], ema[k].half()) for k in got)
+    for rel in ("vae/diffusion_pytorch_model.safetensors", "text_encoder/model.safetensors"):
+        assert sha(out / rel) == sha(base_model / rel)  # frozen parts keep their fp32 bytes
+    assert verify_checksums(out) == []
+
+
+def test_scr_encoder_json_and_encoder_from_export(exported):
+    from scr_ft.encoder import SCREncoder, block_channels
+
+    doc = json.loads((exported / "scr_encoder.json").read_text())
+    assert doc["default_preset"] == "franka_kitchen" and doc["config"]["timestep"] == 0
+    assert doc["presets"]["metaworld"]["timestep"] == 200 and doc["presets"]["ovmm"]["attention"]
+    assert doc["config"]["layers"] == ["down_1", "down_2", "down_3", "mid"]
+    enc = SCREncoder.from_pretrained(exported, verify=True, device="cpu")
+    ch = block_channels(json.loads((exported / "unet" / "config.json").read_text()))
+    frames = torch.rand(2, 3, 64, 80)
+    assert enc(frames).shape == (2, ch["down_1"] + ch["down_2"] + ch["down_3"] + ch["mid"], 8, 8)
+    assert SCREncoder.from_pretrained(exported, preset="metaworld", device="cpu").config.timestep == 200
+
+
+def test_model_card(exported):
+    text = (exported / "README.md").read_text()
+    assert text.startswith("---\n")
+    front = yaml.safe_load(text.split("---\n")[1])
+    assert front["base_model"] == "stable-diffusion-v1-5/stable-diffusion-v1-5"
+    assert front["base_model_relation"] == "finetune" and front["library_name"] == "diffusers"
+    assert front["datasets"] == ["bridge_v2"] and front["license"] and "robotics" in front["tags"]
+    assert "{{" not in text
+    assert "| bridge_v2 | 4 | 16 | 100.0 % |" in text  # rows per source from manifest.json
+    assert "| `learning_rate` | `0.001` |" in text and "checkpoint-2 (step 2)" in text
+    assert "![training loss](loss.png)" in text and (exported / "loss.png").stat().st_size > 1000
+    assert "[B, 256, 8, 8]" in text and "No probe results yet" in text
+
+
+def test_probe_results_reach_the_card(tmp_path, trained_run):
+    probe = tmp_path / "probe.json"
+    probe.write_text(json.dumps({"results": [{"task": "microwave", "success_rate": 0.4}]}))
+    export_checkpoint(trained_run, tmp_path / "out", probe_results=probe, name="scr-ft-probe")
+    text = (tmp_path / "out" / "README.md").read_text()
+    assert "| task | success_rate |" in text and "| microwave | 0.4 |" in text and "# scr-ft-probe" in text
+
+
+def test_tampered_file_fails_verification_naming_it(tmp_path, exported, capsys):
+    from scr_ft.encoder import SCREncoder
+
+    copy = tmp_path / "copy"
+    shutil.copytree(exported, copy)
+    assert cli(["export", "--verify", str(copy)]) == 0
+    weights = copy / "vae" / "diffusion_pytorch_model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-1] ^= 0xFF
+    weights.write_bytes(bytes(data))
+    (copy / "unet" / "extra.txt").write_text("x")
+    problems = verify_checksums(copy)
+    assert any(p.startswith("vae/diffusion_pytorch_model.safetensors: sha256 differs") for p in problems)
+    assert any(p.startswith("unet/extra.txt: not listed") for p in problems)
+    capsys.readouterr()
+    assert cli(["export", "--verify", str(copy)]) == 1
+    assert "vae/diffusion_pytorch_model.safetensors: sha256 differs" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="vae/diffusion_pytorch_model.safetensors"):
+        SCREncoder.from_pretrained(copy, verify=True)
+    (copy / "scheduler" / "scheduler_config.json").unlink()
+    assert "scheduler/scheduler_config.json: missing" in verify_checksums(copy)
+
+
+def test_failed_reload_check_keeps_what_the_user_had(tmp_path, trained_run, monkeypatch):
+    import scr_ft.encoder.config as enc_config
+
+    out = tmp_path / "existing"
+    out.mkdir()
+    (out / "mine.txt").write_text("keep me")
+    real = enc_config.write_encoder_file
+
+    def corrupt_then_write(folder, preset):  # runs after the U-Net was saved: damage one tensor
+        path = Path(folder) / "unet" / "diffusion_pytorch_model.safetensors"
+        state = load_file(str(path))
+        state["conv_in.bias"] = state["conv_in.bias"] + 1
+        save_file(state, str(path), metadata={"format": "pt"})
+        return real(folder, preset)
+
+    monkeypatch.setattr(enc_config, "write_encoder_file", corrupt_then_write)
+    with pytest.raises(ExportError, match=r"1 tensor\(s\) differ \(e.g. \['conv_in.bias'\]\)"):
+        export_checkpoint(trained_run, out, overwrite=True)
+    assert [p.name for p in out.iterdir()] == ["mine.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["existing"]  # no temporary folder left
+
+
+def test_cli_export_errors_and_overwrite(tmp_path, trained_run, capsys):
+    out = tmp_path / "cli_out"
+    assert cli(["export", str(trained_run), "--out", str(out), "--checkpoint", "1"]) == 0
+    assert "step 1" in capsys.readouterr().out
+    before = sha(out / "unet" / "diffusion_pytorch_model.safetensors")
+    assert cli(["export", str(trained_run), "--out", str(out)]) == 1
+    assert "exists" in capsys.readouterr().err
+    assert cli(["export", str(trained_run), "--out", str(out), "--overwrite"]) == 0
+    assert sha(out / "unet" / "diffusion_pytorch_model.safetensors") != before  # now step 2
+    assert cli(["export", str(trained_run), "--out", str(tmp_path / "x"), "--checkpoint", "99"]) == 1
+    err = capsys.readouterr().err
+    assert "--checkpoint 99: not in" in err and "(has 1, 2)" in err
+    assert cli(["export", str(trained_run / "checkpoint-1"), "--out", str(tmp_path / "y")]) == 0
+    assert not (tmp_path / "x").exists()
+
+
+def test_attention_cli_writes_overlay(tmp_path, exported, capsys):
+    import cv2
+    import numpy as np
+
+    frame = tmp_path / "frame.jpg"
+    yy, xx = np.mgrid[0:120, 0:160]
+    cv2.imwrite(str(frame), np.stack([xx % 255, yy * 2, (xx + yy) % 255], -1).astype(np.uint8))
+    out = tmp_path / "attn.png"
+    rc = cli(["attention", str(exported), str(frame), "--prompt", "Robot hand open the microwave",
+              "--out", str(out), "--device", "cpu"])
+    assert rc == 0 and "5 word map(s)" in capsys.readouterr().out
+    img = cv2.imread(str(out))
+    assert img.shape == (256, 6 * 256, 3)  # the image + one overlay per word
+    assert not np.array_equal(img[:, 256:512], img[:, 512:768])
+    assert cli(["attention", str(exported), str(frame), "--prompt", "open it", "--word", "kettle",
+                "--out", str(out), "--device", "cpu"]) == 2
