@@ -124,12 +124,14 @@ def write_encoder_file(out_dir: str | Path, default_preset: str = DEFAULT_PRESET
     return path
 
 
-def read_encoder_file(folder: str | Path) -> dict[str, Any] | None:
-    """The parsed `scr_encoder.json` of a folder, or None when it has none.
+def read_encoder_file(folder: str | Path | None) -> dict[str, Any] | None:
+    """The parsed `scr_encoder.json` of a folder, or None when it has none (or folder is None).
 
     Raises:
         ValueError: a format version this scr-ft does not read.
     """
+    if folder is None:
+        return None
     path = Path(folder) / CONFIG_FILE
     if not path.is_file():
         return None

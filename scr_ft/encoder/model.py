@@ -136,7 +136,7 @@ class SCREncoder(nn.Module):
             problems = verify_checksums(folder)
             if problems:
                 raise ValueError(f"{src}: verification failed:\n  " + "\n  ".join(problems))
-        doc = read_encoder_file(src) if local else None
+        doc = read_encoder_file(src if local else _hub_file_folder(src))
         if preset is not None:
             values = (doc or {}).get("presets", {}).get(preset) or preset_config(preset).to_dict()
         elif doc is not None:
@@ -321,6 +321,19 @@ class SCREncoder(nn.Module):
         else:
             maps = tokens[:, :0]
         return AttentionMaps(words=words, maps=maps, tokens=tokens)
+
+
+def _hub_file_folder(repo_id: str) -> str | None:
+    """The folder holding a hub repo's scr_encoder.json, or None (plain SD repo, or offline)."""
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
+
+    from .config import CONFIG_FILE
+
+    try:
+        return str(Path(hf_hub_download(repo_id, CONFIG_FILE)).parent)
+    except (EntryNotFoundError, LocalEntryNotFoundError):
+        return None
 
 
 def _snapshot(repo_id: str) -> str:

@@ -118,6 +118,9 @@ def test_presets_follow_the_paper_table(tiny_pipe):
     assert all(preset_config(p).layers == ("down_1", "down_2", "down_3", "mid") for p in PRESETS)
     enc = SCREncoder.from_pretrained(tiny_pipe, preset="metaworld", prompt="x", device="cpu")
     assert enc.config.timestep == 200 and enc.config.prompt == "x"  # overrides beat the preset
+    # a bare U-Net folder (e.g. a published unet_ema) on top of a base pipeline
+    bare = SCREncoder.from_pretrained(tiny_pipe, unet=tiny_pipe / "unet", device="cpu")
+    assert bare.config.timestep == 0 and bare.out_channels == enc.out_channels
     with pytest.raises(ValueError, match="preset 'kitchen' unknown"):
         SCREncoder.from_pretrained(tiny_pipe, preset="kitchen")
     with pytest.raises(ValueError, match="layers: .*down_9"):
