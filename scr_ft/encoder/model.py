@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .attention import AttentionMaps, aggregate, record_cross_attention, word_spans
-from .config import DEFAULT_PRESET, LAYER_ORDER, EncoderConfig, preset_config, read_encoder_file
+from .config import DEFAULT_PRESET, LAYER_ORDER, PROMPTED, EncoderConfig, preset_config, read_encoder_file
 from .preprocess import to_pixels
 
 log = logging.getLogger(__name__)
@@ -99,7 +99,7 @@ class SCREncoder(nn.Module):
             m.requires_grad_(False)
             m.eval()
         self._text_cache: dict[tuple, torch.Tensor] = {}
-        self._fixed_noise: torch.Tensor | None = None
+        self._fixed_noise: dict[tuple, torch.Tensor] = {}
         self._random = torch.Generator().manual_seed(config.seed)
 
     # ------------------------------------------------------------------------------------------
@@ -145,6 +145,8 @@ class SCREncoder(nn.Module):
             values = preset_config(DEFAULT_PRESET).to_dict()
         config = EncoderConfig.from_dict({**values, **overrides})
         config.validate()
+        if preset in PROMPTED and not config.prompt:
+            log.warning("preset %s takes the task's text as prompt: pass prompt=... here or to the call", preset)
 
         device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         dtype = resolve_dtype(dtype, device)
@@ -210,13 +212,15 @@ class SCREncoder(nn.Module):
             raise ValueError(f"prompt: {len(prompt)} prompts for {batch} images")
         return torch.cat([self.encode_prompt(p) for p in prompt])
 
-    def _noise(self, shape: torch.Size, fixed: bool) -> torch.Tensor:
+    def _noise(self, shape: torch.Size, fixed: bool, stream: int) -> torch.Tensor:
+        """stream 0: diffusion noise, 1: posterior sample (independent maps, also when fixed)."""
         # generated on CPU in fp32 so a seed gives the same noise on every device and dtype
         if fixed:
-            if self._fixed_noise is None or self._fixed_noise.shape != shape[1:]:
-                gen = torch.Generator().manual_seed(self.config.seed)
-                self._fixed_noise = torch.randn(tuple(shape[1:]), generator=gen)
-            return self._fixed_noise.expand(shape).to(self.device)
+            key = (stream, tuple(shape[1:]))
+            if key not in self._fixed_noise:
+                gen = torch.Generator().manual_seed(self.config.seed * 2 + stream)
+                self._fixed_noise[key] = torch.randn(key[1], generator=gen)
+            return self._fixed_noise[key].expand(shape).to(self.device)
         return torch.randn(tuple(shape), generator=self._random).to(self.device)
 
     @torch.no_grad()
@@ -227,12 +231,11 @@ class SCREncoder(nn.Module):
         dist = self.vae.encode(pixels).latent_dist
         z = dist.mean.float()
         if cfg.latent == "sample":
-            z = z + dist.std.float() * self._noise(z.shape, cfg.noise == "fixed")
+            z = z + dist.std.float() * self._noise(z.shape, cfg.noise == "fixed", stream=1)
         z = z * self.vae.config.scaling_factor
         if cfg.timestep > 0:
-            t = torch.full((z.shape[0],), cfg.timestep, dtype=torch.long)
-            noise = self._noise(z.shape, cfg.noise == "fixed")
-            z = self.scheduler.add_noise(z.cpu(), noise.cpu(), t).to(self.device)
+            t = torch.full((z.shape[0],), cfg.timestep, dtype=torch.long, device=self.device)
+            z = self.scheduler.add_noise(z, self._noise(z.shape, cfg.noise == "fixed", stream=0), t)
         return z.to(self.dtype)
 
     def _run_unet(self, z: torch.Tensor, text: torch.Tensor, layers: tuple[str, ...],

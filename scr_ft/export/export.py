@@ -99,7 +99,8 @@ def base_folder(base: str) -> Path:
         return Path(base)
     from huggingface_hub import snapshot_download
 
-    return Path(snapshot_download(base, allow_patterns=HUB_PATTERNS))
+    # the base U-Net is replaced by the fine-tuned one: do not fetch its 3.4 GB
+    return Path(snapshot_download(base, allow_patterns=HUB_PATTERNS, ignore_patterns=["unet/*"]))
 
 
 def base_components(base: Path) -> list[str]:

@@ -39,7 +39,7 @@ def test_round_trip_pipeline_loads_and_denoises(exported, trained_run, base_mode
     for part in ("model_index.json", "unet/config.json", "unet/diffusion_pytorch_model.safetensors", "vae",
                  "text_encoder", "tokenizer", "scheduler", "scr_encoder.json", "README.md", CHECKSUM_FILE):
         assert (exported / part).exists(), part
-    pipe = StableDiffusionPipeline.from_pretrained(exported, safety_checker=None, requires_safety_checker=False)
+    pipe = StableDiffusionPipeline.from_pretrained(exported)  # unchanged: no arguments needed
     out = pipe("Robot hand open the microwave", num_inference_steps=1, height=64, width=64,
                output_type="np", generator=torch.Generator().manual_seed(0))
     assert out.images.shape == (1, 64, 64, 3) and torch.isfinite(torch.from_numpy(out.images)).all()
@@ -104,8 +104,12 @@ def test_model_card(exported):
 def test_probe_results_reach_the_card(tmp_path, trained_run):
     probe = tmp_path / "probe.json"
     probe.write_text(json.dumps({"results": [{"task": "microwave", "success_rate": 0.4}]}))
-    export_checkpoint(trained_run, tmp_path / "out", probe_results=probe, name="scr-ft-probe")
+    export_checkpoint(trained_run, tmp_path / "out", probe_results=probe, name="scr-ft-probe", preset="metaworld")
     text = (tmp_path / "out" / "README.md").read_text()
+    doc = json.loads((tmp_path / "out" / "scr_encoder.json").read_text())
+    assert doc["default_preset"] == "metaworld" and doc["config"]["timestep"] == 200
+    with pytest.raises(ExportError, match="--preset 'kitchen'"):
+        export_checkpoint(trained_run, tmp_path / "out2", preset="kitchen")
     assert "| task | success_rate |" in text and "| microwave | 0.4 |" in text and "# scr-ft-probe" in text
 
 
