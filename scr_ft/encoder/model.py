@@ -340,7 +340,11 @@ def _hub_file_folder(repo_id: str) -> str | None:
 
 
 def _snapshot(repo_id: str) -> str:
-    from huggingface_hub import snapshot_download
+    """Fetch exactly the files a hub export's checksums.sha256 lists (plus that file); their folder."""
+    from huggingface_hub import hf_hub_download, snapshot_download
 
-    return snapshot_download(repo_id)
+    from ..export.checksums import CHECKSUM_FILE
 
+    listing = Path(hf_hub_download(repo_id, CHECKSUM_FILE)).read_text().splitlines()
+    names = [line.partition("  ")[2] for line in listing if line.strip()]
+    return snapshot_download(repo_id, allow_patterns=[CHECKSUM_FILE, *names])
