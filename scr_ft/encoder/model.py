@@ -161,6 +161,11 @@ class SCREncoder(nn.Module):
         enc = cls(unet_model, vae, text_encoder, tokenizer, scheduler, config)
         return enc.to(device=device, dtype=dtype)
 
+    def train(self, mode: bool = True) -> SCREncoder:
+        """Stays in eval mode: a policy calling .train() on its modules must not switch the frozen
+        representation's dropout on."""
+        return super().train(False)
+
     # ------------------------------------------------------------------------------------------
     @property
     def device(self) -> torch.device:

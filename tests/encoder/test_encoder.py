@@ -136,6 +136,9 @@ def test_compression_layer(enc, images):
     assert conv.in_channels == enc.out_channels and conv.out_channels == 32  # 2048 / (8 x 8)
     assert isinstance(norm, torch.nn.GroupNorm) and norm.num_groups == 1
     assert isinstance(relu, torch.nn.ReLU) and isinstance(flat, torch.nn.Flatten)
+    torch.nn.ModuleDict({"enc": enc, "head": layer}).train()
+    assert layer.training and not enc.training and not enc.unet.training  # the representation stays frozen
+    assert not any(p.requires_grad for p in enc.parameters())
     assert layer(enc(images)).shape == (2, 2048)
     assert enc.compression_layer(3072)(enc(images)).shape == (2, 3072)
     with pytest.raises(ValueError, match="multiple of spatial_size"):
