@@ -13,7 +13,9 @@ the first `--warmup` steps are excluded from timing. Prints steps/s, images/s an
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -33,8 +35,8 @@ def make_manifest(root: Path, rows: int, size: int) -> Path:
     return write_manifest(root, [min(per_shard, rows - i) for i in range(0, rows, per_shard)], image_size=size)
 
 
-def plain_loop(model: str, data: str, steps: int, batch: int, resolution: int, workers: int, warmup: int) -> list[float]:
-    """VAE + CLIP + U-Net every step; returns per-step seconds after warmup."""
+def plain_loop(model: str, data: str, steps: int, batch: int, resolution: int, workers: int, warmup: int) -> None:
+    """VAE + CLIP + U-Net every step, like a diffusers-style text-to-image trainer."""
     from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
     from transformers import CLIPTextModel, CLIPTokenizer
 
@@ -60,9 +62,8 @@ def plain_loop(model: str, data: str, steps: int, batch: int, resolution: int, w
 
     loader = torch.utils.data.DataLoader(Rows(), batch_size=batch, shuffle=True, num_workers=workers,
                                          drop_last=True, persistent_workers=workers > 0)
-    times, it, done = [], iter(loader), 0
+    it, done = iter(loader), 0
     while done < steps:
-        t0 = time.perf_counter()
         try:
             pixels, ids = next(it)
         except StopIteration:
@@ -80,14 +81,11 @@ def plain_loop(model: str, data: str, steps: int, batch: int, resolution: int, w
         opt.step()
         opt.zero_grad(set_to_none=True)
         done += 1
-        if done > warmup:
-            times.append(time.perf_counter() - t0)
-    return times
 
 
 def scr_ft_run(model: str, data: str, out: Path, steps: int, batch: int, resolution: int, workers: int,
-               warmup: int, cache: bool) -> list[float]:
-    """`scr-ft train` in this process; per-step seconds from its metrics.jsonl (log_every=1)."""
+               warmup: int, cache: bool) -> None:
+    """`scr-ft train` in this process, single rank, no checkpoints until the end."""
     from scr_ft.train.config import TrainConfig
     from scr_ft.train.launch import run_train
 
@@ -96,8 +94,6 @@ def scr_ft_run(model: str, data: str, out: Path, steps: int, batch: int, resolut
                       num_workers=workers, checkpoint_every=10**6, log_every=1, report_to="none",
                       cache_latents=cache, mixed_precision="no")
     run_train(cfg)
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    return [batch / r["images_per_s"] for r in rows[warmup:]]
 
 
 VARIANTS = {
@@ -107,12 +103,25 @@ VARIANTS = {
 }
 
 
-def run_variant(args) -> list[float]:
+def run_variant(args) -> dict[str, list[float]]:
+    """Time one loop by the optimizer's steps: wall seconds and this process's CPU seconds per step.
+
+    CPU seconds are what a shared machine cannot distort; on a dedicated box both agree.
+    """
+    from torch.optim.optimizer import register_optimizer_step_post_hook
+
+    marks = []
+    handle = register_optimizer_step_post_hook(
+        lambda *a: marks.append((time.perf_counter(), time.process_time())))
     common = (args.steps, args.batch, args.resolution, args.workers, args.warmup)
     if args.variant == "plain":
-        return plain_loop(args.pretrained, args.data, *common)
-    out = Path(tempfile.mkdtemp(prefix=f"scr_ft_bench_{args.variant}_"))
-    return scr_ft_run(args.pretrained, args.data, out, *common, cache=args.variant == "cached")
+        plain_loop(args.pretrained, args.data, *common)
+    else:
+        out = Path(tempfile.mkdtemp(prefix=f"scr_ft_bench_{args.variant}_"))
+        scr_ft_run(args.pretrained, args.data, out, *common, cache=args.variant == "cached")
+    handle.remove()
+    steps = list(itertools.pairwise(marks))[max(0, args.warmup - 1) :]
+    return {"wall": [b[0] - a[0] for a, b in steps], "cpu": [b[1] - a[1] for a, b in steps]}
 
 
 def main() -> None:
@@ -127,10 +136,14 @@ def main() -> None:
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--workers", type=int, default=0, help="loader workers, both sides")
     p.add_argument("--variants", default="plain,uncached,cached", help="which loops to time, in order")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per loop; 1 makes CPU-s/step immune to other load on a shared machine")
     p.add_argument("--variant", help=argparse.SUPPRESS)  # one loop in a child process
     p.add_argument("--data", help=argparse.SUPPRESS)
     args = p.parse_args()
     torch.manual_seed(0)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.variant:
         print(json.dumps(run_variant(args)))
         return
@@ -153,18 +166,24 @@ def main() -> None:
         # each loop in a fresh process: no memory or global state carried between them
         cmd = [sys.executable, __file__, "--variant", v, "--pretrained", model, "--data", data,
                *(f"--{k}={getattr(args, k)}" for k in ("resolution", "batch", "steps", "warmup", "workers"))]
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        env = dict(os.environ)
+        if args.threads:
+            cmd.append(f"--threads={args.threads}")
+            env["OMP_NUM_THREADS"] = str(args.threads)
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
         results[VARIANTS[v]] = json.loads(proc.stdout.strip().splitlines()[-1])
     base = None
-    device = torch.cuda.get_device_name() if torch.cuda.is_available() else f"CPU x{torch.get_num_threads()} threads"
+    threads = args.threads or torch.get_num_threads()
+    device = torch.cuda.get_device_name() if torch.cuda.is_available() else f"CPU, {threads} torch thread(s) per loop"
     print(f"\n{device}; {'SD-1.5-size' if args.full_size else 'tiny'} model; {args.rows} rows at "
           f"{args.resolution} px, batch {args.batch}, {args.steps - args.warmup} timed steps, "
           f"{args.workers} loader workers")
-    print(f"{'':36} {'steps/s':>8} {'images/s':>9} {'ratio':>6}")
-    for name, times in results.items():
-        sps = 1.0 / statistics.median(times)
-        base = base or sps
-        print(f"{name:36} {sps:8.3f} {sps * args.batch:9.2f} {sps / base:6.2f}x")
+    print(f"{'':36} {'steps/s':>8} {'images/s':>9} {'ratio':>6} {'CPU-s/step':>11} {'CPU ratio':>9}")
+    base_cpu = None
+    for name, t in results.items():
+        sps, cpu = 1.0 / statistics.median(t["wall"]), statistics.median(t["cpu"])
+        base, base_cpu = base or sps, base_cpu or cpu
+        print(f"{name:36} {sps:8.3f} {sps * args.batch:9.2f} {sps / base:5.2f}x {cpu:11.3f} {base_cpu / cpu:8.2f}x")
     print(f"one-off cache build: {cache_s:.1f} s for {args.rows} rows ({args.rows / cache_s:.1f} rows/s)")
 
 
