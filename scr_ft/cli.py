@@ -24,10 +24,38 @@ def cmd_build_dataset(args: argparse.Namespace) -> int:
 
     recipe = load_recipe(args.recipe, args.overrides)
     out = args.out or f"manifests/{recipe.name}"
+    shard_index, num_jobs = _job_slice(args)
     summary = build_dataset(recipe, out, workers=args.workers, resume=args.resume, overwrite=args.overwrite,
-                            retry_failed=args.retry_failed, progress=not args.quiet)
+                            retry_failed=args.retry_failed, progress=not args.quiet, executor=args.executor,
+                            ray_address=args.ray_address, shard_index=shard_index, num_jobs=num_jobs)
+    if summary is not None:
+        print(format_summary(summary))
+        print(f"manifest: {out}  (scr-ft inspect {out})")
+    return 0
+
+
+def _job_slice(args: argparse.Namespace) -> tuple[int | None, int | None]:
+    """This job's slice of the shards: the flags, or the SLURM array task under --executor slurm."""
+    if args.shard_index is not None or args.num_shards is not None:
+        if args.shard_index is None or args.num_shards is None:
+            raise SystemExit("error: --shard-index and --num-shards go together")
+        return args.shard_index, args.num_shards
+    if args.executor == "slurm":
+        env = os.environ
+        if "SLURM_ARRAY_TASK_ID" not in env:
+            raise SystemExit("error: --executor slurm needs a SLURM array task (SLURM_ARRAY_TASK_ID) or "
+                             "--shard-index/--num-shards; see jobs/slurm/build_dataset.sbatch")
+        first = int(env.get("SLURM_ARRAY_TASK_MIN", "0"))
+        return int(env["SLURM_ARRAY_TASK_ID"]) - first, int(env["SLURM_ARRAY_TASK_COUNT"])
+    return None, None
+
+
+def cmd_merge_manifests(args: argparse.Namespace) -> int:
+    from .pipeline.build import format_summary, merge_manifests
+
+    summary = merge_manifests(args.manifest)
     print(format_summary(summary))
-    print(f"manifest: {out}  (scr-ft inspect {out})")
+    print(f"manifest: {args.manifest}  (every shard present, complete, and matching its checksum)")
     return 0
 
 
@@ -87,13 +115,23 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Sample frames from the middle third of each clip of the recipe's sources, "
                                    "caption them with the embodiment prefix, and write sharded Parquet.")
     _add_recipe_args(p)
-    p.add_argument("--out", help="manifest folder (default: manifests/<recipe name>)")
+    p.add_argument("--out", help="manifest folder or filesystem URI, e.g. s3://bucket/m (default: manifests/<name>)")
     p.add_argument("--workers", type=int, default=1, help="worker processes (0: inline, no per-clip timeout)")
     p.add_argument("--resume", action="store_true", help="finish a killed build: complete shards are kept")
     p.add_argument("--retry-failed", action="store_true", help="redo the shards that recorded failed clips")
     p.add_argument("--overwrite", action="store_true", help="delete an existing build in --out first")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--executor", choices=["local", "ray", "slurm"], default="local",
+                   help="local worker processes; ray: one Ray task per shard; slurm: this array task's slice "
+                        "(from SLURM_ARRAY_TASK_ID/COUNT), summary by merge-manifests")
+    p.add_argument("--ray-address", help="Ray cluster to join (default: start a local one with --workers CPUs)")
+    p.add_argument("--shard-index", type=int, help="build only shards j with j %% NUM_SHARDS == SHARD_INDEX")
+    p.add_argument("--num-shards", type=int, help="how many jobs share the build (see --shard-index)")
     p.set_defaults(func=cmd_build_dataset)
+
+    p = sub.add_parser("merge-manifests", help="check every shard of a sliced build and write manifest.json")
+    p.add_argument("manifest", help="manifest folder (local path or filesystem URI)")
+    p.set_defaults(func=cmd_merge_manifests)
 
     p = sub.add_parser("inspect", help="counts, caption lengths and a contact sheet of a manifest")
     p.add_argument("manifest", help="manifest folder")
@@ -113,9 +151,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2)
     p.set_defaults(func=cmd_demo)
 
+    from .export.cli import register as register_export  # export, attention
     from .train.cli import register as register_train  # train, cache-latents, tiny-model
 
     register_train(sub)
+    register_export(sub)
     return parser
 
 

@@ -1,44 +1,48 @@
-"""Write manifest shards and the summary. Each shard is complete once its stats file exists."""
+"""Write manifest shards and the summary. Each shard is complete once its stats file exists.
+
+`location` is a local path or a filesystem URI (see `scr_ft.io.Folder`).
+"""
 
 from __future__ import annotations
 
 import json
 import time
 from collections.abc import Iterable
-from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
 
 from .. import __version__
 from ..errors import ManifestError
-from ..io import sha256_file, write_json_atomic, write_parquet_atomic
+from ..io import Folder
 from . import schema
+
+BUILD_FILE = "build.json"  # written before any shard: the plan they belong to, and the summary's info
 
 
 def write_shard(
-    root: str | Path,
+    location: str | Folder,
     index: int,
     rows: list[dict[str, Any]],
     errors: list[dict[str, Any]],
     counts: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Write one shard's rows, its error rows, then its stats file (the completion marker)."""
-    root = Path(root)
+    folder = location if isinstance(location, Folder) else Folder(location)
     rel_shard = f"{schema.SHARD_DIR}/{schema.shard_name(index)}"
     rel_errors = f"{schema.ERROR_DIR}/{schema.shard_name(index)}"
-    write_parquet_atomic(root / rel_shard, pa.Table.from_pylist(rows, schema=schema.ROW_SCHEMA))
-    write_parquet_atomic(root / rel_errors, pa.Table.from_pylist(errors, schema=schema.ERROR_SCHEMA))
+    folder.write_parquet_atomic(rel_shard, pa.Table.from_pylist(rows, schema=schema.ROW_SCHEMA))
+    folder.write_parquet_atomic(rel_errors, pa.Table.from_pylist(errors, schema=schema.ERROR_SCHEMA))
     stats = {
         "index": index,
         "file": rel_shard,
         "errors_file": rel_errors,
         "rows": len(rows),
-        "sha256": sha256_file(root / rel_shard),
+        "sha256": folder.sha256(rel_shard),
         "failed": sum(1 for e in errors if e["status"] == "failed"),
         "counts": counts if counts is not None else count_rows(rows, errors),
     }
-    write_json_atomic(root / schema.STATS_DIR / schema.stats_name(index), stats)
+    folder.write_json_atomic(f"{schema.STATS_DIR}/{schema.stats_name(index)}", stats)
     return stats
 
 
@@ -62,16 +66,17 @@ def count_rows(rows: Iterable[dict[str, Any]], errors: Iterable[dict[str, Any]])
     return counts
 
 
-def read_shard_stats(root: str | Path, index: int) -> dict[str, Any] | None:
+def read_shard_stats(location: str | Folder, index: int) -> dict[str, Any] | None:
     """The stats of a completed shard, or None if the shard is not complete."""
-    path = Path(root) / schema.STATS_DIR / schema.stats_name(index)
-    if not path.is_file():
+    folder = location if isinstance(location, Folder) else Folder(location)
+    rel = f"{schema.STATS_DIR}/{schema.stats_name(index)}"
+    if not folder.is_file(rel):
         return None
     try:
-        stats = json.loads(path.read_text())
+        stats = json.loads(folder.read_text(rel))
     except json.JSONDecodeError:
         return None  # a torn marker is no marker: the shard is redone
-    if not (Path(root) / stats["file"]).is_file():
+    if not folder.is_file(stats["file"]):
         return None
     return stats
 
@@ -86,35 +91,51 @@ def merge_counts(into: dict[str, Any], counts: dict[str, Any]) -> None:
                 e[kind][reason] = e[kind].get(reason, 0) + n
 
 
-def finalize(
-    root: str | Path,
-    num_shards: int,
-    info: dict[str, Any],
-) -> dict[str, Any]:
-    """Check every shard is complete and write manifest.json (last, so its presence = done)."""
-    root = Path(root)
-    shards, per_source = [], {}
-    missing = []
-    for i in range(num_shards):
-        stats = read_shard_stats(root, i)
-        if stats is None:
+def finalize(location: str | Folder, num_shards: int | None = None, info: dict[str, Any] | None = None,
+             verify: bool = False) -> dict[str, Any]:
+    """Check every shard of the plan is complete; write manifest.json (last).
+
+    The plan is build.json's, as build-dataset wrote it; code that writes shards itself (tests,
+    synthetic data) passes `num_shards` and the summary's `info` instead, which become build.json.
+    With `verify`, every shard is re-read: its sha256 and row count must match its stats (what
+    `scr-ft merge-manifests` does after shards were built by separate jobs).
+    """
+    folder = location if isinstance(location, Folder) else Folder(location)
+    if num_shards is not None:
+        folder.write_json_atomic(BUILD_FILE, {**(info or {}), "num_shards": num_shards})
+    if not folder.is_file(BUILD_FILE):
+        raise ManifestError(f"{folder.location}: no {BUILD_FILE}: not a manifest build folder")
+    build = json.loads(folder.read_text(BUILD_FILE))
+    shards, per_source, missing, bad = [], {}, [], []
+    for i in range(build["num_shards"]):
+        stats = read_shard_stats(folder, i)
+        if stats is None or not folder.is_file(stats["errors_file"]):
             missing.append(i)
             continue
+        if verify:
+            if folder.sha256(stats["file"]) != stats["sha256"]:
+                bad.append(f"{stats['file']}: sha256 differs from its stats")
+            elif folder.parquet_rows(stats["file"]) != stats["rows"]:
+                bad.append(f"{stats['file']}: row count differs from its stats")
         shards.append({k: stats[k] for k in ("index", "file", "errors_file", "rows", "sha256", "failed")})
         merge_counts(per_source, stats["counts"])
     if missing:
-        raise ManifestError(f"{root}: shards not complete: {missing[:20]}{' ...' if len(missing) > 20 else ''}")
+        more = " ..." if len(missing) > 20 else ""
+        raise ManifestError(f"{folder.location}: {len(missing)} of {build['num_shards']} shards not complete: "
+                            f"{missing[:20]}{more} (rerun the build with --resume, or the jobs that own them)")
+    if bad:
+        raise ManifestError(f"{folder.location}: " + "; ".join(bad))
     for c in per_source.values():
         c["clips"] = c["clips_ok"] + sum(c["skipped"].values()) + sum(c["failed"].values())
     summary = {
         "format_version": schema.FORMAT_VERSION,
         "scr_ft_version": __version__,
         "created_unix": round(time.time(), 3),
-        **info,
+        **build,
         "total_rows": sum(s["rows"] for s in shards),
         "total_failed_clips": sum(s["failed"] for s in shards),
         "per_source": per_source,
         "shards": shards,
     }
-    write_json_atomic(root / schema.SUMMARY_FILE, summary)
+    folder.write_json_atomic(schema.SUMMARY_FILE, summary)
     return summary

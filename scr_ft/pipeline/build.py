@@ -2,14 +2,15 @@
 
 The plan is every clip of every source, in recipe order and each source's own sorted order
 (optionally a seeded subset). Shard i holds plan clips [i * clips_per_shard, (i+1) * clips_per_shard),
-so shard contents depend on the recipe and the data only, not on workers or reruns.
+so shard contents depend on the recipe and the data only, not on the executor, its workers, or
+reruns. A job given a slice (`shard_index` of `num_jobs`, e.g. one SLURM array task) builds the
+shards j with j % num_jobs == shard_index and leaves the summary to `merge_manifests`.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -19,14 +20,12 @@ from tqdm import tqdm
 
 from ..config.recipe import DataRecipe
 from ..errors import ManifestError
-from ..io import write_bytes_atomic, write_json_atomic
+from ..io import Folder
 from ..manifest import schema
-from ..manifest.writer import finalize, read_shard_stats
+from ..manifest.writer import BUILD_FILE, finalize, read_shard_stats
 from ..sources import build_source
 from ..types import Clip
 from .shard import ShardTask
-
-BUILD_FILE = "build.json"  # written first: the plan the shards belong to (checked on --resume)
 
 
 class BuildError(RuntimeError):
@@ -55,6 +54,23 @@ def _plan_sha256(plan: list[tuple[int, Clip]]) -> str:
     return h.hexdigest()
 
 
+def _prepare_folder(out: Folder, overwrite: bool, resume: bool) -> None:
+    if out.is_empty():
+        return
+    if overwrite:
+        for name in (schema.SHARD_DIR, schema.ERROR_DIR, schema.STATS_DIR):
+            out.delete_dir(name)
+        for name in (schema.SUMMARY_FILE, schema.RECIPE_FILE, BUILD_FILE):
+            out.delete(name)
+    elif not resume:
+        state = "a finished manifest" if out.is_file(schema.SUMMARY_FILE) else "a partial build"
+        raise BuildError(f"{out.location} already holds {state}: pass --resume to finish it, --retry-failed to "
+                         "redo failed clips, or --overwrite to start again")
+    elif not out.is_file(BUILD_FILE):
+        raise BuildError(f"{out.location} is not empty and has no {BUILD_FILE}: not a manifest folder, "
+                         "refusing to write")
+
+
 def build_dataset(
     recipe: DataRecipe,
     out_dir: str | Path,
@@ -63,72 +79,76 @@ def build_dataset(
     overwrite: bool = False,
     retry_failed: bool = False,
     progress: bool = True,
-) -> dict[str, Any]:
-    """Build (or finish) a manifest folder; returns the summary written to manifest.json."""
-    out = Path(out_dir)
+    executor: str = "local",
+    ray_address: str | None = None,
+    shard_index: int | None = None,
+    num_jobs: int | None = None,
+) -> dict[str, Any] | None:
+    """Build (or finish) a manifest folder; returns the summary written to manifest.json.
+
+    With a slice (`shard_index`, `num_jobs`), builds only that slice's shards and returns None.
+    """
+    out = Folder(out_dir)
     log = (lambda msg: print(msg, file=sys.stderr)) if progress else (lambda msg: None)
-    build_path = out / BUILD_FILE
-    if out.exists() and any(out.iterdir()):
-        if overwrite:
-            for name in (schema.SHARD_DIR, schema.ERROR_DIR, schema.STATS_DIR):
-                shutil.rmtree(out / name, ignore_errors=True)
-            for name in (schema.SUMMARY_FILE, schema.RECIPE_FILE, BUILD_FILE):
-                (out / name).unlink(missing_ok=True)
-        elif not (resume or retry_failed):
-            state = "a finished manifest" if (out / schema.SUMMARY_FILE).exists() else "a partial build"
-            raise BuildError(f"{out} already holds {state}: pass --resume to finish it, --retry-failed to redo "
-                             "failed clips, or --overwrite to start again")
-        elif not build_path.is_file():
-            raise BuildError(f"{out} is not empty and has no {BUILD_FILE}: not a manifest folder, refusing to write")
+    sliced = shard_index is not None
+    if sliced and not (num_jobs and 0 <= shard_index < num_jobs):
+        raise BuildError(f"--shard-index {shard_index} must be in [0, --num-shards {num_jobs})")
+    # jobs of one array share the folder: each may find the others' build.json
+    _prepare_folder(out, overwrite and not sliced, resume or retry_failed or sliced)
 
     log(f"planning clips of {len(recipe.sources)} source(s) ...")
     plan = plan_clips(recipe)
     per = recipe.clips_per_shard
     num_shards = (len(plan) + per - 1) // per
-    build_info = {"recipe_sha256": recipe.sha256(), "plan_sha256": _plan_sha256(plan),
-                  "num_clips": len(plan), "num_shards": num_shards}
-    if build_path.is_file() and not overwrite:
-        previous = json.loads(build_path.read_text())
+    build_info = {
+        "name": recipe.name, "recipe": recipe.to_dict(), "recipe_sha256": recipe.sha256(),
+        "plan_sha256": _plan_sha256(plan), "num_clips": len(plan), "num_shards": num_shards,
+        "seed": recipe.seed, "frames_per_clip": recipe.frames_per_clip, "window": recipe.window,
+        "image_size": recipe.image_size,
+    }
+    if out.is_file(BUILD_FILE):
+        previous = json.loads(out.read_text(BUILD_FILE))
         for key in ("recipe_sha256", "plan_sha256"):
             if previous.get(key) != build_info[key]:
                 what = "the recipe" if key == "recipe_sha256" else "the clip list (annotations or media changed)"
-                raise BuildError(f"{out}: {what} differs from the build being resumed; use --overwrite to rebuild")
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(build_path, build_info)
-    write_bytes_atomic(out / schema.RECIPE_FILE, yaml.safe_dump(recipe.to_dict(), sort_keys=False).encode())
+                raise BuildError(f"{out.location}: {what} differs from the build being resumed; use --overwrite "
+                                 "to rebuild")
+    out.mkdir()
+    out.write_json_atomic(BUILD_FILE, build_info)
+    out.write_bytes_atomic(schema.RECIPE_FILE, yaml.safe_dump(recipe.to_dict(), sort_keys=False).encode())
 
+    mine = [i for i in range(num_shards) if not sliced or i % num_jobs == shard_index]
     pending = []
-    for i in range(num_shards):
+    for i in mine:
         stats = read_shard_stats(out, i)
         if stats is None or (retry_failed and stats["failed"] > 0):
             pending.append(ShardTask(i, plan[i * per : (i + 1) * per]))
-    done = num_shards - len(pending)
-    log(f"{len(plan)} clips in {num_shards} shards of {per}; {done} already complete, {len(pending)} to build "
-        f"with {workers} worker(s)")
+    scope = f"job {shard_index} of {num_jobs}: " if sliced else ""
+    log(f"{len(plan)} clips in {num_shards} shards of {per}; {scope}{len(mine) - len(pending)} already complete, "
+        f"{len(pending)} to build ({executor}, {workers} worker(s))")
     if pending:
-        (out / schema.SUMMARY_FILE).unlink(missing_ok=True)  # no longer describes the folder
+        out.delete(schema.SUMMARY_FILE)  # no longer describes the folder
     bar = tqdm(total=sum(len(t.clips) for t in pending), unit="clip", disable=not progress, desc=recipe.name)
-    from ..executors import LocalExecutor  # executors import this package's shard runner
+    from ..executors import make_executor  # executors import this package's shard runner
 
-    executor = LocalExecutor(workers=workers, clip_timeout_s=recipe.clip_timeout_s)
-    failures = executor.run(recipe, str(out), pending, on_clip_done=bar.update)
+    runner = make_executor(executor, workers=workers, clip_timeout_s=recipe.clip_timeout_s, ray_address=ray_address)
+    failures = runner.run(recipe, out.location, pending, on_clip_done=bar.update)
     bar.close()
     if failures:
         details = "\n".join(f"  shard {f.index}: {f.error.strip().splitlines()[-1]}" for f in failures)
-        raise BuildError(f"{len(failures)} shard(s) failed; rerun with --resume to retry them:\n{details}")
+        raise BuildError(f"{len(failures)} shard(s) failed after retries; rerun with --resume to retry them:\n{details}")
+    if sliced:
+        log(f"{scope}done; when every job is done: scr-ft merge-manifests {out.location}")
+        return None
     try:
-        summary = finalize(out, num_shards, {
-            "name": recipe.name,
-            "recipe": recipe.to_dict(),
-            **build_info,
-            "seed": recipe.seed,
-            "frames_per_clip": recipe.frames_per_clip,
-            "window": recipe.window,
-            "image_size": recipe.image_size,
-        })
+        return finalize(out)
     except ManifestError as e:
         raise BuildError(str(e)) from e
-    return summary
+
+
+def merge_manifests(out_dir: str | Path) -> dict[str, Any]:
+    """After sliced jobs: check every shard is present, complete and intact; write manifest.json."""
+    return finalize(Folder(out_dir), verify=True)
 
 
 def format_summary(summary: dict[str, Any]) -> str:

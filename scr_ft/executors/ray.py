@@ -1,0 +1,78 @@
+"""Run shard tasks as Ray tasks: on a cluster (`ray_address`) or a local one started here.
+
+Ray is an optional extra (`pip install scr-ft[ray]`). One shard = one Ray task, which runs the
+local executor with a single worker process, so the per-clip watchdog (timeouts, decoder
+crashes) is the same code everywhere. Ray retries a task whose process dies; a shard that keeps
+failing is reported, and a rerun with --resume retries it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from ..config.recipe import DataRecipe, parse_recipe
+from ..pipeline.shard import ShardTask
+from .local import LocalExecutor, ShardFailure
+
+_RETRIES = 2
+
+
+def _require_ray():
+    try:
+        import ray
+    except ImportError as e:
+        raise ImportError("the Ray executor needs Ray: pip install 'scr-ft[ray]'") from e
+    return ray
+
+
+def _run_one(recipe_data: dict, out_dir: str, task: ShardTask, clip_timeout_s: float) -> dict[str, Any]:
+    recipe = parse_recipe(recipe_data, "<ray task>", base_dir=None, check_paths=False)
+    done: list[dict[str, Any]] = []
+    failures = LocalExecutor(workers=1, clip_timeout_s=clip_timeout_s).run(
+        recipe, out_dir, [task], on_shard_done=done.append)
+    if failures:
+        raise RuntimeError(failures[0].error)
+    return done[0]
+
+
+class RayExecutor:
+    def __init__(self, workers: int = 1, clip_timeout_s: float | None = None, address: str | None = None):
+        self.workers = max(1, workers)
+        self.clip_timeout_s = clip_timeout_s
+        self.address = address
+
+    def run(
+        self,
+        recipe: DataRecipe,
+        out_dir: str,
+        tasks: list[ShardTask],
+        on_clip_done: Callable[[int], None] = lambda n: None,
+        on_shard_done: Callable[[dict[str, Any]], None] = lambda s: None,
+    ) -> list[ShardFailure]:
+        if not tasks:
+            return []
+        ray = _require_ray()
+        started_here = not ray.is_initialized()
+        if started_here:
+            # a local cluster sized to --workers unless an address is given
+            ray.init(address=self.address, num_cpus=None if self.address else self.workers,
+                     include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+        remote = ray.remote(num_cpus=1, max_retries=_RETRIES, retry_exceptions=True)(_run_one)
+        timeout = self.clip_timeout_s or recipe.clip_timeout_s
+        data = recipe.to_dict()
+        refs = {remote.remote(data, out_dir, task, timeout): task for task in tasks}
+        failures: list[ShardFailure] = []
+        try:
+            while refs:
+                ready, _ = ray.wait(list(refs), num_returns=1)
+                task = refs.pop(ready[0])
+                try:
+                    on_shard_done(ray.get(ready[0]))
+                except Exception as e:  # noqa: BLE001 - reported per shard after Ray's retries
+                    failures.append(ShardFailure(task.index, f"{type(e).__name__}: {e}"))
+                on_clip_done(len(task.clips))
+        finally:
+            if started_here and self.address is None:
+                ray.shutdown()
+        return failures
