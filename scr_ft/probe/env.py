@@ -1,0 +1,203 @@
+"""Franka Kitchen (gymnasium-robotics `FrankaKitchen-v1`) as the probe sees it.
+
+The paper's five tasks map onto this kitchen as follows; success is the environment's own
+completion test, `||qpos[idx] - goal|| < 0.3` (`info['episode_task_completions']`):
+
+    probe task   env task          qpos idx   goal
+    knob_on      bottom burner     11:13      [-0.88, -0.01]  (knob_Joint_2 + its burner)
+    light_on     light switch      17:19      [-0.69, -0.05]
+    slide_open   slide cabinet     19         0.37
+    hinge_open   hinge cabinet     20:22      [0, 1.45]       (the env opens the right-hand door)
+    micro_open   microwave         22         -0.75
+
+Episodes are randomised from a seed (the env's reset is deterministic; its seed only changes
+observation noise): the 7 arm joints get U(-0.2, 0.2) rad and the articulated objects small
+offsets that never move them towards their goals.
+
+Cameras are scr-ft's own: three fixed free-camera poses (`CAMERAS`) rendered with a private
+`mujoco.Renderer`, so the installed package is not edited. Rendering uses an offscreen buffer
+the size of the image, no multisampling, and no shadows/reflections/skybox: the model's own
+settings render ~100x slower on a CPU (Mesa llvmpipe).
+
+Proprioception (24 numbers): joint positions (9, as observed, with the env's noise), joint
+velocities (9, observed), end-effector site position (3, m, world) and orientation (3, XYZ Euler
+angles of the `end_effector` site, rad).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+EXTRA_HINT = "pip install 'scr-ft[probe]' (gymnasium, gymnasium-robotics, mujoco<3.12) or bash scripts/setup_probe.sh"
+
+TASKS: dict[str, str] = {
+    "knob_on": "bottom burner",
+    "light_on": "light switch",
+    "slide_open": "slide cabinet",
+    "hinge_open": "hinge cabinet",
+    "micro_open": "microwave",
+}
+
+# lookat (x, y, z), distance, azimuth, elevation: three fixed views of the whole workspace
+CAMERAS: dict[str, dict[str, Any]] = {
+    "left": {"lookat": (-0.4, 0.5, 2.25), "distance": 2.3, "azimuth": 55.0, "elevation": -25.0},
+    "right": {"lookat": (-0.4, 0.5, 2.25), "distance": 2.3, "azimuth": 125.0, "elevation": -25.0},
+    "top": {"lookat": (-0.4, 0.45, 2.2), "distance": 2.2, "azimuth": 90.0, "elevation": -55.0},
+}
+
+ARM_PERTURB = 0.2  # rad, each of the 7 arm joints
+OBJECT_PERTURB = 0.02  # rad or m, each object joint, clipped inside its range away from the goal
+PROPRIO_DIM = 24
+
+
+def require_sim():
+    """Import mujoco + gymnasium-robotics (EGL by default), or fail naming the extra.
+
+    Raises:
+        ImportError: the `probe` extra is not installed.
+    """
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    if os.environ["MUJOCO_GL"] == "osmesa":
+        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    try:
+        import gymnasium as gym
+        import gymnasium_robotics
+        import mujoco
+    except ImportError as e:
+        raise ImportError(f"the Franka-Kitchen probe needs the 'probe' extra ({e.name} missing): {EXTRA_HINT}") from e
+    major, minor = (int(x) for x in mujoco.__version__.split(".")[:2])
+    if (major, minor) >= (3, 12):
+        raise ImportError(f"mujoco {mujoco.__version__}: FrankaKitchen-v1 fails on mujoco >= 3.12; "
+                          f"pip install 'mujoco<3.12'")
+    gym.register_envs(gymnasium_robotics)
+    return gym, mujoco
+
+
+def sim_available() -> str | None:
+    """None when the simulator imports, else the reason (for test skips)."""
+    try:
+        require_sim()
+    except ImportError as e:
+        return str(e)
+    return None
+
+
+@dataclass
+class StepResult:
+    proprio: np.ndarray  # [24] float32
+    success: bool  # the task has been completed at some step of this episode
+    done: bool  # horizon reached
+
+
+class KitchenEnv:
+    """One task of Franka Kitchen, with randomised resets, proprio and scr-ft's cameras."""
+
+    def __init__(self, task: str, cameras: tuple[str, ...] = (), image_size: int = 256, horizon: int = 200):
+        if task not in TASKS:
+            raise ValueError(f"task {task!r} unknown; choose from {', '.join(TASKS)}")
+        bad = [c for c in cameras if c not in CAMERAS]
+        if bad:
+            raise ValueError(f"cameras {bad} unknown; choose from {', '.join(CAMERAS)}")
+        gym, self._mj = require_sim()
+        self.task, self.env_task, self.cameras = task, TASKS[task], tuple(cameras)
+        self.image_size, self.horizon = image_size, horizon
+        # terminate ourselves: a demo may go on past the threshold, an evaluation stops at success
+        self.gym_env = gym.make("FrankaKitchen-v1", tasks_to_complete=[self.env_task],
+                                terminate_on_tasks_completed=False, remove_task_when_completed=False,
+                                max_episode_steps=10_000, disable_env_checker=True)
+        self.u = self.gym_env.unwrapped
+        self.robot = self.u.robot_env
+        self.model, self.data = self.u.model, self.u.data
+        self.dt = float(self.robot.dt)
+        self._ee = self._mj.mj_name2id(self.model, self._mj.mjtObj.mjOBJ_SITE, "end_effector")
+        self._renderer = None
+        self.t, self.success, self._obs = 0, False, None
+
+    # ------------------------------------------------------------------------------------------
+    def reset(self, seed: int) -> StepResult:
+        obs, _ = self.gym_env.reset(seed=seed)
+        rng = np.random.default_rng([seed, 7])
+        qpos, qvel = self.data.qpos.copy(), self.data.qvel.copy()
+        lo, hi = self.model.jnt_range[:7, 0], self.model.jnt_range[:7, 1]
+        qpos[:7] = np.clip(qpos[:7] + rng.uniform(-ARM_PERTURB, ARM_PERTURB, 7), lo, hi)
+        for j in range(9, self.model.njnt):
+            if self.model.jnt_type[j] not in (2, 3):  # slide, hinge; the kettle's free joint stays
+                continue
+            a = self.model.jnt_qposadr[j]
+            jlo, jhi = self.model.jnt_range[j]
+            # objects start closed; a positive or negative nudge stays inside the range (away from goals)
+            qpos[a] = np.clip(qpos[a] + rng.uniform(-OBJECT_PERTURB, OBJECT_PERTURB), jlo, jhi)
+        self.robot.set_state(qpos, qvel)
+        self._obs = self.robot._get_obs()  # refreshes the env's servo reference (its last observed qpos)
+        self.t, self.success = 0, False
+        return StepResult(self.proprio(self._obs), False, False)
+
+    def step(self, action: np.ndarray) -> StepResult:
+        obs, _, _, _, info = self.gym_env.step(np.asarray(action, dtype=np.float64))
+        self._obs = obs["observation"][:18]
+        self.t += 1
+        self.success = self.success or self.env_task in info["episode_task_completions"]
+        return StepResult(self.proprio(self._obs), self.success, self.t >= self.horizon)
+
+    def proprio(self, robot_obs: np.ndarray) -> np.ndarray:
+        site_mat = self.data.site_xmat[self._ee].reshape(3, 3)
+        return np.concatenate([robot_obs[:18], self.data.site_xpos[self._ee], mat_to_euler_xyz(site_mat)]
+                              ).astype(np.float32)
+
+    def task_state(self) -> np.ndarray:
+        """The privileged state of the task's object: its qpos entries (for the state sanity check)."""
+        from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_INDICES
+
+        return self.data.qpos[OBS_ELEMENT_INDICES[self.env_task]].astype(np.float32)
+
+    # ------------------------------------------------------------------------------------------
+    def _setup_renderer(self):
+        mj, m, s = self._mj, self.model, self.image_size
+        m.vis.global_.offwidth, m.vis.global_.offheight = s, s  # the default 2560x1920 buffer is slow
+        m.vis.quality.offsamples = 0
+        m.vis.quality.shadowsize = 0
+        self._renderer = mj.Renderer(m, s, s)
+        self._cams = {}
+        for name, pose in CAMERAS.items():
+            cam = mj.MjvCamera()
+            cam.type = mj.mjtCamera.mjCAMERA_FREE
+            cam.lookat[:] = pose["lookat"]
+            cam.distance, cam.azimuth, cam.elevation = pose["distance"], pose["azimuth"], pose["elevation"]
+            self._cams[name] = cam
+
+    def render(self, camera: str) -> np.ndarray:
+        """RGB uint8 [S, S, 3] from one of scr-ft's cameras."""
+        if self._renderer is None:
+            self._setup_renderer()
+        mj, r = self._mj, self._renderer
+        r.update_scene(self.data, camera=self._cams[camera])
+        flags = r.scene.flags
+        flags[mj.mjtRndFlag.mjRND_SHADOW] = 0
+        flags[mj.mjtRndFlag.mjRND_REFLECTION] = 0
+        flags[mj.mjtRndFlag.mjRND_SKYBOX] = 0
+        return r.render().copy()
+
+    def render_all(self) -> dict[str, np.ndarray]:
+        return {c: self.render(c) for c in self.cameras}
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()  # before interpreter exit, or EGL complains
+            self._renderer = None
+        self.gym_env.close()
+
+    def __enter__(self) -> KitchenEnv:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def mat_to_euler_xyz(m: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> intrinsic XYZ Euler angles (R = Rx Ry Rz)."""
+    sy = float(np.clip(m[0, 2], -1.0, 1.0))
+    return np.array([np.arctan2(-m[1, 2], m[2, 2]), np.arcsin(sy), np.arctan2(-m[0, 1], m[0, 0])])
