@@ -1,0 +1,226 @@
+"""Scripted demonstrations on disk (format version 1): Parquet + JPEG, one file per episode.
+
+    <demos>/
+      demos.json                          summary, written last: config, per-task expert success
+      <task>/episode_00000.parquet        one row per step (DEMO_SCHEMA); written atomically, so
+      <task>/episode_00001.parquet        a killed run resumes after its last complete episode
+
+A row is the observation the expert acted on and the action it took: proprio (24, see env.py),
+the task object's privileged state, the action (9) and one JPEG per camera (`image_<camera>`,
+RGB, image_size x image_size). Only successful episodes are kept; `demos.json` counts the
+failed tries per task, so the expert's success rate is on record. Evaluation frames go through
+the same JPEG round trip (`jpeg_roundtrip`), so a policy never sees a different image pipeline.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .. import __version__
+from ..io import write_json_atomic, write_parquet_atomic
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+SUMMARY_FILE = "demos.json"
+EPISODE_PATTERN = "episode_{index:05d}.parquet"
+JPEG_QUALITY = 95
+DEMO_SEED_BASE = 0  # demo episode seeds: base + k; evaluation uses EVAL_SEED_BASE + k (never overlapping)
+EVAL_SEED_BASE = 1_000_000
+
+
+def demo_schema(cameras: tuple[str, ...]) -> pa.Schema:
+    fields = [
+        pa.field("episode_index", pa.int64(), nullable=False),
+        pa.field("seed", pa.int64(), nullable=False),  # KitchenEnv.reset(seed) reproduces the start
+        pa.field("frame_index", pa.int64(), nullable=False),
+        pa.field("proprio", pa.list_(pa.float32(), 24), nullable=False),
+        pa.field("state", pa.list_(pa.float32()), nullable=False),  # task object's qpos entries
+        pa.field("action", pa.list_(pa.float32(), 9), nullable=False),
+        pa.field("success", pa.bool_(), nullable=False),  # task completed at or before this step
+    ]
+    fields += [pa.field(f"image_{c}", pa.binary(), nullable=False) for c in cameras]
+    return pa.schema(fields, metadata={"scr_ft_demo_format_version": str(FORMAT_VERSION)})
+
+
+@dataclass
+class DemoConfig:
+    tasks: tuple[str, ...] = ("knob_on", "light_on", "slide_open", "hinge_open", "micro_open")
+    cameras: tuple[str, ...] = ("left", "right", "top")
+    per_task: int = 25  # successful demos kept per task
+    image_size: int = 256
+    max_tries: int = 3  # x per_task: seeds tried before giving up on a task
+    horizon: int = 200  # expert step limit
+
+    def validate(self) -> None:
+        from .env import CAMERAS, TASKS
+
+        p = [f"tasks: {t!r} unknown (choose from {', '.join(TASKS)})" for t in self.tasks if t not in TASKS]
+        p += [f"cameras: {c!r} unknown (choose from {', '.join(CAMERAS)})" for c in self.cameras if c not in CAMERAS]
+        if self.per_task < 1:
+            p.append("per_task: must be >= 1")
+        if self.image_size < 16:
+            p.append("image_size: must be >= 16")
+        if p:
+            raise ValueError("demo config: " + "; ".join(p))
+
+
+def jpeg_bytes(rgb: np.ndarray) -> bytes:
+    from ..media import encode_jpeg
+
+    return encode_jpeg(np.ascontiguousarray(rgb[..., ::-1]), JPEG_QUALITY)  # OpenCV wants BGR
+
+
+def jpeg_decode(data: bytes) -> np.ndarray:
+    from ..media.image import decode_image
+
+    return np.ascontiguousarray(decode_image(data, "demo frame")[..., ::-1])
+
+
+def jpeg_roundtrip(rgb: np.ndarray) -> np.ndarray:
+    return jpeg_decode(jpeg_bytes(rgb))
+
+
+def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict:
+    """Generate (or finish) the demos of every task; returns the summary written to demos.json."""
+    from .env import KitchenEnv
+    from .expert import run_expert
+
+    cfg.validate()
+    out = Path(out)
+    old = read_summary(out, missing_ok=True)
+    if old is not None and (tuple(old["config"]["cameras"]) != tuple(cfg.cameras)
+                            or old["config"]["image_size"] != cfg.image_size):
+        raise ValueError(f"{out}: holds demos with cameras {old['config']['cameras']} at "
+                         f"{old['config']['image_size']} px; use another --out for {list(cfg.cameras)} at {cfg.image_size}")
+    schema = demo_schema(cfg.cameras)
+    tasks = {}
+    t_start = time.perf_counter()
+    for task in cfg.tasks:
+        folder = out / task
+        have = sorted(folder.glob("episode_*.parquet")) if folder.is_dir() else []
+        prev = (old or {}).get("tasks", {}).get(task, {})
+        tried, failed, steps = prev.get("tried", 0), prev.get("failed_seeds", []), prev.get("steps", [])
+        kept = len(have)
+        tried = max(tried, len(have))  # a killed run wrote episodes but no summary
+        next_seed = max([DEMO_SEED_BASE + tried, *[_seed_of(p) + 1 for p in have]])
+        with KitchenEnv(task, cameras=cfg.cameras, image_size=cfg.image_size, horizon=cfg.horizon) as env:
+            while kept < cfg.per_task and tried < cfg.max_tries * cfg.per_task:
+                seed = next_seed
+                next_seed += 1
+                tried += 1
+                rows: list[dict] = []
+
+                def record(t, proprio, action, rows=rows, seed=seed):
+                    row = {"episode_index": kept, "seed": seed, "frame_index": t, "proprio": proprio.tolist(),
+                           "state": env.task_state().tolist(), "action": action.astype(np.float32).tolist(),
+                           "success": bool(env.success)}
+                    for cam, img in env.render_all().items():
+                        row[f"image_{cam}"] = jpeg_bytes(img)
+                    rows.append(row)
+
+                res = run_expert(env, seed, on_step=record)
+                if not res["success"]:
+                    failed.append(seed)
+                    log.warning("%s: expert failed on seed %d", task, seed)
+                    continue
+                write_parquet_atomic(folder / EPISODE_PATTERN.format(index=kept), pa.Table.from_pylist(rows, schema=schema))
+                steps.append(res["steps"])
+                kept += 1
+                if progress:
+                    print(f"  {task}: {kept}/{cfg.per_task} demos ({tried} tried, {len(failed)} failed)", flush=True)
+        tasks[task] = {"episodes": kept, "tried": tried, "failed_seeds": failed, "steps": steps,
+                       "expert_success_rate": (tried - len(failed)) / max(1, tried)}
+        if kept < cfg.per_task:
+            log.warning("%s: only %d of %d demos after %d tries", task, kept, cfg.per_task, tried)
+    summary = {"format_version": FORMAT_VERSION, "scr_ft_version": __version__, "suite": "franka-kitchen",
+               "config": {**asdict(cfg), "tasks": list(cfg.tasks), "cameras": list(cfg.cameras)},
+               "tasks": {**(old or {}).get("tasks", {}), **tasks},
+               "proprio": "joint pos (9, observed) + joint vel (9, observed) + end-effector position (3) "
+                          "+ XYZ Euler angles (3)",
+               "seconds": round(time.perf_counter() - t_start, 2)}
+    write_json_atomic(out / SUMMARY_FILE, summary)
+    return summary
+
+
+def _seed_of(path: Path) -> int:
+    return int(pq.read_table(path, columns=["seed"]).column(0)[0].as_py())
+
+
+def read_summary(root: str | Path, missing_ok: bool = False) -> dict | None:
+    """Raises: FileNotFoundError / ValueError for a missing or unreadable demos folder."""
+    path = Path(root) / SUMMARY_FILE
+    if not path.is_file():
+        if missing_ok:
+            return None
+        raise FileNotFoundError(f"{root}: no {SUMMARY_FILE}; write demos with `scr-ft probe-demos --out {root}`")
+    doc = json.loads(path.read_text())
+    if doc.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: demo format {doc.get('format_version')!r}, this scr-ft reads {FORMAT_VERSION}")
+    return doc
+
+
+@dataclass
+class Episode:
+    seed: int
+    proprio: np.ndarray  # [T, 24]
+    state: np.ndarray  # [T, k]
+    action: np.ndarray  # [T, 9]
+    success: np.ndarray  # [T]
+    jpegs: dict[str, list[bytes]] = field(default_factory=dict)
+
+    def frames(self, camera: str) -> np.ndarray:
+        """Decoded RGB uint8 [T, S, S, 3]."""
+        return np.stack([jpeg_decode(b) for b in self.jpegs[camera]])
+
+
+class DemoSet:
+    """Read-only view of a demos folder."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self.summary = read_summary(self.root)
+        self.cameras = tuple(self.summary["config"]["cameras"])
+        self.image_size = int(self.summary["config"]["image_size"])
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        return tuple(t for t, v in self.summary["tasks"].items() if v["episodes"] > 0)
+
+    def episode_files(self, task: str) -> list[Path]:
+        return sorted((self.root / task).glob("episode_*.parquet"))
+
+    def episodes(self, task: str, cameras: tuple[str, ...] | None = None, limit: int | None = None) -> list[Episode]:
+        """Episodes of one task, in file order; images only for `cameras` (default: none)."""
+        cams = tuple(cameras or ())
+        out = []
+        for path in self.episode_files(task)[:limit]:
+            cols = ["seed", "proprio", "state", "action", "success", *[f"image_{c}" for c in cams]]
+            t = pq.read_table(path, columns=cols).to_pydict()
+            out.append(Episode(seed=int(t["seed"][0]), proprio=np.asarray(t["proprio"], np.float32),
+                               state=np.asarray(t["state"], np.float32), action=np.asarray(t["action"], np.float32),
+                               success=np.asarray(t["success"], bool),
+                               jpegs={c: t[f"image_{c}"] for c in cams}))
+        return out
+
+    def fingerprint(self) -> str:
+        """Changes when any episode file changes (feature-cache key)."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for task in self.tasks:
+            for p in self.episode_files(task):
+                st = p.stat()
+                h.update(f"{task}/{p.name}:{st.st_size}:{st.st_mtime_ns}".encode())
+        return h.hexdigest()[:16]
+
+    def write(self, *args, **kwargs):
+        raise TypeError("DemoSet is read-only: write demos with scr_ft.probe.demos.write_demos (scr-ft probe-demos)")
