@@ -1,4 +1,8 @@
-"""Real 2-process gloo DDP runs through the user's entry point, and bit-identical resume."""
+"""Real 2-process gloo DDP runs through the user's entry point, and bit-identical resume.
+
+All runs use the paper recipe's fast path (--cache-latents) and keep an EMA, so the resume check
+covers the cache reader and the EMA state too; the image path is covered in-process.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from safetensors.torch import load_file
 
 from scr_ft.train.checkpoint import list_checkpoints
@@ -19,7 +24,8 @@ def _train(cwd: Path, data: Path, model: Path, out: str, *extra: str) -> subproc
         sys.executable, "-m", "scr_ft.train", "--data", str(data), "--pretrained", str(model),
         "--output-dir", str(cwd / out), "--cpu", "--gpus", "2", "--batch-size", "8", "--micro-batch-size", "2",
         "--resolution", "64", "--num-workers", "1", "--checkpoint-every", "3", "--log-every", "1",
-        "--report-to", "none", "--lr-warmup-steps", "2", "--shuffle-buffer", "8", *extra,
+        "--report-to", "none", "--lr-warmup-steps", "2", "--shuffle-buffer", "8", "--cache-latents", "--ema",
+        "--ema-decay", "0.9", *extra,
     ]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
     proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600, check=False)
@@ -27,16 +33,17 @@ def _train(cwd: Path, data: Path, model: Path, out: str, *extra: str) -> subproc
     return proc
 
 
-def _unet(ckpt: Path) -> dict:
-    return load_file(str(ckpt / "unet" / "diffusion_pytorch_model.safetensors"))
+def _unet(ckpt: Path, sub: str = "unet") -> dict:
+    return load_file(str(ckpt / sub / "diffusion_pytorch_model.safetensors"))
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory, tiny_model, manifest):
+def runs(tmp_path_factory, tiny_model, make_manifest):
     root = tmp_path_factory.mktemp("ddp")
-    _train(root, manifest, tiny_model, "full", "--max-steps", "6")
-    _train(root, manifest, tiny_model, "split", "--max-steps", "3")
-    resumed = _train(root, manifest, tiny_model, "split", "--max-steps", "6", "--resume", "latest")
+    data = make_manifest(root / "m", [16, 16, 8])
+    _train(root, data, tiny_model, "full", "--max-steps", "6")  # also builds the cache, on both ranks
+    _train(root, data, tiny_model, "split", "--max-steps", "3")
+    resumed = _train(root, data, tiny_model, "split", "--max-steps", "6", "--resume", "latest")
     return root, resumed
 
 
@@ -66,6 +73,9 @@ def test_resume_is_bit_identical(runs):
     read = lambda p: [(r["step"], r["loss"], r["lr"]) for r in map(json.loads, p.read_text().splitlines())]
     assert read(root / "full" / "metrics.jsonl") == read(root / "split" / "metrics.jsonl")
     assert [s for s, _ in list_checkpoints(root / "split")] == [3, 6]
+    ema_full = _unet(root / "full" / "checkpoint-6", "unet_ema")
+    ema_split = _unet(root / "split" / "checkpoint-6", "unet_ema")
+    assert all(torch.equal(ema_full[k], ema_split[k]) for k in ema_full)  # the EMA resumes exactly too
 
 
 def test_checkpoint_unet_loads_with_diffusers(runs):
@@ -76,13 +86,11 @@ def test_checkpoint_unet_loads_with_diffusers(runs):
     assert unet.config.down_block_types[-1] == "DownBlock2D"
 
 
-def test_ddp_builds_the_cache_on_every_rank(tmp_path, tiny_model, make_manifest):
-    data = make_manifest(tmp_path / "m", [8, 8, 8])
-    _train(tmp_path, data, tiny_model, "run", "--max-steps", "1", "--cache-latents", "--ema")
-    (cache,) = (data / "latent_cache").iterdir()
+def test_ddp_builds_the_cache_on_every_rank(runs):
+    root, _ = runs
+    (cache,) = (root / "m" / "latent_cache").iterdir()
     assert sorted(p.name for p in cache.iterdir()) == [
         "cache.json", "shard-00000.safetensors", "shard-00001.safetensors", "shard-00002.safetensors"]
-    rank1 = (tmp_path / "run" / "logs" / "rank_00001.log").read_text()
+    rank1 = (root / "full" / "logs" / "rank_00001.log").read_text()
     assert "cached shard 2/3" in rank1  # rank 1 encoded its own shard (i % world == rank)
-    assert (tmp_path / "run" / "checkpoint-1" / "unet_ema" / "config.json").is_file()
-    assert json.loads((tmp_path / "run" / "run.json").read_text())["derived"]["cached_latents"] is True
+    assert json.loads((root / "full" / "run.json").read_text())["derived"]["cached_latents"] is True
