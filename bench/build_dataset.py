@@ -73,13 +73,15 @@ def bench_decode_all(video: Path, per_clip: list[list[int]]) -> float:
     return sum(map(len, per_clip)) / (time.perf_counter() - t0)
 
 
-def bench_build(root: Path, workers: int) -> float:
-    recipe = parse_recipe({"name": f"bench{workers}", "clips_per_shard": 8, "sources": [{
+def bench_build(root: Path, workers: int, executor: str = "local", clips_per_shard: int = 8) -> tuple[float, list[str]]:
+    """frames/s of a whole build of root/ann.csv, and the shards' sha256 (to compare executors)."""
+    recipe = parse_recipe({"name": "bench", "clips_per_shard": clips_per_shard, "sources": [{
         "kind": "epic_kitchens_100", "annotations": str(root / "ann.csv"), "media": str(root / "EPIC-KITCHENS"),
         "frames_from": "video"}]}, "<bench>", root)
     t0 = time.perf_counter()
-    summary = build_dataset(recipe, root / f"out{workers}", workers=workers, overwrite=True, progress=False)
-    return summary["total_rows"] / (time.perf_counter() - t0)
+    summary = build_dataset(recipe, root / f"out-{executor}-{workers}", workers=workers, executor=executor,
+                            overwrite=True, progress=False)
+    return summary["total_rows"] / (time.perf_counter() - t0), [s["sha256"] for s in summary["shards"]]
 
 
 def main() -> None:
@@ -109,7 +111,7 @@ def main() -> None:
     print(f"  seek-based        {seek:8.1f} frames/s")
     print(f"  decode every frame{full:8.1f} frames/s")
     print(f"  ratio seek / decode-all: {seek / full:.1f}x")
-    one, two = bench_build(work, 1), bench_build(work, 2)
+    one, two = bench_build(work, 1)[0], bench_build(work, 2)[0]
     print(f"build_dataset (decode + resize + JPEG + Parquet), {os.cpu_count()} CPUs:")
     print(f"  1 worker  {one:8.1f} frames/s")
     print(f"  2 workers {two:8.1f} frames/s")

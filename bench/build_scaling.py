@@ -17,21 +17,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from build_dataset import FPS, make_clips  # noqa: E402
+from build_dataset import FPS, bench_build, make_clips  # noqa: E402
 
-from scr_ft.config.recipe import parse_recipe  # noqa: E402
-from scr_ft.pipeline import build_dataset  # noqa: E402
 from scr_ft.sample_data import epic_row, write_epic_csv, write_video  # noqa: E402
-
-
-def run(root: Path, executor: str, workers: int, clips_per_shard: int) -> tuple[float, list[str]]:
-    recipe = parse_recipe({"name": "scaling", "clips_per_shard": clips_per_shard, "sources": [{
-        "kind": "epic_kitchens_100", "annotations": str(root / "ann.csv"), "media": str(root / "EPIC-KITCHENS"),
-        "frames_from": "video"}]}, "<bench>", root)
-    t0 = time.perf_counter()
-    summary = build_dataset(recipe, root / f"out-{executor}-{workers}", workers=workers, executor=executor,
-                            overwrite=True, progress=False)
-    return summary["total_rows"] / (time.perf_counter() - t0), [s["sha256"] for s in summary["shards"]]
 
 
 def main() -> None:
@@ -50,13 +38,13 @@ def main() -> None:
     write_epic_csv(work / "ann.csv", [epic_row(f"P01_01_{i}", a, b, "open drawer") for i, (a, b) in enumerate(clips)])
     results = {}
     for executor, workers in (("local", 1), ("local", 2)):
-        results[(executor, workers)] = run(work, executor, workers, args.clips_per_shard)
+        results[(executor, workers)] = bench_build(work, workers, executor, args.clips_per_shard)
     import ray
 
     t0 = time.perf_counter()
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)  # timed apart: a one-off cost
     startup = time.perf_counter() - t0
-    results[("ray", 2)] = run(work, "ray", 2, args.clips_per_shard)
+    results[("ray", 2)] = bench_build(work, 2, "ray", args.clips_per_shard)
     ray.shutdown()
     print(f"ray local cluster start-up: {startup:.1f} s (not in the figures below)")
     base = results[("local", 1)][0]
