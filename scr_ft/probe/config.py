@@ -1,0 +1,112 @@
+"""`ProbeConfig`: the Franka-Kitchen probe protocol. Defaults are the paper's; `quick()` is CI-sized."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+SUITES = ("franka-kitchen",)
+
+
+def _f(default: Any, help: str) -> Any:
+    if isinstance(default, (list, tuple, dict)):
+        return field(default_factory=lambda: type(default)(default), metadata={"help": help})
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class ProbeConfig:
+    suite: str = _f("franka-kitchen", "benchmark suite (only franka-kitchen ships)")
+    tasks: tuple[str, ...] = _f(("knob_on", "light_on", "slide_open", "hinge_open", "micro_open"),
+                                "probe tasks (env.TASKS maps them onto the kitchen)")
+    cameras: tuple[str, ...] = _f(("left", "right", "top"), "scr-ft cameras (env.CAMERAS); a policy per camera")
+    demos_per_task: int = _f(25, "successful scripted demos per task")
+    image_size: int = _f(256, "rendered side in pixels (the encoder then resizes to its own resolution)")
+    epochs: int = _f(500, "BC epochs over the demo frames")
+    batch_size: int = _f(128, "BC batch size")
+    lr: float = _f(1e-4, "Adam learning rate")
+    hidden: int = _f(256, "width of the 2 hidden layers of the MLP")
+    compression_dim: int = _f(0, "compression layer output size; 0: the encoder's preset (2048 for franka_kitchen)")
+    eval_every: int = _f(100, "epochs between closed-loop evaluations (best one counts); also after the last")
+    eval_episodes: int = _f(25, "evaluation episodes per evaluation (fixed seeds, disjoint from the demos')")
+    horizon: int = _f(150, "evaluation step limit (experts need 55-115 steps)")
+    seeds: tuple[int, ...] = _f((0, 1, 2), "training seeds; results are mean +- standard error over them")
+    parallel_envs: int = _f(8, "evaluation episodes run in lockstep, so the encoder sees batches")
+    encoder_resolution: int = _f(0, "resize images to this side before the encoder; 0: the encoder's own (256)")
+    encode_batch: int = _f(32, "images per encoder forward")
+    video_episodes: int = _f(2, "episodes of the best evaluation saved as MP4 per task x camera (first seed)")
+    out: str = _f("probes/franka-kitchen", "output folder: results.json/.csv/.png, videos/")
+    demos_dir: str = _f("", "demos folder (default: <out>/demos; generated when missing)")
+    cache_dir: str = _f("", "feature cache (default: <out>/features); '-' disables it")
+    device: str = _f("", "torch device for the encoder and BC (default: cuda when available)")
+    dtype: str = _f("", "encoder dtype fp32/fp16/bf16 (default: fp16 on CUDA, fp32 on CPU)")
+
+    @classmethod
+    def quick(cls, **overrides: Any) -> ProbeConfig:
+        """Minutes on a CPU: 1 task, 1 camera, few demos, epochs and rollouts, 128 px."""
+        values = dict(tasks=("light_on",), cameras=("left",), demos_per_task=4, image_size=128, epochs=40,
+                      eval_every=40, eval_episodes=4, horizon=80, encoder_resolution=128, seeds=(0,), parallel_envs=4, lr=1e-3,
+                      video_episodes=1, out="probes/franka-kitchen-quick")
+        values.update(overrides)
+        return cls(**values)
+
+    def validate(self) -> None:
+        """Raises: ValueError naming every bad field."""
+        from .env import CAMERAS, TASKS
+
+        p = []
+        if self.suite not in SUITES:
+            p.append(f"suite: {self.suite!r} unknown; choose from {', '.join(SUITES)}")
+        p += [f"tasks: {t!r} unknown (choose from {', '.join(TASKS)})" for t in self.tasks if t not in TASKS]
+        p += [f"cameras: {c!r} unknown (choose from {', '.join(CAMERAS)})" for c in self.cameras if c not in CAMERAS]
+        if not self.tasks:
+            p.append("tasks: empty")
+        if not self.cameras:
+            p.append("cameras: empty")
+        for name in ("demos_per_task", "epochs", "batch_size", "hidden", "eval_episodes", "horizon",
+                     "parallel_envs", "encode_batch"):
+            if getattr(self, name) < 1:
+                p.append(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if self.image_size < 16:
+            p.append(f"image_size: must be >= 16, got {self.image_size}")
+        if self.lr <= 0:
+            p.append(f"lr: must be > 0, got {self.lr}")
+        if not self.seeds:
+            p.append("seeds: give at least one")
+        if p:
+            raise ValueError("probe config: " + "; ".join(p))
+
+    def resolve(self) -> ProbeConfig:
+        """A copy with the derived defaults filled in."""
+        self.validate()
+        c = dataclasses.replace(self, tasks=tuple(self.tasks), cameras=tuple(self.cameras), seeds=tuple(self.seeds))
+        c.demos_dir = c.demos_dir or str(Path(c.out) / "demos")
+        c.cache_dir = c.cache_dir or str(Path(c.out) / "features")
+        if not c.device:
+            import torch
+
+            c.device = "cuda" if torch.cuda.is_available() else "cpu"
+        return c
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        for k in ("tasks", "cameras", "seeds"):
+            d[k] = list(d[k])
+        return d
+
+    @classmethod
+    def from_spec(cls, spec: str, **overrides: Any) -> ProbeConfig:
+        """`franka-kitchen` or `franka-kitchen,quick` (the export hook's syntax).
+
+        Raises:
+            ValueError: unknown suite or option.
+        """
+        parts = [s.strip() for s in spec.split(",") if s.strip()]
+        if not parts or parts[0] not in SUITES:
+            raise ValueError(f"probe {spec!r}: start with a suite ({', '.join(SUITES)}), e.g. franka-kitchen,quick")
+        bad = [o for o in parts[1:] if o != "quick"]
+        if bad:
+            raise ValueError(f"probe {spec!r}: unknown option(s) {bad}; the only option is 'quick'")
+        return cls.quick(**overrides) if "quick" in parts[1:] else cls(**overrides)

@@ -1,0 +1,134 @@
+"""`run_probe(encoders, cfg) -> ProbeResult`: demos -> cached features -> BC x seeds -> evaluation -> outputs.
+
+Stages and their cost (each timed into results.json `seconds`):
+    demos     scripted episodes, rendered once (reused from `demos_dir` when it already holds them)
+    features  every demo frame x camera through the frozen encoder, once (the cache)
+    train     BC epochs on cached features (cheap)
+    eval      closed-loop rollouts: rendering + an encoder forward per step (the expensive part)
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+from .config import ProbeConfig
+from .demos import EVAL_SEED_BASE, DemoConfig, DemoSet, read_summary, write_demos
+from .features import EncoderSpec, FeatureEncoder, demo_features
+from .report import ProbeResult, RunRow, write_mp4, write_outputs
+
+log = logging.getLogger(__name__)
+
+
+def ensure_demos(cfg: ProbeConfig, progress: bool = True) -> DemoSet:
+    """The demos `cfg` needs, generating (or finishing) them when the folder falls short."""
+    doc = read_summary(cfg.demos_dir, missing_ok=True)
+    enough = doc is not None and all(doc["tasks"].get(t, {}).get("episodes", 0) >= cfg.demos_per_task for t in cfg.tasks)
+    if enough and set(cfg.cameras) <= set(doc["config"]["cameras"]) and doc["config"]["image_size"] == cfg.image_size:
+        return DemoSet(cfg.demos_dir)
+    cams = tuple(doc["config"]["cameras"]) if doc else cfg.cameras
+    if not set(cfg.cameras) <= set(cams):
+        raise ValueError(f"{cfg.demos_dir}: demos have cameras {list(cams)}, the probe needs {list(cfg.cameras)}; "
+                         f"point demos_dir elsewhere")
+    write_demos(cfg.demos_dir, DemoConfig(tasks=cfg.tasks, cameras=cams, per_task=cfg.demos_per_task,
+                                          image_size=cfg.image_size), progress=progress)
+    return DemoSet(cfg.demos_dir)
+
+
+def _as_specs(encoders) -> list[EncoderSpec]:
+    if isinstance(encoders, (str, Path)):
+        return [EncoderSpec(kind="scr", path=str(encoders))]
+    if isinstance(encoders, EncoderSpec):
+        return [encoders]
+    return list(encoders)
+
+
+def run_probe(encoders, cfg: ProbeConfig | None = None, progress: bool = True,
+              loaded: dict[str, FeatureEncoder] | None = None) -> ProbeResult:
+    """Run the probe for one or more encoders (a folder / hub id, an EncoderSpec, or a list).
+
+    `loaded` may map a spec label to an already built FeatureEncoder (tests count its calls).
+    Writes results.json/.csv/.png/.md and videos/ under cfg.out.
+    """
+    import torch
+
+    from .env import KitchenEnv
+
+    cfg = (cfg or ProbeConfig()).resolve()
+    specs = _as_specs(encoders)
+    for s in specs:
+        s.validate()
+        if cfg.encoder_resolution and s.kind != "state":
+            s.overrides.setdefault("resolution", cfg.encoder_resolution)
+    labels = [s.label for s in specs]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"encoders: labels {labels} repeat; give each a name")
+    out = Path(cfg.out)
+    seconds = {"demos": 0.0, "load": 0.0, "features": 0.0, "train": 0.0, "eval": 0.0, "report": 0.0}
+    t0 = time.perf_counter()
+    demos = ensure_demos(cfg, progress)
+    seconds["demos"] = time.perf_counter() - t0
+    expert = {t: demos.summary["tasks"][t]["expert_success_rate"] for t in cfg.tasks}
+    log.info("probe: %d encoder(s) x %d task(s) x %d camera(s) x %d seed(s); %d demos/task", len(specs),
+             len(cfg.tasks), len(cfg.cameras), len(cfg.seeds), cfg.demos_per_task)
+    rows, identities, computed = [], [], 0
+    cache = None if cfg.cache_dir == "-" else cfg.cache_dir
+    eval_seeds = [EVAL_SEED_BASE + k for k in range(cfg.eval_episodes)]
+    for spec in specs:
+        t0 = time.perf_counter()
+        enc = (loaded or {}).get(spec.label) or FeatureEncoder(spec, device=cfg.device, dtype=cfg.dtype or None)
+        seconds["load"] += time.perf_counter() - t0
+        identities.append({"name": spec.label, **enc.identity()})
+        comp = cfg.compression_dim or enc.compression_dim or 2048
+        cams = cfg.cameras if enc.is_image else (None,)
+        for task in cfg.tasks:
+            n_envs = min(cfg.parallel_envs, cfg.eval_episodes)
+            envs = [KitchenEnv(task, image_size=cfg.image_size, horizon=cfg.horizon) for _ in range(n_envs)]
+            try:
+                for cam in cams:
+                    t0 = time.perf_counter()
+                    data = demo_features(enc, demos, task, cam, cache, batch=cfg.encode_batch,
+                                         limit=cfg.demos_per_task)
+                    seconds["features"] += time.perf_counter() - t0
+                    computed += data.computed
+                    rows += _train_seeds(cfg, enc, spec, task, cam, data, envs, comp, eval_seeds, out, seconds,
+                                         progress)
+            finally:
+                for e in envs:
+                    e.close()
+        if enc.scr is not None:
+            enc.scr.to("cpu")
+            del enc
+            if torch.cuda.is_available():
+                torch.cuda.empty_cache()
+    t0 = time.perf_counter()
+    result = ProbeResult(config=cfg.to_dict(), encoders=identities, rows=rows, expert=expert, seconds=seconds,
+                         features_computed=computed, out=str(out))
+    seconds["report"] = time.perf_counter() - t0  # the outputs below are written with the final timings
+    write_outputs(result, out)
+    return result
+
+
+def _train_seeds(cfg, enc, spec, task, cam, data, envs, comp, eval_seeds, out, seconds, progress) -> list[RunRow]:
+    from .bc import rollout, train_bc
+
+    rows = []
+    for seed in cfg.seeds:
+        want_video = cfg.video_episodes if (seed == cfg.seeds[0] and cam is not None) else 0
+
+        def evaluate(policy, want_video=want_video):
+            return rollout(policy, enc, envs, cam, eval_seeds, video_episodes=want_video, encode_batch=cfg.encode_batch)
+
+        res = train_bc(data, cfg.epochs, cfg.batch_size, cfg.lr, cfg.hidden, comp, seed, evaluate=evaluate,
+                       eval_every=cfg.eval_every, device=cfg.device)
+        seconds["train"] += res.seconds_train
+        seconds["eval"] += res.seconds_eval
+        rows.append(RunRow(spec.label, task, cam or "state", seed, res.best_success, res.best_epoch, res.history))
+        for k, frames in enumerate(res.best_frames):
+            if frames:
+                write_mp4(out / "videos" / f"{spec.label}_{task}_{cam}_seed{seed}_ep{k}.mp4", frames)
+        if progress:
+            print(f"  {spec.label} {task} {cam or 'state'} seed {seed}: best success {res.best_success:.2f} "
+                  f"(epoch {res.best_epoch})", flush=True)
+    return rows
