@@ -1,0 +1,94 @@
+"""Entry points for the other stages.
+
+- `scr-ft export --probe franka-kitchen[,quick]`: `probe_for_export(export_dir, spec)` runs the probe
+  on the fresh export and returns the markdown table for the model card.
+- `scr-ft train --probe-every N`: `offline_action_error(...)` is a cheap proxy that needs no
+  simulator at all: features of a few demo episodes from the checkpoint's U-Net, a short BC fit,
+  and the action-prediction error on held-out episodes (lower is better).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .config import ProbeConfig
+from .features import EncoderSpec, FeatureEncoder, TaskFeatures, demo_features
+from .report import ProbeResult, results_markdown
+
+
+def probe_for_export(export_dir: str | Path, spec: str = "franka-kitchen", out: str | Path | None = None,
+                     **overrides) -> tuple[ProbeResult, str]:
+    """Run the probe on an export; returns (result, markdown table). Outputs go to `out`
+    (default `<export_dir>/probe`), so the export folder carries its evidence.
+
+    Raises:
+        ValueError: a bad spec; ImportError: the probe extra is missing.
+    """
+    from .env import require_sim
+    from .run import run_probe
+
+    require_sim()
+    cfg = ProbeConfig.from_spec(spec, out=str(out or Path(export_dir) / "probe"), **overrides)
+    result = run_probe(EncoderSpec(kind="scr", path=str(export_dir), name="this model"), cfg, progress=False)
+    return result, results_markdown(result)
+
+
+def _split(data: TaskFeatures, held_out: int) -> tuple[TaskFeatures, TaskFeatures]:
+    n_train = sum(data.lengths[: len(data.lengths) - held_out])
+
+    def part(sl, lengths):
+        return TaskFeatures(data.features[sl], data.proprio[sl], data.action[sl], lengths)
+
+    k = len(data.lengths) - held_out
+    return part(slice(0, n_train), data.lengths[:k]), part(slice(n_train, None), data.lengths[k:])
+
+
+def offline_action_error(model: str | Path, demos: str | Path, *, unet: str | Path | None = None,
+                         tasks: tuple[str, ...] | None = None, camera: str | None = None, episodes: int = 5,
+                         held_out: int = 1, epochs: int = 50, lr: float = 1e-3, seed: int = 0,
+                         device: str | None = None, encoder: FeatureEncoder | None = None) -> dict:
+    """Held-out action MSE (in normalised action units) of BC on frozen features.
+
+    Args:
+        model: a diffusers SD folder (the training run's base pipeline, or an export).
+        demos: a demos folder (`scr-ft probe-demos --out DEMOS --per-task 5 --image-size 128`).
+        unet: the checkpoint's U-Net folder, replacing `model`'s unet/ (e.g. `<ckpt>/unet_ema`).
+        tasks / camera: default every task of the demos and their first camera.
+        episodes: demo episodes used per task, of which the last `held_out` are held out.
+        encoder: an already built FeatureEncoder (then model/unet are not loaded).
+
+    Returns:
+        {"action_mse": mean over tasks, "per_task": {task: mse}, "frames_encoded", "seconds"}.
+    """
+    import torch
+
+    from .bc import train_bc
+    from .demos import DemoSet
+
+    t0 = time.perf_counter()
+    ds = DemoSet(demos)
+    tasks = tuple(tasks or ds.tasks)
+    camera = camera or ds.cameras[0]
+    if episodes <= held_out:
+        raise ValueError(f"episodes ({episodes}) must exceed held_out ({held_out})")
+    enc = encoder or FeatureEncoder(EncoderSpec(kind="scr", path=str(model), unet=str(unet) if unet else None),
+                                    device=device)
+    per_task, frames = {}, 0
+    for task in tasks:
+        data = demo_features(enc, ds, task, camera, cache_dir=None, limit=episodes)
+        frames += data.computed
+        if len(data.lengths) <= held_out:
+            raise ValueError(f"{demos}: task {task} has {len(data.lengths)} episodes, need > {held_out}")
+        train, test = _split(data, held_out)
+        res = train_bc(train, epochs, 128, lr, 256, enc.compression_dim or 2048, seed, device=device or "cpu")
+        policy = res.policy.eval()
+        with torch.no_grad():
+            dev = policy.p_mean.device
+            pred = policy(test.features.to(dev), torch.from_numpy(test.proprio).to(dev))
+            target = (torch.from_numpy(test.action).to(dev) - policy.a_mean) / policy.a_std
+            per_task[task] = float(torch.mean((pred - target) ** 2))
+    return {"action_mse": float(np.mean(list(per_task.values()))), "per_task": per_task, "frames_encoded": frames,
+            "camera": camera, "seconds": round(time.perf_counter() - t0, 2)}

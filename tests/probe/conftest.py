@@ -1,0 +1,31 @@
+"""Probe fixtures: skipped as a whole without the `probe` extra; shared tiny model and demos."""
+
+from __future__ import annotations
+
+import pytest
+
+from scr_ft.probe.env import sim_available
+
+_missing = sim_available()
+if _missing is not None:
+    pytest.skip(f"needs the 'probe' extra (pip install 'scr-ft[probe]' / scripts/setup_probe.sh): {_missing}",
+                allow_module_level=True)
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory):
+    from scr_ft.models import build_tiny_pipeline
+
+    out = tmp_path_factory.mktemp("tiny_sd")
+    build_tiny_pipeline(out, seed=0)
+    return out
+
+
+@pytest.fixture(scope="session")
+def light_demos(tmp_path_factory):
+    """4 light_on demos seen from the left camera at 128 px (the quick probe's demos)."""
+    from scr_ft.probe.demos import DemoConfig, write_demos
+
+    root = tmp_path_factory.mktemp("demos")
+    write_demos(root, DemoConfig(tasks=("light_on",), cameras=("left",), per_task=4, image_size=128), progress=False)
+    return root

@@ -1,0 +1,36 @@
+"""The export / train hooks, config validation and the markdown table."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from scr_ft.probe import ProbeConfig, offline_action_error
+from scr_ft.probe.report import ProbeResult, RunRow, results_markdown
+
+
+def test_offline_action_error_on_tiny_checkpoint(tiny_model, light_demos):
+    out = offline_action_error(tiny_model, light_demos, unet=tiny_model / "unet", episodes=3, held_out=1, epochs=3)
+    assert set(out["per_task"]) == {"light_on"} and out["camera"] == "left"
+    assert math.isfinite(out["action_mse"]) and out["action_mse"] > 0
+    assert out["frames_encoded"] > 0
+
+
+def test_config_spec_and_validation():
+    assert ProbeConfig.from_spec("franka-kitchen").epochs == 500
+    q = ProbeConfig.from_spec("franka-kitchen,quick", out="x")
+    assert q.tasks == ("light_on",) and q.out == "x"
+    with pytest.raises(ValueError, match="only option"):
+        ProbeConfig.from_spec("franka-kitchen,slow")
+    with pytest.raises(ValueError) as e:
+        ProbeConfig(tasks=("fly",), epochs=0).validate()
+    assert "tasks" in str(e.value) and "epochs" in str(e.value)
+
+
+def test_markdown_mean_and_standard_error():
+    rows = [RunRow("scr", "light_on", "left", s, v, 10) for s, v in enumerate((0.5, 0.7, 0.9))]
+    r = ProbeResult(config=ProbeConfig().to_dict(), encoders=[], rows=rows, expert={}, seconds={})
+    m, se = r.mean_se("scr")
+    assert m == pytest.approx(0.7) and se == pytest.approx(0.2 / math.sqrt(3))
+    assert "70.0 ± 11.5" in results_markdown(r)

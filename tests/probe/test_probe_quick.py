@@ -1,0 +1,55 @@
+"""`scr-ft probe --quick` end to end on the tiny model; the feature cache makes a rerun encode nothing."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import av
+
+from scr_ft.probe import EncoderSpec, FeatureEncoder, ProbeConfig, run_probe
+
+
+def test_quick_probe_writes_all_outputs_then_reuses_the_cache(tiny_model, light_demos, tmp_path, capsys):
+    from scr_ft.probe.cli import register
+
+    out = tmp_path / "probe"
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["probe", str(tiny_model), "--quick", "--encoder", "scr,sd-vae", "--out", str(out),
+                              "--demos-dir", str(light_demos)])
+    assert args.func(args) == 0
+    assert "| scr |" in capsys.readouterr().out
+    doc = json.loads((out / "results.json").read_text())
+    assert set(doc["summary"]) == {"scr", "sd-vae"}
+    assert doc["features_computed"] == 2 * sum(len(e.action) for e in _eps(light_demos))
+    assert doc["config"]["tasks"] == ["light_on"] and doc["config"]["cameras"] == ["left"]
+    for stage in ("demos", "features", "train", "eval"):
+        assert stage in doc["seconds"]
+    for run in doc["runs"]:
+        assert 0.0 <= run["best_success"] <= 1.0 and run["history"]
+    assert "light_on" in (out / "results.csv").read_text()
+    assert (out / "results.png").read_bytes()[:4] == b"\x89PNG"
+    assert "mean" in (out / "results.md").read_text()
+    videos = sorted((out / "videos").glob("*.mp4"))
+    assert len(videos) == 2
+    with av.open(str(videos[0])) as c:
+        assert sum(1 for _ in c.decode(video=0)) > 5
+
+    caches = sorted((out / "features").rglob("*.safetensors"))
+    assert len(caches) == 2
+    mtimes = [p.stat().st_mtime_ns for p in caches]
+    # same encoder, same demos: nothing is encoded before the (shortened) evaluation
+    enc = FeatureEncoder(EncoderSpec("scr", str(tiny_model), overrides={"resolution": 128}))
+    cfg = ProbeConfig.quick(out=str(out), demos_dir=str(light_demos), epochs=2, eval_every=2, eval_episodes=1,
+                            horizon=2, video_episodes=0)
+    result = run_probe(EncoderSpec("scr", str(tiny_model)), cfg, progress=False, loaded={"scr": enc})
+    assert result.features_computed == 0
+    assert enc.frames == 2  # the evaluation's 2 steps only; not one demo frame
+    assert [p.stat().st_mtime_ns for p in caches] == mtimes
+
+
+def _eps(root):
+    from scr_ft.probe.demos import DemoSet
+
+    return DemoSet(root).episodes("light_on")
