@@ -7,7 +7,8 @@ Kinds (`EncoderSpec.kind`):
     state   no image: the task object's privileged qpos (the harness sanity check)
 
 Image scaling, explicitly: every image kind takes the rendered RGB uint8 frame and goes through
-SCREncoder's one preprocessing path (`encoder/preprocess.py`): /255 -> [0, 1], centre crop,
+SCREncoder's one preprocessing path (`encoder/preprocess.py`): /255 -> [0, 1] (done here, as a
+contiguous float tensor), then centre crop,
 resize to the encoder's resolution, then x2-1 -> [-1, 1], the range SD's VAE was trained on.
 
 Cache: `<cache>/<key>/<task>__<camera>.safetensors` holds float16 features of every demo frame
@@ -94,7 +95,10 @@ class FeatureEncoder:
 
         out = []
         for i in range(0, len(images), batch):
-            chunk = images[i:i + batch]
+            # uint8 NHWC -> contiguous float NCHW in [0, 1] (SCREncoder's float input): a permuted
+            # (channels-last) tensor makes the CPU convs and GroupNorms ~30x slower
+            chunk = torch.from_numpy(np.ascontiguousarray(images[i:i + batch])).permute(0, 3, 1, 2).contiguous()
+            chunk = chunk.float().div_(255.0)
             self.calls += 1
             self.frames += len(chunk)
             if self.spec.kind == "sd-vae":

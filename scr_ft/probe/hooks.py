@@ -49,7 +49,8 @@ def _split(data: TaskFeatures, held_out: int) -> tuple[TaskFeatures, TaskFeature
 def offline_action_error(model: str | Path, demos: str | Path, *, unet: str | Path | None = None,
                          tasks: tuple[str, ...] | None = None, camera: str | None = None, episodes: int = 5,
                          held_out: int = 1, epochs: int = 50, lr: float = 1e-3, seed: int = 0,
-                         device: str | None = None, encoder: FeatureEncoder | None = None) -> dict:
+                         device: str | None = None, encoder: FeatureEncoder | None = None,
+                         encoder_overrides: dict | None = None) -> dict:
     """Held-out action MSE (in normalised action units) of BC on frozen features.
 
     Args:
@@ -59,6 +60,7 @@ def offline_action_error(model: str | Path, demos: str | Path, *, unet: str | Pa
         tasks / camera: default every task of the demos and their first camera.
         episodes: demo episodes used per task, of which the last `held_out` are held out.
         encoder: an already built FeatureEncoder (then model/unet are not loaded).
+        encoder_overrides: EncoderConfig fields, e.g. {"resolution": 128} for a cheaper proxy.
 
     Returns:
         {"action_mse": mean over tasks, "per_task": {task: mse}, "frames_encoded", "seconds"}.
@@ -74,7 +76,8 @@ def offline_action_error(model: str | Path, demos: str | Path, *, unet: str | Pa
     camera = camera or ds.cameras[0]
     if episodes <= held_out:
         raise ValueError(f"episodes ({episodes}) must exceed held_out ({held_out})")
-    enc = encoder or FeatureEncoder(EncoderSpec(kind="scr", path=str(model), unet=str(unet) if unet else None),
+    enc = encoder or FeatureEncoder(EncoderSpec(kind="scr", path=str(model), unet=str(unet) if unet else None,
+                                                overrides=dict(encoder_overrides or {})),
                                     device=device)
     per_task, frames = {}, 0
     for task in tasks:

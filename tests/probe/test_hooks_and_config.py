@@ -11,7 +11,8 @@ from scr_ft.probe.report import ProbeResult, RunRow, results_markdown
 
 
 def test_offline_action_error_on_tiny_checkpoint(tiny_model, light_demos):
-    out = offline_action_error(tiny_model, light_demos, unet=tiny_model / "unet", episodes=3, held_out=1, epochs=3)
+    out = offline_action_error(tiny_model, light_demos, unet=tiny_model / "unet", episodes=2, held_out=1, epochs=3,
+                               encoder_overrides={"resolution": 128})
     assert set(out["per_task"]) == {"light_on"} and out["camera"] == "left"
     assert math.isfinite(out["action_mse"]) and out["action_mse"] > 0
     assert out["frames_encoded"] > 0

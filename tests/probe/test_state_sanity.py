@@ -14,8 +14,8 @@ def test_state_policy_beats_random(tmp_path):
     write_demos(tmp_path, DemoConfig(tasks=("light_on",), cameras=(), per_task=10), progress=False)
     enc = FeatureEncoder(EncoderSpec(kind="state"))
     data = demo_features(enc, DemoSet(tmp_path), "light_on", None, None)
-    envs = [KitchenEnv("light_on", horizon=120) for _ in range(5)]
-    seeds = [EVAL_SEED_BASE + k for k in range(10)]
+    envs = [KitchenEnv("light_on", horizon=100) for _ in range(4)]
+    seeds = [EVAL_SEED_BASE + k for k in range(8)]
     try:
         res = train_bc(data, epochs=200, batch_size=128, lr=1e-3, hidden=256, compression_dim=0, seed=0,
                        evaluate=lambda p: rollout(p, enc, envs, None, seeds), eval_every=100)

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# The Franka-Kitchen probe's extra on top of scripts/setup.sh: Mesa's EGL/OSMesa (offscreen MuJoCo
+# rendering without a GPU or display) and the simulator into the main .venv.
+#   bash scripts/setup_probe.sh            # then: MUJOCO_GL=egl (default) or osmesa
+# mujoco is held below 3.12: FrankaKitchen-v1 fails on 3.12+ (gymnasium-robotics' joint lookup).
+# torch is pinned on the command line so pip can never swap the installed build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PKGS="libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libosmesa6-dev"
+if command -v apt-get >/dev/null; then
+  missing=$(for p in $PKGS; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
+  if [ -n "$missing" ]; then
+    SUDO=$([ "$(id -u)" = 0 ] && echo "" || echo sudo)
+    $SUDO apt-get update -q && $SUDO apt-get install -y -q --no-install-recommends $missing
+  fi
+else
+  echo "no apt-get: install Mesa EGL (libEGL + llvmpipe) or OSMesa with your package manager" >&2
+fi
+[ -x .venv/bin/python ] || bash scripts/setup.sh
+TORCH=$(.venv/bin/python -c "import torch; print(torch.__version__)")
+.venv/bin/python -m pip install -q gymnasium gymnasium-robotics "mujoco<3.12" "torch==${TORCH}"
+MUJOCO_GL=egl .venv/bin/python -c "from scr_ft.probe.env import KitchenEnv; e = KitchenEnv('light_on', ('left',), 64); \
+e.reset(0); assert e.render('left').std() > 0; e.close(); print('probe extra ready: MuJoCo renders offscreen (EGL)')"
