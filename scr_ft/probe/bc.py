@@ -134,9 +134,9 @@ def rollout(policy: BCPolicy, encoder: FeatureEncoder, envs: list, camera: str |
             imgs = None
             if camera is not None and (encoder.is_image or frames):
                 imgs = {i: jpeg_roundtrip(active[i].render(camera)) for i in alive}  # the demos' JPEG path
-                for i in frames:
+                for i, seq in frames.items():
                     if i in imgs:
-                        frames[i].append(imgs[i])
+                        seq.append(imgs[i])
             proprio = np.stack([obs[i] for i in alive])
             if action_fn is not None:
                 actions = action_fn(proprio)

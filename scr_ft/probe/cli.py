@@ -26,7 +26,8 @@ def cmd_probe(args: argparse.Namespace) -> int:
     for name in ("out", "demos_dir", "cache_dir", "device", "dtype"):
         if getattr(args, name):
             overrides[name] = getattr(args, name)
-    for name in ("epochs", "eval_every", "eval_episodes", "horizon", "image_size", "parallel_envs", "batch_size"):
+    for name in ("epochs", "eval_every", "eval_episodes", "horizon", "image_size", "parallel_envs", "batch_size",
+                 "cpu_threads"):
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
     if args.lr is not None:
@@ -104,7 +105,8 @@ def register(subparsers) -> None:
     p.add_argument("--cameras", help=f"comma list, default {','.join(defaults.cameras)}")
     p.add_argument("--demos-per-task", type=int, help=f"default {defaults.demos_per_task}")
     p.add_argument("--seeds", type=int, help=f"number of training seeds, default {len(defaults.seeds)}")
-    for name in ("epochs", "eval_every", "eval_episodes", "horizon", "image_size", "parallel_envs", "batch_size"):
+    for name in ("epochs", "eval_every", "eval_episodes", "horizon", "image_size", "parallel_envs", "batch_size",
+                 "cpu_threads"):
         p.add_argument("--" + name.replace("_", "-"), type=int, help=f"{helps[name]} (default {getattr(defaults, name)})")
     p.add_argument("--lr", type=float, help=f"default {defaults.lr}")
     p.add_argument("--device", help=helps["device"])

@@ -40,15 +40,17 @@ class ProbeConfig:
     out: str = _f("probes/franka-kitchen", "output folder: results.json/.csv/.png, videos/")
     demos_dir: str = _f("", "demos folder (default: <out>/demos; generated when missing)")
     cache_dir: str = _f("", "feature cache (default: <out>/features); '-' disables it")
+    cpu_threads: int = _f(0, "torch CPU threads during the probe; 0: torch's default (1 is faster on a busy machine)")
     device: str = _f("", "torch device for the encoder and BC (default: cuda when available)")
     dtype: str = _f("", "encoder dtype fp32/fp16/bf16 (default: fp16 on CUDA, fp32 on CPU)")
 
     @classmethod
     def quick(cls, **overrides: Any) -> ProbeConfig:
         """Minutes on a CPU: 1 task, 1 camera, few demos, epochs and rollouts, 128 px."""
-        values = dict(tasks=("light_on",), cameras=("left",), demos_per_task=4, image_size=128, epochs=40,
-                      eval_every=40, eval_episodes=4, horizon=80, encoder_resolution=128, seeds=(0,), parallel_envs=4, lr=1e-3,
-                      video_episodes=1, out="probes/franka-kitchen-quick")
+        values: dict[str, Any] = {
+            "tasks": ("light_on",), "cameras": ("left",), "demos_per_task": 4, "image_size": 128, "epochs": 40,
+            "eval_every": 40, "eval_episodes": 4, "horizon": 80, "encoder_resolution": 128, "seeds": (0,),
+            "parallel_envs": 4, "lr": 1e-3, "video_episodes": 1, "out": "probes/franka-kitchen-quick"}
         values.update(overrides)
         return cls(**values)
 

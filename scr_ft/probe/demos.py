@@ -119,8 +119,8 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict
                 tried += 1
                 rows: list[dict] = []
 
-                def record(t, proprio, action, rows=rows, seed=seed):
-                    row = {"episode_index": kept, "seed": seed, "frame_index": t, "proprio": proprio.tolist(),
+                def record(t, proprio, action, rows=rows, seed=seed, index=kept):
+                    row = {"episode_index": index, "seed": seed, "frame_index": t, "proprio": proprio.tolist(),
                            "state": env.task_state().tolist(), "action": action.astype(np.float32).tolist(),
                            "success": bool(env.success)}
                     for cam, img in env.render_all().items():

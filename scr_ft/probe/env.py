@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
@@ -119,7 +119,7 @@ class KitchenEnv:
 
     # ------------------------------------------------------------------------------------------
     def reset(self, seed: int) -> StepResult:
-        obs, _ = self.gym_env.reset(seed=seed)
+        self.gym_env.reset(seed=seed)
         rng = np.random.default_rng([seed, 7])
         qpos, qvel = self.data.qpos.copy(), self.data.qvel.copy()
         lo, hi = self.model.jnt_range[:7, 0], self.model.jnt_range[:7, 1]
@@ -190,7 +190,7 @@ class KitchenEnv:
             self._renderer = None
         self.gym_env.close()
 
-    def __enter__(self) -> KitchenEnv:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -179,10 +179,9 @@ class ScriptedExpert:
                     self.R_target = _rot(self.d.xaxis[self.jid], step) @ R
                 self._history.append(q)
                 stalled = len(self._history) > STALL and abs(q - self._history[-STALL]) < 0.01
-                if abs(q - spec.goal) < 0.04 or (q - spec.goal) * np.sign(spec.goal) > 0:
-                    self.finished = True
-                elif stalled and self.env.success:  # e.g. the door meets the gripper: done enough
-                    self.finished = True
+                at_goal = abs(q - spec.goal) < 0.04 or (q - spec.goal) * np.sign(spec.goal) > 0
+                # a successful drag that stops progressing (e.g. the door meets the gripper) is done too
+                self.finished = self.finished or at_goal or (stalled and self.env.success)
         R_t = self.R_target if spec.kind == "knob" else self.R_nom
         return self._action(self._ik(target, R_t))
 

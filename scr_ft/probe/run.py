@@ -53,9 +53,21 @@ def run_probe(encoders, cfg: ProbeConfig | None = None, progress: bool = True,
     """
     import torch
 
+    cfg = (cfg or ProbeConfig()).resolve()
+    threads = torch.get_num_threads()
+    if cfg.cpu_threads:
+        torch.set_num_threads(cfg.cpu_threads)
+    try:
+        return _run(encoders, cfg, progress, loaded)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(encoders, cfg: ProbeConfig, progress: bool, loaded) -> ProbeResult:
+    import torch
+
     from .env import KitchenEnv
 
-    cfg = (cfg or ProbeConfig()).resolve()
     specs = _as_specs(encoders)
     for s in specs:
         s.validate()

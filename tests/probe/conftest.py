@@ -12,6 +12,17 @@ if _missing is not None:
                 allow_module_level=True)
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """The tiny model's small ops run ~15x faster on one thread when the cores are shared."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def tiny_model(tmp_path_factory):
     from scr_ft.models import build_tiny_pipeline
