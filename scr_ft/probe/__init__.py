@@ -6,7 +6,7 @@ happens inside functions, so importing this package is cheap and works without i
 
 from .config import ProbeConfig
 from .features import KINDS, EncoderSpec, FeatureEncoder
-from .hooks import offline_action_error, probe_for_export
+from .hooks import ensure_proxy_demos, offline_action_error, probe_for_export
 from .report import ProbeResult, results_markdown
 from .run import run_probe
 
@@ -16,6 +16,7 @@ __all__ = [
     "FeatureEncoder",
     "ProbeConfig",
     "ProbeResult",
+    "ensure_proxy_demos",
     "offline_action_error",
     "probe_for_export",
     "results_markdown",

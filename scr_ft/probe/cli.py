@@ -14,6 +14,18 @@ def _csv(text: str) -> tuple[str, ...]:
     return tuple(x.strip() for x in text.split(",") if x.strip())
 
 
+def _reported(func):
+    """A bad option or a missing demos folder is one line on stderr and exit code 2, not a traceback."""
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return func(args)
+        except (ValueError, FileNotFoundError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+
+    return run
+
+
 def cmd_probe(args: argparse.Namespace) -> int:
     from .config import ProbeConfig
     from .env import require_sim
@@ -111,7 +123,7 @@ def register(subparsers) -> None:
     p.add_argument("--lr", type=float, help=f"default {defaults.lr}")
     p.add_argument("--device", help=helps["device"])
     p.add_argument("--dtype", help=helps["dtype"])
-    p.set_defaults(func=cmd_probe)
+    p.set_defaults(func=_reported(cmd_probe))
 
     p = subparsers.add_parser("probe-demos", help="write scripted Franka-Kitchen demos (Parquet + JPEG)",
                               description="Run the scripted experts on randomised episodes and keep the successful "
@@ -123,4 +135,4 @@ def register(subparsers) -> None:
     p.add_argument("--cameras", help="comma list (default left,right,top; '' for none)")
     p.add_argument("--image-size", type=int, default=256)
     p.add_argument("--quiet", action="store_true")
-    p.set_defaults(func=cmd_probe_demos)
+    p.set_defaults(func=_reported(cmd_probe_demos))

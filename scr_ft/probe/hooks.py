@@ -36,6 +36,18 @@ def probe_for_export(export_dir: str | Path, spec: str = "franka-kitchen", out: 
     return result, results_markdown(result)
 
 
+def ensure_proxy_demos(demos: str | Path, per_task: int = 5, image_size: int = 128,
+                       cameras: tuple[str, ...] = ("left",)) -> Path:
+    """The small demo set `offline_action_error` reads, written once (needs the probe extra then)."""
+    from .demos import DemoConfig, read_summary, write_demos
+
+    doc = read_summary(demos, missing_ok=True)
+    if doc is None or any(t.get("episodes", 0) < per_task for t in doc["tasks"].values()):
+        write_demos(demos, DemoConfig(cameras=tuple(cameras), per_task=per_task, image_size=image_size),
+                    progress=False)
+    return Path(demos)
+
+
 def _split(data: TaskFeatures, held_out: int) -> tuple[TaskFeatures, TaskFeatures]:
     n_train = sum(data.lengths[: len(data.lengths) - held_out])
 

@@ -35,3 +35,15 @@ def test_markdown_mean_and_standard_error():
     m, se = r.mean_se("scr")
     assert m == pytest.approx(0.7) and se == pytest.approx(0.2 / math.sqrt(3))
     assert "70.0 ± 11.5" in results_markdown(r)
+
+
+def test_cli_reports_a_bad_option_without_traceback(tmp_path, capsys):
+    import argparse
+
+    from scr_ft.probe.cli import register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["probe", "--encoder", "state", "--quick", "--tasks", "fly", "--out", str(tmp_path)])
+    assert args.func(args) == 2
+    assert "tasks: 'fly' unknown" in capsys.readouterr().err

@@ -17,7 +17,7 @@ def test_quick_probe_writes_all_outputs_then_reuses_the_cache(tiny_model, light_
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["probe", str(tiny_model), "--quick", "--encoder", "scr,sd-vae", "--out", str(out),
-                              "--demos-dir", str(light_demos), "--eval-episodes", "2", "--horizon", "40"])
+                              "--demos-dir", str(light_demos)])
     assert args.func(args) == 0
     assert "| scr |" in capsys.readouterr().out
     doc = json.loads((out / "results.json").read_text())
