@@ -78,7 +78,7 @@ def cmd_make_sample_data(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """Every stage that exists, on generated sample data: make-sample-data -> build-dataset -> inspect."""
+    """Every stage that exists, on generated sample data and the tiny model, in minutes on a CPU."""
     from .config import load_recipe
     from .inspect import inspect_manifest
     from .pipeline.build import build_dataset, format_summary
@@ -90,15 +90,53 @@ def cmd_demo(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     out = Path(args.out)
-    print(f"[1/3] sample data -> {out / 'sample_data'}")
+    stages = 3 if args.data_only else 6
+    print(f"[1/{stages}] sample data -> {out / 'sample_data'}")
     make_sample_data(out / "sample_data")
     os.environ["SCR_FT_SAMPLE_DATA"] = str((out / "sample_data").resolve())  # demo.yaml reads it
     recipe = load_recipe(recipe_path)
-    print(f"[2/3] build-dataset {recipe_path} -> {out / 'manifest'}")
+    print(f"[2/{stages}] build-dataset {recipe_path} -> {out / 'manifest'}")
     summary = build_dataset(recipe, out / "manifest", workers=args.workers, overwrite=True)
     print(format_summary(summary))
-    print(f"[3/3] inspect {out / 'manifest'}")
+    print(f"[3/{stages}] inspect {out / 'manifest'}")
     print(inspect_manifest(out / "manifest").text)
+    if args.data_only:
+        return 0
+    return _demo_model_stages(out, args.steps)
+
+
+def _demo_model_stages(out: Path, steps: int) -> int:
+    import shutil
+
+    import numpy as np
+
+    from .encoder import SCREncoder
+    from .export.export import export_checkpoint
+    from .manifest import Manifest
+    from .models import build_tiny_pipeline
+    from .train.config import TrainConfig
+    from .train.launch import run_train
+
+    print(f"[4/6] tiny-model -> {out / 'tiny_model'} (random weights, SD-1.5's block structure)")
+    build_tiny_pipeline(out / "tiny_model", seed=0)
+    print(f"[5/6] train {steps} steps on the manifest (U-Net only, latents cached) -> {out / 'run'}")
+    shutil.rmtree(out / "run", ignore_errors=True)
+    cfg = TrainConfig(data=str(out / "manifest"), output_dir=str(out / "run"), pretrained=str(out / "tiny_model"),
+                      cpu=True, max_steps=steps, batch_size=8, checkpoint_every=steps, num_workers=0,
+                      report_to="none", cache_latents=True, shuffle_buffer=64)
+    if run_train(cfg) != 0:
+        return 1
+    print(f"[6/6] export -> {out / 'export'}, then SCREncoder on manifest images")
+    result = export_checkpoint(out / "run", out / "export", overwrite=True)
+    print(f"exported checkpoint-{result.step} ({result.dtype}) to {result.out_dir}; the base's frozen parts "
+          f"copied unchanged: {len(result.copied)} files")
+    encoder = SCREncoder.from_pretrained(str(out / "export"), verify=True)
+    rows = Manifest(out / "manifest").read_shard(0, ["image"]).to_pylist()[:2]
+    import cv2
+
+    images = np.stack([cv2.imdecode(np.frombuffer(r["image"], np.uint8), cv2.IMREAD_COLOR)[..., ::-1] for r in rows])
+    features = encoder(images)
+    print(f"SCR features of {len(rows)} manifest images: {tuple(features.shape)}")
     return 0
 
 
@@ -149,6 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="demo", help="folder for everything the demo writes (default: demo)")
     p.add_argument("--recipe", default=DEMO_RECIPE, help=f"data recipe (default: {DEMO_RECIPE})")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--steps", type=int, default=20, help="training steps on the tiny model")
+    p.add_argument("--data-only", action="store_true", help="stop after the data stage")
     p.set_defaults(func=cmd_demo)
 
     from .export.cli import register as register_export  # export, attention

@@ -12,9 +12,9 @@ from tests.conftest import demo_recipe_dict, write_recipe
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_demo_runs_every_data_stage(tmp_path, capsys):
+def test_demo_data_stage(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path / "demo"), "--recipe", str(REPO / "data_recipes" / "demo.yaml"),
-                 "--workers", "1"]) == 0
+                 "--workers", "1", "--data-only"]) == 0
     out = capsys.readouterr().out
     assert "demo: 60 rows in 4 shards" in out and "skipped no_language=1" in out
     assert "0 duplicate images" in out
@@ -52,3 +52,14 @@ def test_help_lists_every_stage():
     proc = subprocess.run([sys.executable, "-m", "scr_ft.cli", "build-dataset", "--help"], capture_output=True,
                           text=True)
     assert "--resume" in proc.stdout and "--retry-failed" in proc.stdout and "KEY=VALUE" in proc.stdout
+
+
+def test_demo_runs_every_stage_that_exists(tmp_path, capsys):
+    """The README's main command: data -> tiny model -> training -> export -> SCR features."""
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--recipe", str(REPO / "data_recipes" / "demo.yaml"),
+                 "--workers", "1", "--steps", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "[6/6] export" in out and "exported checkpoint-2 (fp32)" in out
+    assert "SCR features of 2 manifest images: (2, " in out
+    assert (tmp_path / "demo" / "export" / "checksums.sha256").is_file()
+    assert (tmp_path / "demo" / "run" / "checkpoint-2" / "unet" / "config.json").is_file()
