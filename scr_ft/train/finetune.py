@@ -221,7 +221,8 @@ class FinetuneRecipe:
         return torch.optim.AdamW(
             params, lr=cfg.learning_rate, betas=(cfg.adam_beta1, cfg.adam_beta2),
             weight_decay=cfg.weight_decay, eps=cfg.adam_epsilon,
-            fused=self.device.type == "cuda",
+            # fused kernels on CUDA; on CPU, foreach batches the ~700 small per-tensor updates
+            fused=self.device.type == "cuda", foreach=self.device.type != "cuda",
         )
 
     def _warn_config_changes(self) -> None:

@@ -62,12 +62,13 @@ def test_loss_decreases_and_frozen_parts_unchanged(tmp_path, tiny_model, manifes
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextModel
 
-    cfg = tiny_cfg(manifest, tiny_model, tmp_path / "run", max_steps=25, learning_rate=1e-3,
-                   checkpoint_every=25)
+    cfg = tiny_cfg(manifest, tiny_model, tmp_path / "run", max_steps=20, learning_rate=1e-3,
+                   checkpoint_every=20)
     recipe = run_recipe(cfg)
     before = fixed_eval_loss(UNet2DConditionModel.from_pretrained(tiny_model, subfolder="unet"), tiny_model, manifest)
-    after_unet = UNet2DConditionModel.from_pretrained(tmp_path / "run" / "checkpoint-25", subfolder="unet")
+    after_unet = UNet2DConditionModel.from_pretrained(tmp_path / "run" / "checkpoint-20", subfolder="unet")
     after = fixed_eval_loss(after_unet, tiny_model, manifest)
+    print(f"fixed-batch denoising loss: {before:.4f} -> {after:.4f}")
     assert after < 0.8 * before, (before, after)
     # only the U-Net is in the optimizer; VAE and text encoder are bitwise the files we loaded
     opt_params = {id(p) for g in recipe.optimizer.param_groups for p in g["params"]}
@@ -78,7 +79,7 @@ def test_loss_decreases_and_frozen_parts_unchanged(tmp_path, tiny_model, manifes
         ref = cls.from_pretrained(tiny_model, subfolder=name).state_dict()
         assert all(torch.equal(ref[k], v) for k, v in live.state_dict().items())
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows] == list(range(1, 26))
+    assert [r["step"] for r in rows] == list(range(1, 21))
     assert {"loss", "lr", "images_per_s", "grad_norm"} <= set(rows[0])
     assert (tmp_path / "run" / "loss.png").stat().st_size > 1000
 
