@@ -220,7 +220,8 @@ def export_checkpoint(run: str | Path, out: str | Path, *, checkpoint: int | Non
     from ..encoder.config import DEFAULT_PRESET, PRESETS, write_encoder_file
     from ..train.config import PAPER_BASE_MODEL
     from ..train.metrics import METRICS_FILE, read_metrics
-    from .card import DEFAULT_LICENSE, TEMPLATE, build_card, draw_loss_png
+    from ..plots import draw_loss_png
+    from .card import DEFAULT_LICENSE, TEMPLATE, build_card
 
     if dtype not in DTYPES:
         raise ExportError(f"--dtype {dtype!r}: choose one of {', '.join(DTYPES)}")

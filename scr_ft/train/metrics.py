@@ -42,26 +42,8 @@ def read_metrics(path: str | Path) -> list[dict[str, Any]]:
 
 
 def plot_loss(run_dir: str | Path) -> Path | None:
-    """Write RUN/loss.png from metrics.jsonl; skipped (with a log line) without matplotlib."""
-    try:
-        import matplotlib
+    """Write RUN/loss.png from metrics.jsonl (None when nothing was logged)."""
+    from ..plots import draw_loss_png
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        log.info("matplotlib not installed: no %s (pip install matplotlib)", LOSS_PNG)
-        return None
-    rows = [r for r in read_metrics(Path(run_dir) / METRICS_FILE) if "loss" in r]
-    if not rows:
-        return None
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
-    ax.plot([r["step"] for r in rows], [r["loss"] for r in rows], lw=1)
-    ax.set_xlabel("optimizer step")
-    ax.set_ylabel("denoising MSE (mean over the global batch)")
-    ax.set_title(Path(run_dir).name)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    out = Path(run_dir) / LOSS_PNG
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return draw_loss_png(read_metrics(Path(run_dir) / METRICS_FILE), Path(run_dir) / LOSS_PNG,
+                         title=f"({Path(run_dir).name})")
