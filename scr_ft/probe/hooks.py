@@ -21,8 +21,9 @@ from .report import ProbeResult, results_markdown
 
 def probe_for_export(export_dir: str | Path, spec: str = "franka-kitchen", out: str | Path | None = None,
                      **overrides) -> tuple[ProbeResult, str]:
-    """Run the probe on an export; returns (result, markdown table). Outputs go to `out`
-    (default `<export_dir>/probe`), so the export folder carries its evidence.
+    """Run the probe on an export; returns (result, markdown table). Outputs (with a feature cache
+    that can reach GBs) go to `out`, default `probes/<export folder name>`: outside the export, so
+    its checksums and uploads are unaffected.
 
     Raises:
         ValueError: a bad spec; ImportError: the probe extra is missing.
@@ -31,7 +32,7 @@ def probe_for_export(export_dir: str | Path, spec: str = "franka-kitchen", out: 
     from .run import run_probe
 
     require_sim()
-    cfg = ProbeConfig.from_spec(spec, out=str(out or Path(export_dir) / "probe"), **overrides)
+    cfg = ProbeConfig.from_spec(spec, out=str(out or Path("probes") / Path(export_dir).resolve().name), **overrides)
     result = run_probe(EncoderSpec(kind="scr", path=str(export_dir), name="this model"), cfg, progress=False)
     return result, results_markdown(result)
 
