@@ -73,8 +73,13 @@ class FeatureEncoder:
 
             torch.manual_seed(0)
             s = self.scr
-            s.unet = UNet2DConditionModel.from_config(s.unet.config).to(s.device, s.dtype).eval().requires_grad_(False)
-            s.vae = AutoencoderKL.from_config(s.vae.config).to(s.device, s.dtype).eval().requires_grad_(False)
+            fresh = [UNet2DConditionModel.from_config(s.unet.config), AutoencoderKL.from_config(s.vae.config)]
+            for i, m in enumerate(fresh):
+                m = m.to(s.device)
+                if s.dtype != torch.float32:  # diffusers warns about any cast, so only when needed
+                    m = m.to(dtype=s.dtype)
+                fresh[i] = m.eval().requires_grad_(False)
+            s.unet, s.vae = fresh
 
     @property
     def is_image(self) -> bool:
