@@ -41,7 +41,7 @@ def resolve_processes(cfg: TrainConfig) -> int:
     if cfg.nodes > 1:
         raise LaunchError(
             f"--nodes {cfg.nodes}: start multi-node runs with a launcher on every node "
-            "(jobs/slurm_train.sbatch, jobs/torchrun.sh); `scr-ft train` alone starts one node"
+            "(jobs/slurm/train.sbatch, jobs/torchrun.sh); `scr-ft train` alone starts one node"
         )
     if cfg.cpu:
         return cfg.gpus or 1

@@ -43,7 +43,7 @@ def test_accelerate_configs(path):
     assert load_config_from_file(str(path)).num_processes == cfg["num_processes"]  # accelerate reads it
 
 
-@pytest.mark.parametrize("name", ["torchrun.sh", "slurm_train.sbatch"])
+@pytest.mark.parametrize("name", ["torchrun.sh", "slurm/train.sbatch"])
 def test_shell_launchers(name):
     path = JOBS / name
     assert subprocess.run(["bash", "-n", str(path)], check=False).returncode == 0
