@@ -192,10 +192,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_demo)
 
     from .export.cli import register as register_export  # export, attention
+    from .probe.cli import register as register_probe  # probe, probe-demos
     from .train.cli import register as register_train  # train, cache-latents, tiny-model
 
     register_train(sub)
     register_export(sub)
+    register_probe(sub)
     return parser
 
 

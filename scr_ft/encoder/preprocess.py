@@ -22,7 +22,8 @@ def _as_float_nchw(images: Any) -> torch.Tensor:
             t = t[None]
         if t.ndim != 4 or t.shape[-1] != 3:
             raise ValueError(f"images: uint8 input must be [B,H,W,3] RGB, got shape {tuple(t.shape)}")
-        return t.permute(0, 3, 1, 2).float() / 255.0
+        # contiguous NCHW: a channels-last view made the CPU convolutions and GroupNorms ~30x slower
+        return t.permute(0, 3, 1, 2).contiguous().float() / 255.0
     if not t.is_floating_point():
         raise ValueError(f"images: dtype {t.dtype} not supported; use uint8 [B,H,W,3] or float [B,3,H,W] in [0,1]")
     if t.ndim == 3:

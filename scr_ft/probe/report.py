@@ -60,6 +60,17 @@ class ProbeResult:
     def tasks(self) -> list[str]:
         return list(dict.fromkeys(r.task for r in self.rows))
 
+    @classmethod
+    def from_dict(cls, doc: dict[str, Any]) -> ProbeResult:
+        """Read back a results.json written by `to_dict` (e.g. for a model card)."""
+        return cls(config=doc["config"], encoders=doc["encoders"], rows=[RunRow(**r) for r in doc["runs"]],
+                   expert=doc.get("expert_success", {}), seconds=doc.get("seconds", {}),
+                   features_computed=doc.get("features_computed", 0))
+
+    @staticmethod
+    def is_results_doc(doc: Any) -> bool:
+        return isinstance(doc, dict) and {"config", "encoders", "runs"} <= set(doc)
+
     def to_dict(self) -> dict[str, Any]:
         summary = {e: {"mean": self.mean_se(e)[0], "se": self.mean_se(e)[1],
                        "per_task": {t: dict(zip(("mean", "se"), self.mean_se(e, t), strict=True)) for t in self.tasks}}
