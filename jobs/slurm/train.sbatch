@@ -24,7 +24,7 @@ GPUS_PER_NODE=${GPUS_PER_NODE:-${SLURM_GPUS_ON_NODE:-8}}
 HEAD=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n1)
 RDZV_PORT=${RDZV_PORT:-29500}
 WORKERS=$(( SLURM_CPUS_PER_TASK / GPUS_PER_NODE - 1 ))
-(( WORKERS < 0 )) && WORKERS=0
+WORKERS=$(( WORKERS < 0 ? 0 : WORKERS ))
 srun --kill-on-bad-exit=1 torchrun \
   --nnodes "$SLURM_NNODES" --nproc_per_node "$GPUS_PER_NODE" \
   --rdzv_id "$SLURM_JOB_ID" --rdzv_backend c10d --rdzv_endpoint "$HEAD:$RDZV_PORT" \

@@ -7,8 +7,10 @@
       scheduler.json              LR scheduler state
       grad_scaler.json            fp16 loss-scaler state (fp16 runs only)
       rng/rank_00000.safetensors  torch CPU (+CUDA) generator state of every rank
-      rng/rank_00000.json         Python `random` state of every rank
-      trainer_state.json          step, data position, batch plan, resolved config; written last
+      rng/rank_00000.json         Python `random` state of every rank, and the SHA-256 of the U-Net
+                                  weights that rank holds (DDP replicas must agree)
+      trainer_state.json          step, data position, batch plan, world size, per-rank weight
+                                  digests, resolved config; written last
 
 Everything is written into `.checkpoint-<step>.tmp/` and renamed when every rank has finished,
 so a checkpoint folder either is complete or does not exist. Only rank 0 writes shared files;
@@ -17,6 +19,7 @@ each rank writes only its own RNG files. No pickles are written or read.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import random
@@ -28,6 +31,7 @@ from typing import Any
 import torch
 
 from ..io import write_json_atomic
+from .errors import ReplicaMismatch
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +68,16 @@ def resolve_resume(run_dir: str | Path, resume: str | None) -> Path | None:
     if not (path / STATE_FILE).is_file():
         raise FileNotFoundError(f"--resume {resume}: {path} is not a complete checkpoint (no {STATE_FILE})")
     return path
+
+
+def state_dict_digest(tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over names, dtypes, shapes and raw bytes, in name order: equal iff the weights are equal."""
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().cpu().contiguous()
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)};".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
 
 
 def _rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -104,11 +118,14 @@ class Checkpointer:
             (tmp / "rng").mkdir(parents=True)
         acc.wait_for_everyone()
         tensors, extra = _rng_state()
-        rank = acc.process_index
+        rank, world = acc.process_index, acc.num_processes
+        model = acc.unwrap_model(unet)
+        # every rank records what it holds, so a replica that drifted (a broken all-reduce, two
+        # groups that never met) is caught here rather than in a later evaluation
+        extra.update(rank=rank, world_size=world, unet_sha256=state_dict_digest(model.state_dict()))
         save_file(tensors, str(tmp / "rng" / f"rank_{rank:05d}.safetensors"))
         write_json_atomic(tmp / "rng" / f"rank_{rank:05d}.json", extra)
         if acc.is_main_process:
-            model = acc.unwrap_model(unet)
             model.save_pretrained(str(tmp / "unet"), safe_serialization=True)
             if ema is not None:
                 ema.save_pretrained(model, tmp / "unet_ema")
@@ -116,7 +133,18 @@ class Checkpointer:
             write_json_atomic(tmp / "scheduler.json", lr_scheduler.state_dict())
             if acc.scaler is not None:  # fp16 loss scale: part of the exact state
                 write_json_atomic(tmp / "grad_scaler.json", acc.scaler.state_dict())
-            write_json_atomic(tmp / STATE_FILE, {**state, "step": step, "world_size": acc.num_processes})
+        acc.wait_for_everyone()
+        # every rank reads every digest, so all ranks stop together instead of hanging in a barrier
+        digests = [json.loads((tmp / "rng" / f"rank_{r:05d}.json").read_text())["unet_sha256"]
+                   for r in range(world)]
+        if len(set(digests)) != 1:
+            raise ReplicaMismatch(
+                f"step {step}: the {world} ranks hold different U-Net weights ({digests}); the processes "
+                "did not train as one DDP group. The checkpoint was not written."
+            )
+        if acc.is_main_process:
+            write_json_atomic(tmp / STATE_FILE, {**state, "step": step, "world_size": world,
+                                                 "unet_sha256": digests[0]})
         acc.wait_for_everyone()
         if acc.is_main_process:
             if final.exists():  # the same step saved again (a run resumed from it): replace it
@@ -141,6 +169,37 @@ class Checkpointer:
             shutil.rmtree(path, ignore_errors=True)
             log.info("removed old checkpoint %s (--checkpoints-total-limit %d)", path, self.total_limit)
 
+    def _restore_rng(self, path: Path, state: dict[str, Any], seed: int) -> None:
+        """Restore this rank's global RNG, or say exactly what happens instead.
+
+        Noise, timesteps and data order never read the global RNG (they derive from seed, rank and
+        step), so they are right at any world size; only code outside our generators could see it.
+        Saved states belong to ranks of the saving run's world: after a world-size change they are
+        not reused under another rank's role, and every rank re-seeds from (seed, rank, step).
+        """
+        rank, world = self.acc.process_index, self.acc.num_processes
+        saved_world = int(state.get("world_size", world))
+        rng_t, rng_j = path / "rng" / f"rank_{rank:05d}.safetensors", path / "rng" / f"rank_{rank:05d}.json"
+        if saved_world == world and rng_t.is_file() and rng_j.is_file():
+            from safetensors.torch import load_file
+
+            _set_rng_state(load_file(str(rng_t)), json.loads(rng_j.read_text()))
+            return
+        step = int(state["step"])
+        digest = hashlib.sha256(f"scr-ft-global:{seed}:{rank}:{step}".encode()).digest()
+        fresh = int.from_bytes(digest[:8], "little") & (2**63 - 1)
+        torch.manual_seed(fresh)
+        random.seed(fresh)
+        if saved_world != world:
+            why = (f"saved with world size {saved_world}, resumed with world size {world}: "
+                   + (f"rank {rank} has no saved RNG state" if rank >= saved_world
+                      else f"rank {rank}'s saved RNG state belongs to the old {saved_world}-rank split"))
+        else:
+            why = f"rank {rank}'s RNG files are missing (world size {world})"
+        log.warning("%s: %s; global torch/python RNG of rank %d re-seeded from (seed %d, rank %d, step %d) "
+                    "instead of restored (noise, timesteps and data order do not use it)",
+                    path, why, rank, seed, rank, step)
+
     @staticmethod
     def read_state(path: str | Path) -> dict[str, Any]:
         return json.loads((Path(path) / STATE_FILE).read_text())
@@ -151,12 +210,11 @@ class Checkpointer:
 
         unet.load_state_dict(load_file(str(Path(path) / "unet" / "diffusion_pytorch_model.safetensors")), strict=True)
 
-    def load(self, path: str | Path, optimizer, lr_scheduler, ema) -> dict[str, Any]:
+    def load(self, path: str | Path, optimizer, lr_scheduler, ema, seed: int) -> dict[str, Any]:
         """Restore optimizer, scheduler, EMA and this rank's RNG; returns trainer_state.json.
 
         The U-Net weights are loaded separately, before the model is wrapped for DDP.
         """
-        from safetensors.torch import load_file
 
         path = Path(path)
         state = self.read_state(path)
@@ -169,13 +227,5 @@ class Checkpointer:
                 ema.load_pretrained(path / "unet_ema", self.acc.device)
             else:
                 log.warning("%s has no unet_ema/: the EMA restarts from the current weights", path)
-        rank = self.acc.process_index
-        rng_t, rng_j = path / "rng" / f"rank_{rank:05d}.safetensors", path / "rng" / f"rank_{rank:05d}.json"
-        if rng_t.is_file() and rng_j.is_file():
-            _set_rng_state(load_file(str(rng_t)), json.loads(rng_j.read_text()))
-        else:
-            # A world-size change leaves ranks without a saved RNG. Noise and data order do not
-            # depend on it (they derive from seed, rank and step), but say so instead of hiding it.
-            log.warning("%s has no RNG state for rank %d (saved with %s processes); global RNG not restored",
-                        path, rank, state.get("world_size"))
+        self._restore_rng(path, state, seed)
         return state

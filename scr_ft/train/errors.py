@@ -7,3 +7,7 @@ class LaunchError(RuntimeError):
 
 class TrainingDiverged(RuntimeError):
     """The loss became NaN/inf; the run stopped before applying that step."""
+
+
+class ReplicaMismatch(RuntimeError):
+    """DDP ranks hold different weights at a checkpoint: they did not train as one group."""

@@ -118,7 +118,7 @@ class FinetuneRecipe:
         self.checkpointer = Checkpointer(self.run_dir, self.acc, cfg.checkpoints_total_limit)
         self.checkpointer.clean_partial()
         if self.resume_path:
-            self.checkpointer.load(self.resume_path, self.optimizer, self.lr_scheduler, self.ema)
+            self.checkpointer.load(self.resume_path, self.optimizer, self.lr_scheduler, self.ema, cfg.seed)
             self._warn_config_changes()
         self.unet, self.optimizer = self.acc.prepare(self.unet, self.optimizer)
         # 7. logging: run.json, metrics.jsonl, TensorBoard
@@ -198,11 +198,7 @@ class FinetuneRecipe:
         cfg, plan = self.cfg, self.plan
         per_rank = plan.micro_batch * plan.grad_accum
         start_sample = self.start_step * per_rank
-        saved = self.resume_state or {}
-        if saved and (saved.get("world_size"), saved.get("micro_batch")) != (self.world, plan.micro_batch):
-            log.warning("resuming with %d processes x micro-batch %d (saved: %s x %s): the data order "
-                        "from here differs from the uninterrupted run", self.world, plan.micro_batch,
-                        saved.get("world_size"), saved.get("micro_batch"))
+        self._report_resume_split(start_sample)
         if self.cache_info is not None:
             sizes = self.cache_info["shard_sizes"]
             source = LatentCacheRows(self.cache_dir, sizes, lru_size(sizes, cfg.shuffle_buffer))
@@ -214,6 +210,28 @@ class FinetuneRecipe:
                              start_sample=start_sample, shuffle_buffer=cfg.shuffle_buffer)
         self.rows_per_rank = stream.order.length
         return make_loader(stream, cfg.num_workers, pin_memory=self.device.type == "cuda")
+
+    def _report_resume_split(self, start_sample: int) -> None:
+        """Say how a checkpoint from another process count or micro-batch continues here.
+
+        The step, and so the global sample position (step x global batch), carries over; each
+        rank's data position and the accumulation are recomputed from this run's batch plan.
+        """
+        saved, plan = self.resume_state or {}, self.plan
+        if not saved:
+            return
+        old = (saved.get("world_size"), saved.get("micro_batch"), saved.get("grad_accum"))
+        if old == (plan.world_size, plan.micro_batch, plan.grad_accum):
+            return
+        log.warning(
+            "resume from %s at step %d: world size %s -> %d, micro-batch %s -> %d, gradient accumulation "
+            "%s -> %d, global batch %s -> %d; each rank starts at its sample %d (step x %d per rank). "
+            "Noise and data order are those of a %d-rank run from here: the rest of the current epoch is "
+            "re-split over the new ranks, so it can repeat or skip a few rows, and later epochs are complete.",
+            self.resume_path, self.start_step, old[0], plan.world_size, old[1], plan.micro_batch, old[2],
+            plan.grad_accum, saved.get("global_batch"), plan.global_batch, start_sample,
+            plan.micro_batch * plan.grad_accum, plan.world_size,
+        )
 
     def _setup_optimizer(self):
         cfg = self.cfg
@@ -245,6 +263,10 @@ class FinetuneRecipe:
             "rows": self.manifest.num_rows, "rows_per_rank": self.rows_per_rank,
             "steps_per_epoch": round(epoch_steps, 3), "epochs": round(cfg.max_steps / epoch_steps, 3),
             "cached_latents": self.cache_info is not None,
+            "resumed_from": None if not self.resume_state else {
+                "checkpoint": str(self.resume_path), "step": self.start_step,
+                "world_size": self.resume_state.get("world_size"), "micro_batch": self.resume_state.get("micro_batch"),
+                "grad_accum": self.resume_state.get("grad_accum")},
             "trainable_params": sum(p.numel() for p in self.unet.parameters() if p.requires_grad),
         }
         if self.acc.is_main_process:

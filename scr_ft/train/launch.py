@@ -92,6 +92,8 @@ def run_train(cfg: TrainConfig) -> int:
     check_pretrained(cfg.pretrained)
     check_tracker(cfg)
     if launched_externally():
+        if cfg.cpu:  # accelerate then joins the launcher's group on gloo instead of one CPU process
+            os.environ.setdefault("ACCELERATE_USE_CPU", "1")
         run_worker(cfg)
         return 0
     cfg.gpus = resolve_processes(cfg)
