@@ -4,7 +4,7 @@
 # `scr-ft train --gpus 2` does the same without accelerate's launcher. mixed_precision here must
 # match --mixed-precision (the run stops if they disagree). A default accelerate config on the
 # machine (~/.cache/huggingface/accelerate/default_config.yaml) is merged into launches that do not
-# pass --config_file: always pass one.
+# pass --config_file: always pass one. accelerate hands torchrun --nnodes 1 --nproc_per_node 2.
 compute_environment: LOCAL_MACHINE
 distributed_type: MULTI_GPU
 num_machines: 1

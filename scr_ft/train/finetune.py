@@ -226,8 +226,9 @@ class FinetuneRecipe:
         log.warning(
             "resume from %s at step %d: world size %s -> %d, micro-batch %s -> %d, gradient accumulation "
             "%s -> %d, global batch %s -> %d; each rank starts at its sample %d (step x %d per rank). "
-            "Noise and data order are those of a %d-rank run from here: the rest of the current epoch is "
-            "re-split over the new ranks, so it can repeat or skip a few rows, and later epochs are complete.",
+            "Noise and data order are those of a %d-rank run from here, not of the uninterrupted run: the "
+            "rest of the current epoch is re-split over the new ranks, so rows already seen in it can come "
+            "again and others wait for the next epoch; every later epoch holds each row once.",
             self.resume_path, self.start_step, old[0], plan.world_size, old[1], plan.micro_batch, old[2],
             plan.grad_accum, saved.get("global_batch"), plan.global_batch, start_sample,
             plan.micro_batch * plan.grad_accum, plan.world_size,
