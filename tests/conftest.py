@@ -45,3 +45,36 @@ def demo_recipe_dict(root: Path, **top) -> dict:
 def write_recipe(path: Path, data: dict) -> Path:
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory) -> Path:
+    """The tiny random SD-like pipeline folder (SD-1.5's block structure), built once."""
+    from scr_ft.models import build_tiny_pipeline
+
+    out = tmp_path_factory.mktemp("tiny") / "pipe"
+    build_tiny_pipeline(out, seed=0)
+    return out
+
+
+@pytest.fixture(scope="session")
+def trained_run(tmp_path_factory, tiny_model) -> Path:
+    """2 optimizer steps of the tiny model on 16 synthetic rows, a checkpoint after each, EMA on."""
+    from accelerate.state import AcceleratorState, GradientState, PartialState
+
+    from scr_ft.train.config import TrainConfig
+    from scr_ft.train.launch import run_train
+    from scr_ft.train.synthetic import write_synthetic_manifest
+
+    root = tmp_path_factory.mktemp("run")
+    manifest = write_synthetic_manifest(root / "manifest", [8, 8])
+    cfg = TrainConfig(data=str(manifest), pretrained=str(tiny_model), output_dir=str(root / "run"), cpu=True,
+                      gpus=1, batch_size=4, resolution=64, num_workers=0, checkpoint_every=1, log_every=1,
+                      report_to="none", max_steps=2, ema=True, ema_decay=0.5, learning_rate=1e-3)
+    try:
+        assert run_train(cfg) == 0
+    finally:  # accelerate keeps process-global state
+        AcceleratorState._reset_state(reset_partial_state=True)
+        GradientState._reset_state()
+        PartialState._reset_state()
+    return root / "run"

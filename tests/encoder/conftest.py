@@ -1,27 +1,17 @@
-"""Fixtures for encoder tests: the tiny random SD-like pipeline folder and a loaded encoder."""
+"""Fixtures for encoder tests: an encoder on the shared tiny pipeline (tests/conftest.py) and images."""
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 
 @pytest.fixture(scope="session")
-def tiny_pipe(tmp_path_factory) -> Path:
-    from scr_ft.models import build_tiny_pipeline
-
-    out = tmp_path_factory.mktemp("tiny_enc") / "pipe"
-    build_tiny_pipeline(out, seed=0)
-    return out
-
-
-@pytest.fixture(scope="session")
-def enc(tiny_pipe):
+def enc(tiny_model):
     from scr_ft.encoder import SCREncoder
 
-    return SCREncoder.from_pretrained(tiny_pipe, device="cpu")
+    return SCREncoder.from_pretrained(tiny_model, device="cpu")
 
 
 @pytest.fixture(scope="session")

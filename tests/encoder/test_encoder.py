@@ -109,24 +109,24 @@ def test_input_forms_agree_and_crop_is_central():
         to_pixels(np.zeros((2, 8, 8, 3), np.float32), 64)
 
 
-def test_presets_follow_the_paper_table(tiny_pipe):
+def test_presets_follow_the_paper_table(tiny_model):
     assert preset_config("metaworld").timestep == 200 and preset_config("metaworld").compression_dim == 3072
     ovmm = preset_config("ovmm")
     assert ovmm.timestep == 100 and ovmm.attention
     assert preset_config("franka_kitchen").timestep == 0
     assert {preset_config(p).compression_dim for p in ("referring_expressions", "grasp_prediction")} == {8192}
     assert all(preset_config(p).layers == ("down_1", "down_2", "down_3", "mid") for p in PRESETS)
-    enc = SCREncoder.from_pretrained(tiny_pipe, preset="metaworld", prompt="x", device="cpu")
+    enc = SCREncoder.from_pretrained(tiny_model, preset="metaworld", prompt="x", device="cpu")
     assert enc.config.timestep == 200 and enc.config.prompt == "x"  # overrides beat the preset
     # a bare U-Net folder (e.g. a published unet_ema) on top of a base pipeline
-    bare = SCREncoder.from_pretrained(tiny_pipe, unet=tiny_pipe / "unet", device="cpu")
+    bare = SCREncoder.from_pretrained(tiny_model, unet=tiny_model / "unet", device="cpu")
     assert bare.config.timestep == 0 and bare.out_channels == enc.out_channels
     with pytest.raises(ValueError, match="preset 'kitchen' unknown"):
-        SCREncoder.from_pretrained(tiny_pipe, preset="kitchen")
+        SCREncoder.from_pretrained(tiny_model, preset="kitchen")
     with pytest.raises(ValueError, match="layers: .*down_9"):
-        SCREncoder.from_pretrained(tiny_pipe, layers=("down_9",))
+        SCREncoder.from_pretrained(tiny_model, layers=("down_9",))
     with pytest.raises(ValueError, match="unknown key"):
-        SCREncoder.from_pretrained(tiny_pipe, timesteps=3)
+        SCREncoder.from_pretrained(tiny_model, timesteps=3)
 
 
 def test_compression_layer(enc, images):

@@ -33,7 +33,7 @@ def unet_weights(folder: Path) -> dict[str, torch.Tensor]:
     return load_file(str(folder / "diffusion_pytorch_model.safetensors"))
 
 
-def test_round_trip_pipeline_loads_and_denoises(exported, trained_run, base_model):
+def test_round_trip_pipeline_loads_and_denoises(exported, trained_run, tiny_model):
     from diffusers import StableDiffusionPipeline
 
     for part in ("model_index.json", "unet/config.json", "unet/diffusion_pytorch_model.safetensors", "vae",
@@ -46,20 +46,20 @@ def test_round_trip_pipeline_loads_and_denoises(exported, trained_run, base_mode
     # the U-Net is the newest checkpoint's raw U-Net (not the EMA, not the base)
     got = unet_weights(exported / "unet")
     ckpt = unet_weights(trained_run / "checkpoint-2" / "unet")
-    base = unet_weights(base_model / "unet")
+    base = unet_weights(tiny_model / "unet")
     assert got.keys() == ckpt.keys() and all(torch.equal(got[k], ckpt[k]) for k in got)
     assert not all(torch.equal(got[k], base[k]) for k in got)
 
 
-def test_frozen_parts_are_byte_copies(exported, base_model):
-    base_files = [p.relative_to(base_model) for p in base_model.rglob("*") if p.is_file()
-                  and p.relative_to(base_model).parts[0] != "unet"]
+def test_frozen_parts_are_byte_copies(exported, tiny_model):
+    base_files = [p.relative_to(tiny_model) for p in tiny_model.rglob("*") if p.is_file()
+                  and p.relative_to(tiny_model).parts[0] != "unet"]
     assert len(base_files) >= 7
     for rel in base_files:
-        assert sha(exported / rel) == sha(base_model / rel), rel
+        assert sha(exported / rel) == sha(tiny_model / rel), rel
 
 
-def test_dtype_flag_casts_only_the_unet(tmp_path, trained_run, base_model):
+def test_dtype_flag_casts_only_the_unet(tmp_path, trained_run, tiny_model):
     out = tmp_path / "fp16"
     res = export_checkpoint(trained_run, out, dtype="fp16", ema=True, checkpoint=1)
     assert res.step == 1 and res.unet_source == "unet_ema" and res.max_abs_diff_vs_fp32 > 0
@@ -69,7 +69,7 @@ def test_dtype_flag_casts_only_the_unet(tmp_path, trained_run, base_model):
     got = unet_weights(out / "unet")
     assert all(torch.equal(got[k], ema[k].half()) for k in got)
     for rel in ("vae/diffusion_pytorch_model.safetensors", "text_encoder/model.safetensors"):
-        assert sha(out / rel) == sha(base_model / rel)  # frozen parts keep their fp32 bytes
+        assert sha(out / rel) == sha(tiny_model / rel)  # frozen parts keep their fp32 bytes
     assert verify_checksums(out) == []
 
 

@@ -24,15 +24,6 @@ def one_torch_thread():
 
 
 @pytest.fixture(scope="session")
-def tiny_model(tmp_path_factory):
-    from scr_ft.models import build_tiny_pipeline
-
-    out = tmp_path_factory.mktemp("tiny_sd")
-    build_tiny_pipeline(out, seed=0)
-    return out
-
-
-@pytest.fixture(scope="session")
 def light_demos(tmp_path_factory):
     """4 light_on demos seen from the left camera at 128 px (the quick probe's demos)."""
     from scr_ft.probe.demos import DemoConfig, write_demos
