@@ -14,7 +14,7 @@ import typing
 
 from ..errors import ManifestError, RecipeError
 from .config import TrainConfig
-from .errors import LaunchError, TrainingDiverged
+from .errors import LaunchError, ReplicaMismatch, TrainingDiverged
 
 EXIT_USAGE, EXIT_DIVERGED = 2, 3
 
@@ -70,7 +70,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     except TrainingDiverged as e:
         print(f"scr-ft train: stopped: {e}", file=sys.stderr)
         return EXIT_DIVERGED
-    except (RecipeError, ManifestError, FileNotFoundError, LaunchError) as e:
+    except (RecipeError, ManifestError, FileNotFoundError, LaunchError, ReplicaMismatch) as e:
         print(f"scr-ft train: error: {e}", file=sys.stderr)
         return EXIT_USAGE
 

@@ -123,3 +123,16 @@ def test_resume_two_to_one_rank(runs):
     assert "world size 2 -> 1" in log and "gradient accumulation 1 -> 2" in log
     assert "rank 0's saved RNG state belongs to the old 2-rank split" in log
     assert [json.loads(line)["step"] for line in (back / "metrics.jsonl").read_text().splitlines()] == [1, 2, 3]
+
+
+def test_weight_digest_sees_any_difference():
+    import torch
+
+    a = {"w": torch.arange(6, dtype=torch.float32).reshape(2, 3), "b": torch.zeros(())}
+    same = {k: v.clone() for k, v in reversed(list(a.items()))}
+    assert state_dict_digest(a) == state_dict_digest(same)  # order of insertion does not matter
+    nudged = {**a, "w": a["w"].clone()}
+    nudged["w"][1, 2] = torch.nextafter(nudged["w"][1, 2], torch.tensor(10.0))  # one ulp
+    assert state_dict_digest(nudged) != state_dict_digest(a)
+    assert state_dict_digest({**a, "w": a["w"].bfloat16()}) != state_dict_digest(a)
+    assert state_dict_digest({**a, "w": a["w"].reshape(3, 2)}) != state_dict_digest(a)
