@@ -73,6 +73,12 @@ class TrainConfig:
     resume: str | None = _f(None, "latest (newest complete checkpoint in output_dir) or a checkpoint folder path")
     log_every: int = _f(10, "write a metrics.jsonl line (and TensorBoard scalars) every this many steps")
     report_to: str = _f("tensorboard", "tensorboard (RUN/tensorboard, through accelerate) or none", choices=TRACKERS)
+    # --- encoder probe proxy (needs the probe extra) ------------------------------------------
+    probe_every: int | None = _f(None, "every N steps (a multiple of checkpoint_every): held-out action MSE of "
+                                       "BC on the checkpoint's frozen features over Franka-Kitchen demos, logged as "
+                                       "probe_action_mse (none: off)")
+    probe_demos: str = _f("demos/fk-proxy", "demos the --probe-every proxy reads; written once (5 per task, "
+                                            "left camera, 128 px) when missing")
 
     # ------------------------------------------------------------------------------------------
     @classmethod
@@ -130,6 +136,13 @@ class TrainConfig:
             v = getattr(self, key)
             if v is not None and (not isinstance(v, int) or v < 1):
                 p.append(f"{key}: must be a positive integer or unset, got {v!r}")
+        if self.probe_every is not None:
+            if not isinstance(self.probe_every, int) or self.probe_every < 1:
+                p.append(f"probe_every: must be a positive integer or unset, got {self.probe_every!r}")
+            elif isinstance(self.checkpoint_every, int) and self.checkpoint_every > 0 \
+                    and self.probe_every % self.checkpoint_every:
+                p.append(f"probe_every: {self.probe_every} must be a multiple of checkpoint_every "
+                         f"({self.checkpoint_every}): the proxy reads the saved checkpoint")
         if isinstance(self.resolution, int) and self.resolution % 8:
             p.append(f"resolution: must be a multiple of 8 (the VAE downsamples x8), got {self.resolution}")
         if not self.learning_rate > 0:

@@ -123,6 +123,15 @@ class FinetuneRecipe:
         self.unet, self.optimizer = self.acc.prepare(self.unet, self.optimizer)
         # 7. logging: run.json, metrics.jsonl, TensorBoard
         self._setup_tracking()
+        # 8. the probe proxy's demos, written once by rank 0 while the others wait
+        if cfg.probe_every:
+            if self.acc.is_main_process:
+                from ..probe.demos import read_summary
+                from ..probe.hooks import ensure_proxy_demos
+
+                if read_summary(cfg.probe_demos, missing_ok=True) is None:
+                    ensure_proxy_demos(cfg.probe_demos)
+            self.acc.wait_for_everyone()
 
     def _setup_accelerator(self):
         from accelerate import Accelerator, InitProcessGroupKwargs
@@ -373,7 +382,25 @@ class FinetuneRecipe:
         }
         path = self.checkpointer.save(step, self.unet, self.optimizer, self.lr_scheduler, self.ema, state)
         log.info("saved %s", path)
+        if self.cfg.probe_every and step % self.cfg.probe_every == 0:
+            self._probe_proxy(step, path)
         return path
+
+    def _probe_proxy(self, step: int, checkpoint: Path) -> None:
+        """Offline Franka-Kitchen proxy on the saved U-Net (rank 0; the others wait at the barrier)."""
+        if self.acc.is_main_process:
+            from ..probe.hooks import offline_action_error
+
+            unet = checkpoint / ("unet_ema" if self.ema is not None else "unet")
+            m = offline_action_error(self.cfg.pretrained, self.cfg.probe_demos, unet=unet, episodes=5, held_out=1,
+                                     epochs=50, seed=self.cfg.seed)
+            record = {"step": step, "probe_action_mse": m["action_mse"],
+                      **{f"probe_action_mse/{t}": v for t, v in m["per_task"].items()}}
+            self.metrics.write(record)
+            self.acc.log({k: v for k, v in record.items() if k != "step"}, step=step)
+            log.info("step %d: probe proxy held-out action MSE %.4f (%s, %.0f s)", step, m["action_mse"],
+                     m["camera"], m["seconds"])
+        self.acc.wait_for_everyone()
 
     def cleanup(self) -> None:
         self.acc.end_training()
