@@ -84,6 +84,18 @@ def bench_build(root: Path, workers: int, executor: str = "local", clips_per_sha
     return summary["total_rows"] / (time.perf_counter() - t0), [s["sha256"] for s in summary["shards"]]
 
 
+def long_video(work: Path, minutes: float, width: int = 456, height: int = 256) -> tuple[Path, int]:
+    """The EPIC-layout test video of `minutes` at 59.94 fps (written once into `work`)."""
+    video = work / "EPIC-KITCHENS" / "P01" / "videos" / "P01_01.MP4"
+    num_frames = int(minutes * 60 * FPS)
+    if not video.exists():
+        t0 = time.perf_counter()
+        write_video(video, num_frames, FPS, width, height)
+        print(f"wrote {video} ({num_frames} frames, {width}x{height}, H.264 with B-frames) "
+              f"in {time.perf_counter() - t0:.1f} s")
+    return video, num_frames
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--minutes", type=float, default=5.0)
@@ -94,13 +106,7 @@ def main() -> None:
     args = parser.parse_args()
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="scr_ft_bench_"))
-    video = work / "EPIC-KITCHENS" / "P01" / "videos" / "P01_01.MP4"
-    num_frames = int(args.minutes * 60 * FPS)
-    if not video.exists():
-        t0 = time.perf_counter()
-        write_video(video, num_frames, FPS, args.width, args.height)
-        print(f"wrote {video} ({num_frames} frames, {args.width}x{args.height}, H.264 with B-frames) "
-              f"in {time.perf_counter() - t0:.1f} s")
+    video, num_frames = long_video(work, args.minutes, args.width, args.height)
     clips = make_clips(num_frames, args.clips)
     per_clip = targets_for(clips, float(FPS))
     write_epic_csv(work / "ann.csv", [epic_row(f"P01_01_{i}", a, b, "open drawer") for i, (a, b) in enumerate(clips)])

@@ -17,9 +17,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from build_dataset import FPS, bench_build, make_clips  # noqa: E402
+from build_dataset import bench_build, long_video, make_clips  # noqa: E402
 
-from scr_ft.sample_data import epic_row, write_epic_csv, write_video  # noqa: E402
+from scr_ft.sample_data import epic_row, write_epic_csv  # noqa: E402
 
 
 def main() -> None:
@@ -30,10 +30,7 @@ def main() -> None:
     parser.add_argument("--workdir", help="keep the video here (default: a temp folder)")
     args = parser.parse_args()
     work = Path(args.workdir or tempfile.mkdtemp(prefix="scr_ft_scaling_"))
-    video = work / "EPIC-KITCHENS" / "P01" / "videos" / "P01_01.MP4"
-    num_frames = int(args.minutes * 60 * FPS)
-    if not video.exists():
-        write_video(video, num_frames, FPS, 456, 256)
+    _, num_frames = long_video(work, args.minutes)
     clips = make_clips(num_frames, args.clips)
     write_epic_csv(work / "ann.csv", [epic_row(f"P01_01_{i}", a, b, "open drawer") for i, (a, b) in enumerate(clips)])
     results = {}

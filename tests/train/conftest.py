@@ -1,4 +1,4 @@
-"""Fixtures for training tests: a tiny SD-like pipeline and tiny fixed manifests (CPU, offline)."""
+"""Fixtures for training tests: tiny fixed manifests (CPU, offline); the tiny pipeline is tests/conftest.py's."""
 
 from __future__ import annotations
 
@@ -13,15 +13,6 @@ from scr_ft.train.synthetic import write_synthetic_manifest as write_manifest
 def make_manifest():
     """The factory itself: make_manifest(root, rows_per_shard, image_size=64)."""
     return write_manifest
-
-
-@pytest.fixture(scope="session")
-def tiny_model(tmp_path_factory) -> Path:
-    from scr_ft.models import build_tiny_pipeline
-
-    out = tmp_path_factory.mktemp("tiny") / "pipe"
-    build_tiny_pipeline(out, seed=0)
-    return out
 
 
 @pytest.fixture(scope="session")
