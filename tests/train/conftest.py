@@ -16,6 +16,23 @@ def make_manifest():
 
 
 @pytest.fixture(scope="session")
+def run_recipe():
+    """The runner itself: run_recipe(cfg) does setup -> train -> cleanup here and returns the recipe."""
+    from scr_ft.train import finetune
+
+    def run(cfg):
+        recipe = finetune.FinetuneRecipe(cfg)
+        recipe.setup()
+        try:
+            recipe.train()
+        finally:
+            recipe.cleanup()
+        return recipe
+
+    return run
+
+
+@pytest.fixture(scope="session")
 def manifest(tmp_path_factory) -> Path:
     """40 rows in 3 uneven shards, 64 px."""
     return write_manifest(tmp_path_factory.mktemp("data") / "manifest", [16, 16, 8])

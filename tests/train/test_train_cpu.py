@@ -26,14 +26,6 @@ def tiny_cfg(manifest: Path, model: Path, out: Path, **kw) -> TrainConfig:
     return TrainConfig(**{**base, **kw})
 
 
-def run_recipe(cfg: TrainConfig) -> finetune.FinetuneRecipe:
-    recipe = finetune.FinetuneRecipe(cfg)
-    recipe.setup()
-    try:
-        recipe.train()
-    finally:
-        recipe.cleanup()
-    return recipe
 
 
 @torch.no_grad()
@@ -58,7 +50,7 @@ def fixed_eval_loss(unet, model_dir: Path, manifest: Path) -> float:
     return total / 4
 
 
-def test_loss_decreases_and_frozen_parts_unchanged(tmp_path, tiny_model, manifest):
+def test_loss_decreases_and_frozen_parts_unchanged(tmp_path, tiny_model, manifest, run_recipe):
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextModel
 
@@ -84,7 +76,7 @@ def test_loss_decreases_and_frozen_parts_unchanged(tmp_path, tiny_model, manifes
     assert (tmp_path / "run" / "loss.png").stat().st_size > 1000
 
 
-def test_grad_clipping_really_clips(tmp_path, tiny_model, manifest):
+def test_grad_clipping_really_clips(tmp_path, tiny_model, manifest, run_recipe):
     seen = []
 
     def hook(optimizer, args, kwargs):
@@ -137,7 +129,7 @@ def test_nan_guard_exit_code(tmp_path, tiny_model, manifest, monkeypatch, capsys
     assert "loss is inf at step 1" in capsys.readouterr().err
 
 
-def test_options_ema_min_snr_offset_bf16_checkpointing(tmp_path, tiny_model, manifest):
+def test_options_ema_min_snr_offset_bf16_checkpointing(tmp_path, tiny_model, manifest, run_recipe):
     from diffusers import UNet2DConditionModel
 
     cfg = tiny_cfg(manifest, tiny_model, tmp_path / "run", max_steps=2, ema=True, ema_decay=0.5,
