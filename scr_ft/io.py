@@ -41,12 +41,17 @@ def write_parquet_atomic(path: str | os.PathLike, table: pa.Table, row_group_siz
     os.replace(tmp, path)
 
 
-def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+def sha256_stream(f, chunk: int = 1 << 20) -> str:
+    """sha256 of everything left in a binary file object (local file or pyarrow stream)."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
+    while block := f.read(chunk):
+        h.update(block)
     return h.hexdigest()
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    with open(path, "rb") as f:
+        return sha256_stream(f)
 
 
 def resolve_inside(root: str | os.PathLike, relative: str) -> Path:
@@ -144,12 +149,9 @@ class Folder:
         with self.fs.open_input_file(self.path(rel)) as f:
             return pq.ParquetFile(f).metadata.num_rows
 
-    def sha256(self, rel: str, chunk: int = 1 << 20) -> str:
-        h = hashlib.sha256()
+    def sha256(self, rel: str) -> str:
         with self.fs.open_input_stream(self.path(rel)) as f:
-            while block := f.read(chunk):
-                h.update(block)
-        return h.hexdigest()
+            return sha256_stream(f)
 
     def delete(self, rel: str) -> None:
         if self.is_file(rel):
