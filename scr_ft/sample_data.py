@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from .media import encode_jpeg
+from .media.encode import encode_video
 from .sources.epic_kitchens import COLUMNS as EPIC_COLUMNS
 
 _CODE_SIDE = 0.6  # fraction of the short side covered by the code grid
@@ -78,27 +79,14 @@ def write_video(
     hue: int = 0,
 ) -> None:
     """Encode frames first_index.. with PyAV. libx264 is set to use B-frames (as camera files do)."""
-    import av  # optional extra: scr-ft[sample]
-
     options = {
         "libx264": {"bf": "2", "g": "48", "preset": "ultrafast", "crf": "23"},
         "libx265": {"preset": "ultrafast", "x265-params": "bframes=2:keyint=48:log-level=error"},
         "libvpx-vp9": {"crf": "32", "b": "0", "deadline": "realtime", "cpu-used": "8"},
         "libvpx": {"crf": "10", "b": "1M", "deadline": "realtime", "cpu-used": "8"},
     }.get(codec, {})
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rate = fps if isinstance(fps, fractions.Fraction) else fractions.Fraction(fps).limit_denominator(1001)
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream(codec, rate=rate)
-        stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
-        stream.options = options
-        for i in range(first_index, first_index + num_frames):
-            frame = av.VideoFrame.from_ndarray(make_frame(i, width, height, hue)[..., ::-1].copy(), format="rgb24")
-            for packet in stream.encode(frame):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
+    frames = (make_frame(i, width, height, hue)[..., ::-1] for i in range(first_index, first_index + num_frames))
+    encode_video(path, frames, fps, width, height, codec, options)
 
 
 def write_frame_tar(path: str | os.PathLike, numbers: Iterable[int], width: int = 456, height: int = 256,

@@ -8,7 +8,6 @@ over seeds +- the standard error (sample std / sqrt(seeds); 0 with one seed).
 from __future__ import annotations
 
 import csv
-import fractions
 import io
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -156,22 +155,13 @@ def bar_chart(result: ProbeResult, path: Path, width: int = 900, height: int = 4
 
 
 def write_mp4(path: Path, frames: list[np.ndarray], fps: float = 12.5) -> None:
-    """RGB uint8 frames -> H.264 MP4 with PyAV (the same encoder settings as sample_data.write_video)."""
-    import av
+    """RGB uint8 frames -> H.264 MP4 (cropped to even sizes for yuv420p), written then renamed."""
+    from ..media.encode import encode_video
 
-    path.parent.mkdir(parents=True, exist_ok=True)
     h, w = frames[0].shape[:2]
+    h, w = h - h % 2, w - w % 2
     tmp = path.with_name(f".{path.name}.tmp.mp4")
-    with av.open(str(tmp), "w") as container:
-        stream = container.add_stream("libx264", rate=fractions.Fraction(fps).limit_denominator(1001))
-        stream.width, stream.height, stream.pix_fmt = w - w % 2, h - h % 2, "yuv420p"
-        stream.options = {"preset": "ultrafast", "crf": "23"}
-        for f in frames:
-            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(f[: h - h % 2, : w - w % 2]), format="rgb24")
-            for packet in stream.encode(frame):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
+    encode_video(tmp, (f[:h, :w] for f in frames), fps, w, h, "libx264", {"preset": "ultrafast", "crf": "23"})
     tmp.replace(path)
 
 
