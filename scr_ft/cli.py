@@ -9,7 +9,7 @@ from pathlib import Path
 
 from . import __version__
 
-DEMO_RECIPE = "data_recipes/demo.yaml"
+DEMO_RECIPE = str(Path(__file__).with_name("recipes") / "demo.yaml")  # data_recipes/demo.yaml links here
 
 
 def _add_recipe_args(p: argparse.ArgumentParser) -> None:
@@ -86,7 +86,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     recipe_path = Path(args.recipe)
     if not recipe_path.is_file():
-        print(f"error: {recipe_path} not found: run `scr-ft demo` from the scr-ft checkout or pass --recipe",
+        print(f"error: {recipe_path} not found: pass an existing --recipe",
               file=sys.stderr)
         return 2
     out = Path(args.out)
@@ -147,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "Start with `scr-ft demo`; `scr-ft COMMAND --help` explains each stage.",
     )
     parser.add_argument("--version", action="version", version=f"scr-ft {__version__}")
+    parser.add_argument("--verbose", action="store_true",
+                        help="keep the warnings and per-file progress bars of diffusers/transformers/hub")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("build-dataset", help="sample clips into sharded Parquet manifests",
@@ -185,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="run every stage on generated sample data (minutes on a CPU)")
     p.add_argument("--out", default="demo", help="folder for everything the demo writes (default: demo)")
-    p.add_argument("--recipe", default=DEMO_RECIPE, help=f"data recipe (default: {DEMO_RECIPE})")
+    p.add_argument("--recipe", default=DEMO_RECIPE, help="data recipe (default: the packaged demo.yaml, data_recipes/demo.yaml in the repo)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--steps", type=int, default=20, help="training steps on the tiny model")
     p.add_argument("--data-only", action="store_true", help="stop after the data stage")
@@ -201,12 +203,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _quiet_third_party() -> None:
+    """Keep scr-ft's own output readable: the libraries read these before their first import."""
+    for name, value in (("TRANSFORMERS_VERBOSITY", "error"), ("DIFFUSERS_VERBOSITY", "error"),
+                        ("HF_HUB_DISABLE_PROGRESS_BARS", "1"), ("TRANSFORMERS_NO_ADVISORY_WARNINGS", "1")):
+        os.environ.setdefault(name, value)
+
+
 def main(argv: list[str] | None = None) -> int:
     from .errors import ManifestError, RecipeError
     from .pipeline.build import BuildError
     from .sources import SourceError
 
     args = build_parser().parse_args(argv)
+    if not args.verbose:
+        _quiet_third_party()
     try:
         return args.func(args)
     except (RecipeError, ManifestError, BuildError, SourceError) as e:

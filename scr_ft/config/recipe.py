@@ -263,4 +263,5 @@ def load_recipe(path: str | os.PathLike, overrides: list[str] | None = None, che
             data = apply_overrides(data if isinstance(data, dict) else {}, overrides)
         except ValueError as e:
             raise RecipeError(str(path), [str(e)]) from e
-    return parse_recipe(data, str(path), path.resolve().parent, check_paths=check_paths)
+    # relative to the recipe as named, not to a symlink's target (data_recipes/demo.yaml links into the package)
+    return parse_recipe(data, str(path), Path(os.path.abspath(path)).parent, check_paths=check_paths)

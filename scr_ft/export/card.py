@@ -1,4 +1,4 @@
-"""The export's README.md: the repo's MODEL_CARD.md template filled from the run folder.
+"""The export's README.md: the MODEL_CARD.md template (shipped in the package) filled from the run folder.
 
 Everything comes from files the run wrote (run.json, metrics.jsonl) and the manifest's
 manifest.json, so a card never states something the run did not record.
@@ -14,7 +14,7 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-TEMPLATE = Path(__file__).resolve().parents[2] / "MODEL_CARD.md"
+TEMPLATE = Path(__file__).with_name("MODEL_CARD.md")  # package data; the repo's MODEL_CARD.md links here
 DEFAULT_LICENSE = "creativeml-openrail-m"  # SD-1.5's license; a fine-tune inherits it
 _PLACEHOLDER = re.compile(r"\{\{(\w+)\}\}")
 
