@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import fractions
+import functools
 import io
 import json
 import os
@@ -32,18 +33,24 @@ _GRID = 4
 
 def _code_box(h: int, w: int) -> tuple[int, int, float]:
     side = _CODE_SIDE * min(h, w)
-    return int(round((h - side) / 2)), int(round((w - side) / 2)), side / _GRID
+    return round((h - side) / 2), round((w - side) / 2), side / _GRID
+
+
+@functools.lru_cache(maxsize=2)
+def _background(width: int, height: int, hue: int) -> np.ndarray:
+    # cached: the colour changes every 4 frames, and converting a 1080p frame costs more than encoding it
+    hsv = np.empty((height, width, 3), np.uint8)
+    hsv[..., 0] = hue
+    hsv[..., 1] = 120
+    hsv[..., 2] = np.linspace(90, 200, width, dtype=np.uint8)[None, :]
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
 
 
 def make_frame(index: int, width: int, height: int, hue: int = 0) -> np.ndarray:
     """A BGR frame: a colour that drifts with the index, and the index code in the centre."""
     if not 0 <= index < 1 << (_GRID * _GRID):
         raise ValueError(f"index {index} does not fit the {_GRID * _GRID}-bit code")
-    hsv = np.empty((height, width, 3), np.uint8)
-    hsv[..., 0] = (hue + index // 4) % 180
-    hsv[..., 1] = 120
-    hsv[..., 2] = np.linspace(90, 200, width, dtype=np.uint8)[None, :]
-    img = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
+    img = _background(width, height, (hue + index // 4) % 180).copy()
     top, left, cell = _code_box(height, width)
     for bit in range(_GRID * _GRID):
         r, c = divmod(bit, _GRID)
@@ -77,11 +84,12 @@ def write_video(
     codec: str = "libx264",
     first_index: int = 0,
     hue: int = 0,
+    gop: int = 48,
 ) -> None:
     """Encode frames first_index.. with PyAV. libx264 is set to use B-frames (as camera files do)."""
     options = {
-        "libx264": {"bf": "2", "g": "48", "preset": "ultrafast", "crf": "23"},
-        "libx265": {"preset": "ultrafast", "x265-params": "bframes=2:keyint=48:log-level=error"},
+        "libx264": {"bf": "2", "g": str(gop), "preset": "ultrafast", "crf": "23"},
+        "libx265": {"preset": "ultrafast", "x265-params": f"bframes=2:keyint={gop}:log-level=error"},
         "libvpx-vp9": {"crf": "32", "b": "0", "deadline": "realtime", "cpu-used": "8"},
         "libvpx": {"crf": "10", "b": "1M", "deadline": "realtime", "cpu-used": "8"},
     }.get(codec, {})

@@ -32,16 +32,18 @@ def read_image_file(path: str) -> np.ndarray:
 
 
 def resize_center_crop(img: np.ndarray, size: int) -> np.ndarray:
-    """Resize so the short side is `size` (area filter when shrinking), then crop the centre square."""
+    """The centre square, resized to `size` (area filter when shrinking).
+
+    Cropping first resizes only the pixels kept: 1.7x cheaper than resizing a 16:9 frame whole.
+    """
     h, w = img.shape[:2]
-    scale = size / min(h, w)
-    if scale != 1.0:
-        new_w, new_h = max(size, round(w * scale)), max(size, round(h * scale))
-        interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_CUBIC
-        img = cv2.resize(img, (new_w, new_h), interpolation=interp)
-        h, w = new_h, new_w
-    top, left = (h - size) // 2, (w - size) // 2
-    return np.ascontiguousarray(img[top : top + size, left : left + size])
+    side = min(h, w)
+    top, left = (h - side) // 2, (w - side) // 2
+    img = img[top : top + side, left : left + side]
+    if side != size:
+        interp = cv2.INTER_AREA if side > size else cv2.INTER_CUBIC
+        return cv2.resize(img, (size, size), interpolation=interp)
+    return np.ascontiguousarray(img)
 
 
 def encode_jpeg(img: np.ndarray, quality: int = 95) -> bytes:

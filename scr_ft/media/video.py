@@ -1,76 +1,186 @@
-"""Frame-exact video reads with OpenCV's FFmpeg backend.
+"""Frame-exact video reads with PyAV, decoding only what the targets need.
 
-Seeking uses CAP_PROP_POS_FRAMES: OpenCV seeks to the previous keyframe and decodes forward to
-the exact frame. The tests check this on H.264 with B-frames (MP4), HEVC, VP8 and VP9 (WebM)
-fixtures whose pixels encode their frame index; `bench/build_dataset.py` measures it against
-decoding every frame. Nearby targets are reached by decoding forward instead of seeking.
+Frame i is the one presented at `start_time + i / fps` (constant frame rate, as camera files and
+the datasets' videos are); frames are matched by their presentation timestamp, never by counting
+from an unknown seek point, so B-frames, open GOPs and edit lists do not shift the index.
+
+`read_at` decodes its targets in ascending order. To reach the next target it decodes forward
+from where the decoder stands, unless a keyframe lies after that point and at or before the
+target: then it seeks to that keyframe (the latest one at or before the target) and decodes
+from there. So each target costs at most the frames from its keyframe, and close targets (the
+4 frames of one narration, overlapping segments) share one pass. Keyframes are looked up in a
+second, demux-only handle of the same file, since a seek on the decoding handle flushes the
+decoder. The tests check exactness on H.264 with B-frames, HEVC, VP8 and VP9 at 59.94, 50 and
+12 fps; `bench/build_dataset.py` measures the speed against decoding every frame and against a
+plain keyframe-seek reader, and against OpenCV's CAP_PROP_POS_FRAMES seek, which PyAV replaces
+because OpenCV lands on a keyframe before target-16 and decodes ~2x the frames it needs.
+
+Decoding is single-threaded by default: a build runs one worker per core, and frame threads
+add a pipeline of frames to drain after every seek.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable
+from typing import Self
 
-import cv2
+import av
 import numpy as np
 
 from ..errors import ClipError
 
-# Decoding forward beats a seek (keyframe + decode) when the target is this close.
-_FORWARD_GAP = 24
+_AV_ERRORS = (av.error.FFmpegError, OSError, ValueError)
+
+
+def to_bgr(frame: av.VideoFrame) -> np.ndarray:
+    """HxWx3 uint8 BGR (OpenCV's order) of a decoded frame."""
+    return frame.to_ndarray(format="bgr24")
 
 
 class VideoReader:
-    def __init__(self, path: str):
+    """One open video; reuse it for every clip of that video (reads may come in any order)."""
+
+    def __init__(self, path: str, threads: int = 1):
         self.path = path
         if not os.path.isfile(path):
             raise ClipError("missing_media", f"{path}: no such file")
-        self._cap = cv2.VideoCapture(path, cv2.CAP_FFMPEG)
-        if not self._cap.isOpened():
-            raise ClipError("unreadable_video", f"{path}: cannot open (truncated or not a video)")
-        self.fps = float(self._cap.get(cv2.CAP_PROP_FPS))
-        # For MP4 this is the container's count; for WebM it is derived from the duration.
-        self.reported_frames = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT))
-        self._next = 0  # index of the frame the next read() returns
+        try:
+            self._container = av.open(path)
+            self._stream = self._container.streams.video[0]
+        except (*_AV_ERRORS, IndexError) as e:
+            raise ClipError("unreadable_video", f"{path}: cannot open (truncated or not a video): {e}") from e
+        self._stream.codec_context.thread_count = threads
+        stream = self._stream
+        rate = stream.average_rate or stream.guessed_rate or stream.base_rate
+        self.fps = float(rate) if rate else 0.0
+        self._tb = float(stream.time_base)
+        self._start = stream.start_time or 0
+        if stream.frames > 0:  # MP4: the container's sample count
+            self.reported_frames = int(stream.frames)
+        else:  # WebM stores no count: derive it from the duration
+            if stream.duration is not None:
+                seconds = stream.duration * self._tb
+            elif self._container.duration is not None:
+                seconds = self._container.duration / av.time_base
+            else:
+                seconds = 0.0
+            self.reported_frames = round(seconds * self.fps)
+        self._frames = None  # the decode iterator, positioned after frame self._last
+        self._last = -1  # index of the last frame decoded (-1: none yet, at the start)
+        self._probe = None  # demux-only handle for keyframe lookups
+        self.decoded = 0  # frames decoded so far (for benches and tests)
+        self.seeks = 0
 
     def close(self) -> None:
-        self._cap.release()
+        self._container.close()
+        if self._probe is not None:
+            self._probe.close()
 
-    def __enter__(self) -> VideoReader:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def read_at(self, indices: list[int]) -> dict[int, np.ndarray]:
-        """Frames at the given 0-based indices (any order). Missing frames raise ClipError."""
-        out: dict[int, np.ndarray] = {}
+    # -- index <-> timestamp -------------------------------------------------------------------
+    def _index(self, pts: int) -> int:
+        return round((pts - self._start) * self._tb * self.fps)
+
+    def _pts(self, index: float) -> int:
+        return round(self._start + index / (self.fps * self._tb))
+
+    # -- keyframes -------------------------------------------------------------------------------
+    def _keyframe_at_or_before(self, index: int) -> int:
+        """Index of the latest keyframe presented at or before frame `index`."""
+        if self._probe is None:
+            self._probe = av.open(self.path)
+        stream = self._probe.streams.video[0]
+        back = 0.0
+        while True:
+            ts = self._pts(index - back)
+            # A demuxer may index keyframes by decode time, which runs ahead of presentation
+            # with B-frames: a keyframe just after `index` can be returned; step back then.
+            self._probe.seek(max(ts, self._start), stream=stream, backward=True, any_frame=False)
+            key = None
+            for packet in self._probe.demux(stream):
+                if packet.pts is not None and packet.is_keyframe:
+                    key = self._index(packet.pts)
+                    break
+            if key is not None and key <= index:
+                return key
+            if key is None or ts <= self._start:
+                return 0
+            back = max(2 * back, 4.0)
+
+    def _seek_to_keyframe(self, key: int) -> None:
+        self._container.seek(max(self._pts(key), self._start), stream=self._stream, backward=True,
+                             any_frame=False)
+        self._frames = self._container.decode(self._stream)
+        self._last = key - 1  # frames before the keyframe may still come out (open GOP): skipped
+        self.seeks += 1
+
+    def _next_frame(self) -> av.VideoFrame | None:
+        if self._frames is None:
+            self._frames = self._container.decode(self._stream)
+        try:
+            frame = next(self._frames)
+        except StopIteration:
+            return None
+        except _AV_ERRORS as e:
+            raise ClipError("decode_failed", f"{self.path}: {type(e).__name__}: {e}") from e
+        self.decoded += 1
+        return frame
+
+    # -- reads -------------------------------------------------------------------------------------
+    def frames_at(self, indices: Iterable[int]) -> dict[int, av.VideoFrame]:
+        """Decoded (unconverted) frames at the given 0-based indices, any order."""
+        out: dict[int, av.VideoFrame] = {}
         for index in sorted(set(indices)):
             if index < 0 or (self.reported_frames > 0 and index >= self.reported_frames):
                 raise ClipError(
                     "frame_out_of_range", f"{self.path}: frame {index} outside 0..{self.reported_frames - 1}"
                 )
-            if not (self._next <= index <= self._next + _FORWARD_GAP):
-                self._cap.set(cv2.CAP_PROP_POS_FRAMES, index)
-                self._next = index
-            while self._next < index:
-                if not self._cap.grab():
-                    raise ClipError("decode_failed", f"{self.path}: stream ended at frame {self._next}")
-                self._next += 1
-            ok, frame = self._cap.read()
-            if not ok:
-                raise ClipError("decode_failed", f"{self.path}: cannot decode frame {index}")
-            self._next += 1
-            out[index] = frame
+            if index <= self._last:  # behind the decoder: back to the keyframe before it
+                self._seek_to_keyframe(self._keyframe_at_or_before(index))
+            elif index > self._last + 1:
+                key = self._keyframe_at_or_before(index)
+                if key > self._last + 1:  # a keyframe lies between: skip the frames before it
+                    self._seek_to_keyframe(key)
+            out[index] = self._decode_until(index)
         return out
 
-    def read_all(self) -> list[np.ndarray]:
-        """Every frame from the start, in order."""
-        self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
-        frames = []
+    def _decode_until(self, index: int) -> av.VideoFrame:
         while True:
-            ok, frame = self._cap.read()
-            if not ok:
-                break
+            frame = self._next_frame()
+            if frame is None:
+                raise ClipError("decode_failed", f"{self.path}: stream ended before frame {index}")
+            if frame.pts is None:
+                continue
+            got = self._index(frame.pts)
+            if got <= self._last:
+                continue  # leading frames of an open GOP, presented before the seek point
+            if got > index:
+                raise ClipError("decode_failed", f"{self.path}: frame {index} is missing (decoded {got} next)")
+            self._last = got
+            if got == index:
+                return frame
+
+    def read_at(self, indices: Iterable[int]) -> dict[int, np.ndarray]:
+        """BGR frames at the given 0-based indices (any order). Missing frames raise ClipError."""
+        return {i: to_bgr(f) for i, f in self.frames_at(indices).items()}
+
+    def decode_all(self) -> list[av.VideoFrame]:
+        """Every frame from the start, in order, unconverted (convert the ones you keep with to_bgr)."""
+        if self._last >= 0 or self._frames is not None:
+            self._seek_to_keyframe(0)
+        self._last = -1
+        frames = []
+        while (frame := self._next_frame()) is not None:
             frames.append(frame)
-        self._next = len(frames)
+        self._last = len(frames) - 1
         return frames
+
+    def read_all(self) -> list[np.ndarray]:
+        """Every frame from the start, in order, as BGR arrays."""
+        return [to_bgr(f) for f in self.decode_all()]

@@ -25,11 +25,16 @@ class ShardTask:
     forced: dict[int, tuple[str, str]] = field(default_factory=dict)
 
 
+def positions_chooser(recipe: DataRecipe, cfg: SourceConfig, clip: Clip) -> Callable[[int], list[int]]:
+    """The sampler for one clip; a fresh generator per call, so every call returns the same positions."""
+    k = recipe.frames_for(cfg)
+    return lambda n: sample_positions(n, k, clip_rng(recipe.seed, clip.source, clip.clip_id), recipe.window,
+                                      recipe.short_clip)
+
+
 def clip_rows(recipe: DataRecipe, cfg: SourceConfig, source: Source, clip: Clip) -> list[dict[str, Any]]:
     """Rows for one clip, or ClipError. Frame choice depends only on (seed, source, clip_id, length)."""
-    k = recipe.frames_for(cfg)
-    rng = clip_rng(recipe.seed, clip.source, clip.clip_id)
-    frames = source.read_frames(clip, lambda n: sample_positions(n, k, rng, recipe.window, recipe.short_clip))
+    frames = source.read_frames(clip, positions_chooser(recipe, cfg, clip))
     caption = recipe.template_for(cfg).format(
         embodiment=cfg.embodiment, text=clip.text, source=clip.source, clip_id=clip.clip_id
     ).strip()
@@ -76,6 +81,14 @@ def run_shard(
     """Process every clip of a shard and write it; `on_clip(position)` is called before each clip."""
     sources = sources if sources is not None else {}
     rows, errors = [], []
+    planned: dict[int, list] = {}
+    for pos, (src_index, clip) in enumerate(task.clips):
+        if pos not in task.forced and clip.reject is None:
+            planned.setdefault(src_index, []).append((clip, positions_chooser(recipe, recipe.sources[src_index], clip)))
+    for src_index, entries in planned.items():
+        if src_index not in sources:
+            sources[src_index] = build_source(recipe.sources[src_index])
+        sources[src_index].plan(entries)
     for pos, (src_index, clip) in enumerate(task.clips):
         if on_clip is not None:
             on_clip(pos)

@@ -25,6 +25,13 @@ class Source:
         """Every clip, in a deterministic order (same files -> same order)."""
         raise NotImplementedError
 
+    def plan(self, clips: list[tuple[Clip, ChoosePositions]]) -> None:
+        """The clips a shard will read next, in its order, before the first `read_frames`.
+
+        A source that can share decoding across clips (one video, several narrations) plans
+        here; `choose` returns the same positions every time it is called.
+        """
+
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
         """Open the clip's media, count its frames, decode the chosen positions.
 

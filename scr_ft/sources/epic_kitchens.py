@@ -4,6 +4,10 @@ Frame numbers in the annotations are 1-based on a nominal grid (60 fps for EPIC-
 as P01_01, 50 fps for the extension, P01_101). Frame tars and folders are on that grid; the MP4s
 run at their own rate (59.94 fps for most EPIC-55 videos), so annotation frame n is converted
 to time t = (n - 1) / grid_fps and read as video frame round(t * video_fps) by seeking.
+
+A shard's clips are sorted by video: one reader stays open per video, and the targets of every
+planned clip of that video are decoded in ascending order in shared forward passes (see
+`VideoReader`); a frame decoded for a later clip waits in a small cache until that clip asks.
 """
 
 from __future__ import annotations
@@ -11,17 +15,19 @@ from __future__ import annotations
 import csv
 import os
 import tarfile
+from collections import Counter
 from collections.abc import Iterator
 
 from ..errors import ClipError
-from ..media import VideoReader, decode_image, read_image_file
+from ..media import VideoReader, decode_image, read_image_file, to_bgr
 from ..types import Clip, Frame
 from .base import ChoosePositions, Source, SourceError
 
-COLUMNS = (
-    "narration_id participant_id video_id narration_timestamp start_timestamp stop_timestamp "
-    "start_frame stop_frame narration verb verb_class noun noun_class all_nouns all_noun_classes"
-).split()
+COLUMNS = [
+    "narration_id", "participant_id", "video_id", "narration_timestamp", "start_timestamp", "stop_timestamp",
+    "start_frame", "stop_frame", "narration", "verb", "verb_class", "noun", "noun_class", "all_nouns",
+    "all_noun_classes",
+]
 
 
 def grid_fps(video_id: str) -> int:
@@ -35,7 +41,7 @@ class _TarFrames:
     def __init__(self, path: str):
         self.path = path
         try:
-            self.tar = tarfile.open(path)
+            self.tar = tarfile.open(path)  # noqa: SIM115 - stays open across the video's clips
             self.members = {os.path.basename(m.name): m for m in self.tar.getmembers() if m.isfile()}
         except (tarfile.TarError, OSError, EOFError) as e:
             raise ClipError("unreadable_frames", f"{path}: {e}") from e
@@ -51,12 +57,72 @@ class _TarFrames:
         return decode_image(data, f"{self.path}:{name}")
 
 
+# Decoded frames held for later clips of the same video (1080p: ~3 MB each); beyond this a
+# later clip's frame is decoded again when it is read.
+_MAX_CACHED_FRAMES = 64
+
+
+class _SharedVideo:
+    """One open video and the frames that the planned clips of a shard still need from it."""
+
+    def __init__(self, path: str, planned: list[tuple[Clip, ChoosePositions]]):
+        self.reader = VideoReader(path)
+        self.pending: Counter[int] = Counter()  # target -> reads still to come
+        for clip, choose in planned:
+            self.pending.update(set(_video_targets(clip, choose, self.reader.fps)))
+        self.cache: dict = {}
+
+    def read(self, targets: list[int]) -> dict[int, object]:
+        wanted = set(targets)
+        missing = wanted - self.cache.keys()
+        if missing:
+            # every planned target up to the furthest one asked for rides along in the same pass
+            top = max(missing)
+            ahead = sorted(t for t in self.pending if t <= top and t not in wanted and t not in self.cache)
+            ahead = ahead[: max(0, _MAX_CACHED_FRAMES - len(self.cache))]
+            self.cache.update(self.reader.frames_at(sorted(missing | set(ahead))))
+        out = {t: self.cache[t] for t in wanted}
+        for t in wanted:
+            self.pending[t] -= 1
+            if self.pending[t] <= 0:
+                del self.pending[t]
+                self.cache.pop(t, None)
+        return out
+
+    def close(self) -> None:
+        self.reader.close()
+
+
+def _video_targets(clip: Clip, choose: ChoosePositions, fps: float) -> list[int]:
+    start, stop = clip.meta["start_frame"], clip.meta["stop_frame"]
+    grid = grid_fps(clip.meta["video_id"])
+    return [round((start + p - 1) / grid * fps) for p in choose(stop - start + 1)]
+
+
 class EpicKitchensSource(Source):
     kind = "epic_kitchens_100"
 
     def __init__(self, cfg):
         super().__init__(cfg)
         self._tar: _TarFrames | None = None
+        self._video: _SharedVideo | None = None
+        self._planned: dict[str, list[tuple[Clip, ChoosePositions]]] = {}
+
+    def plan(self, clips: list[tuple[Clip, ChoosePositions]]) -> None:
+        self._planned = {}
+        for clip, choose in clips:
+            self._planned.setdefault(clip.meta.get("video_id", ""), []).append((clip, choose))
+        if self._video is not None:  # a new shard: nothing pending from the last one is read now
+            self._video.close()
+            self._video = None
+
+    def _shared_video(self, path: str, video_id: str) -> _SharedVideo:
+        if self._video is None or self._video.reader.path != path:
+            if self._video is not None:
+                self._video.close()
+                self._video = None
+            self._video = _SharedVideo(path, self._planned.get(video_id, []))
+        return self._video
 
     def list_clips(self) -> Iterator[Clip]:
         files = self.cfg.annotations if isinstance(self.cfg.annotations, list) else [self.cfg.annotations]
@@ -98,8 +164,8 @@ class EpicKitchensSource(Source):
             start, stop = int(row["start_frame"]), int(row["stop_frame"])
         except (TypeError, ValueError):
             clip.reject = ("failed", "malformed_row",
-                           f"{where}: start_frame/stop_frame {row.get('start_frame')!r}/{row.get('stop_frame')!r} "
-                           "are not integers")
+                           (f"{where}: start_frame/stop_frame {row.get('start_frame')!r}/{row.get('stop_frame')!r} "
+                            "are not integers"))
             return clip
         clip.meta.update(start_frame=start, stop_frame=stop)
         if not pid or not vid or not row.get("narration_id"):
@@ -137,9 +203,9 @@ class EpicKitchensSource(Source):
         kind, path = self._media(clip)
         clip.media_path = os.path.relpath(path, self.cfg.media)
         if kind == "video":
-            with VideoReader(path) as video:
-                targets = [round((n - 1) / grid * video.fps) for n in numbers]
-                images = video.read_at(targets)
+            video = self._shared_video(path, clip.meta["video_id"])
+            targets = [round((n - 1) / grid * video.reader.fps) for n in numbers]
+            images = {t: to_bgr(f) for t, f in video.read(targets).items()}
             media_frames = targets
         else:
             names = [f"frame_{n:010d}.jpg" for n in numbers]

@@ -1,6 +1,7 @@
 """Something-Something-v2: labels/*.json and one WebM per clip; the clip is the whole video.
 
-WebM carries no frame count, so every frame is decoded (clips are 2-5 s at 12 fps). A truncated
+WebM carries no frame count, so every frame is decoded once (clips are 2-5 s at 12 fps) and only
+the sampled ones are converted to BGR. A truncated
 WebM still opens and reports its full duration but decodes only part: fewer frames than the
 duration implies fails the clip as `truncated_video` instead of passing for a short clip.
 """
@@ -12,7 +13,7 @@ import os
 from collections.abc import Iterator
 
 from ..errors import ClipError
-from ..media import VideoReader
+from ..media import VideoReader, to_bgr
 from ..types import Clip, Frame
 from .base import ChoosePositions, Source, SourceError
 
@@ -54,7 +55,7 @@ class SSv2Source(Source):
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
         path = os.path.join(self.cfg.media, clip.media_path)
         with VideoReader(path) as video:
-            frames = video.read_all()
+            frames = video.decode_all()
             fps, expected = video.fps, video.reported_frames
         if not frames:
             raise ClipError("decode_failed", f"{path}: no decodable frames")
@@ -63,6 +64,6 @@ class SSv2Source(Source):
         fps = fps if fps > 0 else 12.0
         clip.meta["num_frames"] = len(frames)
         return [
-            Frame(position=p, frame_index=p, timestamp_s=p / fps, media_frame=p, image_bgr=frames[p])
+            Frame(position=p, frame_index=p, timestamp_s=p / fps, media_frame=p, image_bgr=to_bgr(frames[p]))
             for p in choose(len(frames))
         ]
