@@ -17,9 +17,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from build_dataset import bench_build, long_video, make_clips  # noqa: E402
+from build_dataset import bench_build, long_video, make_clips
 
-from scr_ft.sample_data import epic_row, write_epic_csv  # noqa: E402
+from scr_ft.sample_data import epic_row, write_epic_csv
 
 
 def main() -> None:
@@ -30,7 +30,7 @@ def main() -> None:
     parser.add_argument("--workdir", help="keep the video here (default: a temp folder)")
     args = parser.parse_args()
     work = Path(args.workdir or tempfile.mkdtemp(prefix="scr_ft_scaling_"))
-    _, num_frames = long_video(work, args.minutes)
+    _, num_frames = long_video(work, args.minutes, 456, 256)
     clips = make_clips(num_frames, args.clips)
     write_epic_csv(work / "ann.csv", [epic_row(f"P01_01_{i}", a, b, "open drawer") for i, (a, b) in enumerate(clips)])
     results = {}
