@@ -98,8 +98,8 @@ def scr_ft_run(model: str, data: str, out: Path, steps: int, batch: int, resolut
 
 VARIANTS = {
     "plain": "plain loop (VAE+CLIP every step)",
-    "uncached": "scr-ft train (no cache)",
-    "cached": "scr-ft train --cache-latents",
+    "uncached": "scr-ft train --no-cache-latents",
+    "cached": "scr-ft train (default: cached latents)",
 }
 
 

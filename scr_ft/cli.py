@@ -123,7 +123,7 @@ def _demo_model_stages(out: Path, steps: int) -> int:
     shutil.rmtree(out / "run", ignore_errors=True)
     cfg = TrainConfig(data=str(out / "manifest"), output_dir=str(out / "run"), pretrained=str(out / "tiny_model"),
                       cpu=True, max_steps=steps, batch_size=8, checkpoint_every=steps, num_workers=0,
-                      report_to="none", cache_latents=True, shuffle_buffer=64)
+                      report_to="none", shuffle_buffer=64)  # latents are cached by default
     if run_train(cfg) != 0:
         return 1
     print(f"[6/6] export -> {out / 'export'}, then SCREncoder on manifest images")

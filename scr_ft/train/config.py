@@ -58,7 +58,8 @@ class TrainConfig:
     )
     gradient_checkpointing: bool = _f(False, "recompute U-Net activations in backward: less memory, ~1/3 more compute")
     attention: str = _f("sdpa", "attention kernel: torch scaled_dot_product_attention or eager", choices=ATTENTION)
-    cache_latents: bool = _f(False, "encode the manifest once with the frozen VAE and text encoder, then train on the cache")
+    cache_latents: bool = _f(True, "encode the manifest once with the frozen VAE and text encoder, then train on the "
+                                   "cache (--no-cache-latents: run them on every step)")
     cache_dir: str | None = _f(None, "latent cache folder (default: <data>/latent_cache/<fingerprint>)")
     num_workers: int = _f(4, "data-loader worker processes per rank (0: load in the training process)")
     shuffle_buffer: int = _f(4096, "rows in each rank's seeded shuffle buffer")
@@ -167,7 +168,7 @@ class TrainConfig:
         if self.cpu and self.mixed_precision == "fp16":
             p.append("mixed_precision: fp16 needs CUDA; use bf16 or no with --cpu")
         if self.cache_dir and not self.cache_latents:
-            p.append("cache_dir: set but cache_latents is off; add --cache-latents to train on that cache")
+            p.append("cache_dir: set but cache_latents is off; drop --no-cache-latents to train on that cache")
         if p:
             raise RecipeError("train config", p)
 

@@ -91,12 +91,13 @@ def test_paper_defaults():
     cfg = TrainConfig()
     assert (cfg.max_steps, cfg.batch_size, cfg.learning_rate, cfg.resolution) == (5000, 512, 1e-4, 256)
     assert cfg.pretrained == "stable-diffusion-v1-5/stable-diffusion-v1-5"
-    assert not (cfg.ema or cfg.snr_gamma or cfg.noise_offset or cfg.cache_latents or cfg.gradient_checkpointing)
+    assert not (cfg.ema or cfg.snr_gamma or cfg.noise_offset or cfg.gradient_checkpointing)
+    assert cfg.cache_latents  # the fast path is the default: the VAE and CLIP run once per row
 
 
 def test_validate_names_every_bad_key():
     cfg = TrainConfig(data="d", output_dir="o", max_steps=0, resolution=100, lr_scheduler="step", learning_rate=-1,
-                      cache_dir="c")
+                      cache_dir="c", cache_latents=False)
     with pytest.raises(RecipeError) as e:
         cfg.validate()
     text = str(e.value)
@@ -131,11 +132,13 @@ def test_cli_flags_yaml_and_help(tmp_path, capsys):
                                  "--checkpoints-total-limit", "none", "--data", "d", "--output-dir", "o"])
     cfg = train_cli.config_from_args(args)
     assert (cfg.max_steps, cfg.learning_rate, cfg.ema, cfg.checkpoints_total_limit) == (10, 0.25, True, None)
-    assert cfg.batch_size == 512
+    assert cfg.batch_size == 512 and cfg.cache_latents
+    opt_out = _parser().parse_args(["train", "--no-cache-latents", "--data", "d", "--output-dir", "o"])
+    assert train_cli.config_from_args(opt_out).cache_latents is False
     with pytest.raises(SystemExit):
         _parser().parse_args(["train", "--help"])
     out = capsys.readouterr().out
-    assert "GLOBAL batch" in out and "(default: 512)" in out and "--cache-latents" in out
+    assert "GLOBAL batch" in out and "(default: 512)" in out and "--no-cache-latents" in out
 
 
 def test_missing_tensorboard_is_named(monkeypatch):

@@ -22,7 +22,8 @@ from scr_ft.train.launch import run_train
 def tiny_cfg(manifest: Path, model: Path, out: Path, **kw) -> TrainConfig:
     base = {"data": str(manifest), "pretrained": str(model), "output_dir": str(out), "cpu": True, "gpus": 1,
             "batch_size": 8, "resolution": 64, "num_workers": 0, "checkpoint_every": 100, "log_every": 1,
-            "report_to": "none", "max_steps": 4}
+            "report_to": "none", "max_steps": 4,
+            "cache_latents": False}  # these tests run the VAE / CLIP path; tests/train/test_cache.py the cached one
     return TrainConfig(**{**base, **kw})
 
 
