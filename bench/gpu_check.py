@@ -45,6 +45,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--train-warmup", type=int, default=5, help="(b) logged steps left out of the median")
     p.add_argument("--encoder-batch", type=int, default=32, help="(c) batch")
     p.add_argument("--encoder-iters", type=int, default=10, help="(c) timed calls")
+    p.add_argument("--compile-after-s", type=float, default=330,
+                   help="skip the torch.compile settings when (a)-(c) took longer than this")
     p.add_argument("--peak-tflops", type=float, help="dense bf16 peak of the card (default: by its name)")
     p.add_argument("--workdir", help="where the full-size pipeline and the manifest go (default: a temp folder)")
     p.add_argument("--json", help="also write every result to this file")
@@ -126,7 +128,13 @@ def bare_step(unet, sched, opt, micro: int, steps: int, warmup: int, device, dty
             "peak_mem_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else None}
 
 
-def part_a(args, device, dtype, peak, results) -> dict[tuple[int, str], float]:
+def a_settings(args, compiled: bool) -> list[tuple[int, str]]:
+    if compiled:  # last: compiling is the slowest and least predictable part
+        return [(args.compile_micro, "compile"), (args.compile_micro, "compile+channels_last")] if args.compile_micro else []
+    return [(m, "plain") for m in args.micro] + [(m, "channels_last") for m in args.micro]
+
+
+def part_a(args, device, dtype, peak, results, settings) -> dict[tuple[int, str], float]:
     import torch
     from diffusers import DDPMScheduler, UNet2DConditionModel
 
@@ -136,9 +144,6 @@ def part_a(args, device, dtype, peak, results) -> dict[tuple[int, str], float]:
     cfg = sd15_unet_config() if device.type == "cuda" else _tiny_unet_config()
     sched = DDPMScheduler(**{k: v for k, v in SD15_SCHEDULER.items() if k not in ("skip_prk_steps", "set_alpha_to_one")})
     rates = {}
-    settings = [(m, "plain") for m in args.micro] + [(m, "channels_last") for m in args.micro]
-    if args.compile_micro:
-        settings += [(args.compile_micro, "compile"), (args.compile_micro, "compile+channels_last")]
     for micro, variant in settings:
         torch.manual_seed(0)
         unet = UNet2DConditionModel.from_config(cfg).to(device).train()
@@ -152,9 +157,10 @@ def part_a(args, device, dtype, peak, results) -> dict[tuple[int, str], float]:
                                     "channels_last" in variant, step_fn))
         except torch.cuda.OutOfMemoryError:
             record["error"] = "out of memory"
-        if "images_per_s" in record:
+        if "images_per_s" in record and device.type == "cuda":  # the FLOP count is SD-1.5's
             record["tflops"] = record["images_per_s"] * GFLOP_PER_IMAGE / 1e3
             record["mfu"] = record["tflops"] / peak if peak else None
+        if "images_per_s" in record:
             rates[(micro, variant)] = record["images_per_s"]
         emit(results, record)
         del unet, opt, step_fn
@@ -205,7 +211,8 @@ def part_b(args, device, work: Path, peak, bare: dict, results) -> None:
     base = bare.get((args.train_micro, "plain"))
     record = {"part": "b", "rc": rc, "micro_batch": args.train_micro, "steps": args.train_steps,
               "images_per_s": ips, "vs_bare": ips / base if ips and base else None,
-              "mfu": ips * GFLOP_PER_IMAGE / 1e3 / peak if ips and peak else None,
+              "tflops": ips * GFLOP_PER_IMAGE / 1e3 if ips and cuda else None,
+              "mfu": ips * GFLOP_PER_IMAGE / 1e3 / peak if ips and peak and cuda else None,
               "wall_s_including_cache_and_load": wall, "pipeline_build_s": build_s,
               "peak_mem_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else None}
     emit(results, record)
@@ -276,9 +283,13 @@ def main(argv=None) -> int:
     work = Path(args.workdir or tempfile.mkdtemp(prefix="scr_ft_gpu_check_"))
     results: list[dict] = []
     t0 = time.perf_counter()
-    bare = part_a(args, device, torch.bfloat16, peak, results)
+    bare = part_a(args, device, torch.bfloat16, peak, results, a_settings(args, compiled=False))
     part_b(args, device, work, peak, bare, results)
     part_c(args, device, work, results)
+    if time.perf_counter() - t0 < args.compile_after_s:
+        part_a(args, device, torch.bfloat16, peak, results, a_settings(args, compiled=True))
+    elif args.compile_micro:
+        print(f"skipped torch.compile: {time.perf_counter() - t0:.0f} s spent, over --compile-after-s", flush=True)
     table(results, name, peak)
     print(f"total {time.perf_counter() - t0:.0f} s")
     best = max((r for r in results if r["part"] == "b"), key=lambda r: r["images_per_s"] or 0)

@@ -27,6 +27,7 @@ fi
 
 if [ "$WHEELS" != none ] && compgen -G "$WHEELS/*.whl" >/dev/null; then
   site=$(mktemp -d /tmp/scr_ft_site.XXXXXX)
+  trap 'rm -rf "$site"' EXIT
   "$PYTHON" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$site" "$WHEELS"/*.whl
   export PYTHONPATH="$site${PYTHONPATH:+:$PYTHONPATH}"
   echo "installed $(ls "$WHEELS"/*.whl | wc -l) wheels from $WHEELS into $site"
@@ -34,4 +35,4 @@ else
   echo "no wheels in $WHEELS: using the installed packages"
 fi
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1 TOKENIZERS_PARALLELISM=false
-exec "$PYTHON" bench/gpu_check.py "$@"
+"$PYTHON" bench/gpu_check.py "$@"
