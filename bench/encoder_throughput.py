@@ -8,13 +8,15 @@ U-Net forward, on the same preprocessed images, VAE and prompt.
 Both paths time the whole encoder call (preprocess + VAE + U-Net + resize/concat); "full" only
 turns early exit off, so the ratio is what stopping after the mid block saves. Random-init weights
 (the SD-1.5 configs from the repo, no download): speed does not depend on the weight values.
-Prints one JSON line per setting and a table.
+The two paths alternate call by call; the speed-up is the median of per-pair ratios, with its
+range. Prints one JSON line per setting and a table.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -36,16 +38,20 @@ def make_encoder(full_size: bool, device: str, dtype: torch.dtype):
     return enc.to(device=device, dtype=dtype)
 
 
-def time_it(fn, images, iters: int, warmup: int, cuda: bool) -> float:
+def time_interleaved(fns, images, iters: int, warmup: int, cuda: bool) -> list[list[float]]:
+    """Seconds per call of each fn, the calls alternating (a shared machine's load hits both alike)."""
+    times = [[] for _ in fns]
     for i in range(warmup + iters):
-        if i == warmup:
+        for fn, out in zip(fns, times):
             if cuda:
                 torch.cuda.synchronize()
             t0 = time.perf_counter()
-        fn(images)
-    if cuda:
-        torch.cuda.synchronize()
-    return (time.perf_counter() - t0) / iters
+            fn(images)
+            if cuda:
+                torch.cuda.synchronize()
+            if i >= warmup:
+                out.append(time.perf_counter() - t0)
+    return times
 
 
 def main() -> int:
@@ -78,21 +84,23 @@ def main() -> int:
                 z = enc.latents(x)
                 return enc._concat(enc._run_unet(z, text, enc.config.ordered_layers(), early_exit=False))
 
-            early = time_it(enc, images, iters, args.warmup, cuda)
-            whole = time_it(full_forward, images, iters, args.warmup, cuda)
+            early_s, whole_s = time_interleaved([enc, full_forward], images, iters, args.warmup, cuda)
+            early, whole = statistics.median(early_s), statistics.median(whole_s)
+            ratios = [w / e for e, w in zip(early_s, whole_s)]
             row = {"device": torch.cuda.get_device_name() if cuda else f"cpu x{torch.get_num_threads()}",
                    "model": "sd15" if full else "tiny", "dtype": str(dtype).split(".")[-1], "batch": b,
                    "early_exit_img_s": round(b / early, 2), "full_unet_img_s": round(b / whole, 2),
-                   "speedup": round(whole / early, 2)}
+                   "speedup": round(statistics.median(ratios), 2),
+                   "speedup_min": round(min(ratios), 2), "speedup_max": round(max(ratios), 2)}
             if cuda:
                 row["peak_mem_gib"] = round(torch.cuda.max_memory_allocated() / 2**30, 2)
             print(json.dumps(row), flush=True)
             rows.append(row)
-    print("\n| device | model | dtype | batch | early exit img/s | full U-Net img/s | speed-up |")
+    print("\n| device | model | dtype | batch | early exit img/s | full U-Net img/s | speed-up (min-max) |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['device']} | {r['model']} | {r['dtype']} | {r['batch']} | {r['early_exit_img_s']} | "
-              f"{r['full_unet_img_s']} | {r['speedup']}x |")
+              f"{r['full_unet_img_s']} | {r['speedup']}x ({r['speedup_min']}-{r['speedup_max']}) |")
     return 0
 
 

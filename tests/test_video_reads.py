@@ -207,3 +207,18 @@ def test_bridge_decodes_only_the_sampled_jpegs(sample_root, tmp_path, monkeypatc
     assert summary["total_rows"] == len(rows) > 0 and len(decoded) == len(rows)
     frames_on_disk = sum(1 for p in (sample_root / "bridge" / "raw").rglob("images0/im_*.jpg"))
     assert len(decoded) < frames_on_disk
+
+
+def test_square_from_yuv_planes_matches_converting_the_whole_frame(tmp_path):
+    from scr_ft.media import resize_center_crop, square_bgr, to_bgr
+
+    path = tmp_path / "wide.mp4"
+    write_video(path, 12, 30, 320, 180, first_index=500)
+    with av.open(str(path)) as c:
+        frames = list(c.decode(video=0))
+    for i, frame in enumerate(frames):
+        for size in (64, 256, 63):  # down, up, and odd (falls back to converting first)
+            fast, slow = square_bgr(frame, size), resize_center_crop(to_bgr(frame), size)
+            assert fast.shape == slow.shape == (size, size, 3)
+            assert np.abs(fast.astype(int) - slow.astype(int)).mean() < 3
+            assert decode_index(fast) == 500 + i

@@ -26,6 +26,7 @@ from collections.abc import Iterable
 from typing import Self
 
 import av
+import cv2
 import numpy as np
 
 from ..errors import ClipError
@@ -36,6 +37,36 @@ _AV_ERRORS = (av.error.FFmpegError, OSError, ValueError)
 def to_bgr(frame: av.VideoFrame) -> np.ndarray:
     """HxWx3 uint8 BGR (OpenCV's order) of a decoded frame."""
     return frame.to_ndarray(format="bgr24")
+
+
+def _plane(frame: av.VideoFrame, i: int, height: int, width: int) -> np.ndarray:
+    plane = frame.planes[i]
+    return np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[:height, :width]
+
+
+def square_bgr(frame: av.VideoFrame, size: int) -> np.ndarray:
+    """The frame's centre square resized to `size`, as BGR: what `resize_center_crop(to_bgr(f))` gives.
+
+    For 4:2:0 frames the crop and resize happen on the Y, U and V planes before the colour
+    conversion, so a 1080p frame is converted at `size` x `size` instead of 1920 x 1080: the
+    conversion and resize of a 1080p frame otherwise cost about as much as decoding it.
+    """
+    from .image import resize_center_crop
+
+    w, h = frame.width, frame.height
+    side = min(w, h) & ~1
+    if frame.format.name not in ("yuv420p", "yuvj420p") or size % 2 or side < 2:
+        return resize_center_crop(to_bgr(frame), size)
+    top, left = ((h - side) // 2) & ~1, ((w - side) // 2) & ~1
+    interp = cv2.INTER_AREA if side > size else cv2.INTER_CUBIC
+    y = _plane(frame, 0, h, w)[top : top + side, left : left + side]
+    planes = [cv2.resize(y, (size, size), interpolation=interp)]
+    for i in (1, 2):
+        chroma = _plane(frame, i, (h + 1) // 2, (w + 1) // 2)[top // 2 : (top + side) // 2, left // 2 : (left + side) // 2]
+        planes.append(cv2.resize(chroma, (size // 2, size // 2), interpolation=interp))
+    i420 = np.concatenate([p.reshape(-1) for p in planes]).reshape(size * 3 // 2, size)
+    code = cv2.COLOR_YUV2BGR_I420
+    return cv2.cvtColor(i420, code)
 
 
 class VideoReader:

@@ -88,6 +88,7 @@ def run_shard(
     for src_index, entries in planned.items():
         if src_index not in sources:
             sources[src_index] = build_source(recipe.sources[src_index])
+        sources[src_index].output_size = recipe.image_size
         sources[src_index].plan(entries)
     for pos, (src_index, clip) in enumerate(task.clips):
         if on_clip is not None:

@@ -17,6 +17,9 @@ class SourceError(ValueError):
 
 class Source:
     kind: str = ""
+    # When set (the recipe's image_size), a source may return frames already centre-cropped and
+    # resized to this square, where doing it before colour conversion is cheaper (video frames).
+    output_size: int | None = None
 
     def __init__(self, cfg: SourceConfig):
         self.cfg = cfg

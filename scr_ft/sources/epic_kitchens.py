@@ -19,7 +19,7 @@ from collections import Counter
 from collections.abc import Iterator
 
 from ..errors import ClipError
-from ..media import VideoReader, decode_image, read_image_file, to_bgr
+from ..media import VideoReader, decode_image, read_image_file, square_bgr, to_bgr
 from ..types import Clip, Frame
 from .base import ChoosePositions, Source, SourceError
 
@@ -205,7 +205,8 @@ class EpicKitchensSource(Source):
         if kind == "video":
             video = self._shared_video(path, clip.meta["video_id"])
             targets = [round((n - 1) / grid * video.reader.fps) for n in numbers]
-            images = {t: to_bgr(f) for t, f in video.read(targets).items()}
+            size = self.output_size
+            images = {t: square_bgr(f, size) if size else to_bgr(f) for t, f in video.read(targets).items()}
             media_frames = targets
         else:
             names = [f"frame_{n:010d}.jpg" for n in numbers]
