@@ -5,7 +5,7 @@ square, so anyone can decode which frame a manifest image came from (`decode_ind
 JPEG, video compression, short-side resize and centre crop. `make_sample_data` writes the demo
 set; the lower-level writers are what tests use to plant bad inputs.
 
-Videos need PyAV (`pip install scr-ft[sample]`): OpenCV's wheels encode neither H.264 nor VP9.
+Videos are written with PyAV (a core dependency): OpenCV's wheels encode neither H.264 nor VP9.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Write videos with PyAV (extra `scr-ft[sample]`): OpenCV's wheels encode neither H.264 nor VP9."""
+"""Write videos with PyAV (a core dependency): OpenCV's wheels encode neither H.264 nor VP9."""
 
 from __future__ import annotations
 
