@@ -17,6 +17,9 @@ class SourceError(ValueError):
 
 class Source:
     kind: str = ""
+    # When set (the recipe's image_size), a source may return frames already centre-cropped and
+    # resized to this square, where doing it before colour conversion is cheaper (video frames).
+    output_size: int | None = None
 
     def __init__(self, cfg: SourceConfig):
         self.cfg = cfg
@@ -24,6 +27,13 @@ class Source:
     def list_clips(self) -> Iterator[Clip]:
         """Every clip, in a deterministic order (same files -> same order)."""
         raise NotImplementedError
+
+    def plan(self, clips: list[tuple[Clip, ChoosePositions]]) -> None:
+        """The clips a shard will read next, in its order, before the first `read_frames`.
+
+        A source that can share decoding across clips (one video, several narrations) plans
+        here; `choose` returns the same positions every time it is called.
+        """
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
         """Open the clip's media, count its frames, decode the chosen positions.
