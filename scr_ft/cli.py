@@ -63,7 +63,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from .inspect import inspect_manifest
 
     report = inspect_manifest(args.manifest, out_dir=args.out, samples=args.samples, seed=args.seed,
-                              verify=args.verify)
+                              verify=args.verify, rejected=args.rejected)
     print(report.text)
     return 1 if report.problems else 0
 
@@ -177,6 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=24, help="images on the contact sheet")
     p.add_argument("--seed", type=int, default=0, help="which random samples")
     p.add_argument("--verify", action="store_true", help="also check every shard's sha256")
+    p.add_argument("--rejected", action="store_true",
+                   help="also draw rejected.png: frames the recipe's filters rejected, per filter, and "
+                        "near-duplicate rows beside their originals (tune thresholds by looking)")
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("make-sample-data", help="write small clips in the three datasets' real layouts")

@@ -1,7 +1,9 @@
 """`scr-ft inspect`: what a manifest holds, in numbers and pictures.
 
 Writes `contact_sheet.png` (random samples with their captions) and `caption_lengths.png` (a
-histogram of caption length in words, per source) and returns a text report.
+histogram of caption length in words, per source) and returns a text report. With `rejected`,
+also `rejected.png`: per filter, the thumbnails of rejected frames the build kept (so no video
+is decoded again) and near-duplicate rows beside the row they duplicate.
 """
 
 from __future__ import annotations
@@ -26,10 +28,11 @@ class InspectReport:
     contact_sheet: Path | None
     caption_histogram: Path | None
     problems: list[str] = field(default_factory=list)
+    rejected_sheet: Path | None = None
 
 
 def inspect_manifest(root: str | Path, out_dir: str | Path | None = None, samples: int = 24, seed: int = 0,
-                     verify: bool = False) -> InspectReport:
+                     verify: bool = False, rejected: bool = False) -> InspectReport:
     manifest = Manifest(root)
     out = Path(out_dir) if out_dir else Path(root) / "inspect"
     out.mkdir(parents=True, exist_ok=True)
@@ -41,6 +44,10 @@ def inspect_manifest(root: str | Path, out_dir: str | Path | None = None, sample
     for source, c in s["per_source"].items():
         reasons = "; ".join(f"{kind} {r}={n}" for kind in ("skipped", "failed") for r, n in sorted(c[kind].items()))
         lines.append(f"{source:<20}{c['clips']:>9}{c['clips_ok']:>9}{c['rows']:>10}  {reasons or '-'}")
+        filtered = "; ".join(f"{r}={n}" for r, n in sorted(c.get("rejected_frames", {}).items()))
+        if filtered or c.get("duplicate_rows"):
+            lines.append(f"{'':<20}filters: rejected frames {filtered or '-'}; replacement frames "
+                         f"{c.get('replacement_frames', 0)}; near-duplicate rows {c.get('duplicate_rows', 0)}")
     errors = manifest.errors()
     failed = errors.filter(pc.equal(errors.column("status"), "failed"))
     for row in failed.slice(0, 5).to_pylist():
@@ -67,10 +74,19 @@ def inspect_manifest(root: str | Path, out_dir: str | Path | None = None, sample
         sheet = out / "contact_sheet.png"
         cv2.imwrite(str(sheet), contact_sheet(manifest, samples, seed))
         lines.append(f"contact sheet: {sheet}\ncaption histogram: {hist}")
+    rejected_path = None
+    if rejected:
+        image, drawn = rejected_sheet(manifest)
+        if drawn:
+            rejected_path = out / "rejected.png"
+            cv2.imwrite(str(rejected_path), image)
+            lines.append(f"rejected frames ({drawn} drawn, by filter): {rejected_path}")
+        else:
+            lines.append("rejected frames: none (the recipe's filters rejected nothing, or it has no filters)")
     lines += [f"PROBLEM: {p}" for p in problems]
     if verify and not problems:
         lines.append("verify: every shard matches its sha256 and row count")
-    return InspectReport("\n".join(lines), sheet, hist, problems)
+    return InspectReport("\n".join(lines), sheet, hist, problems, rejected_path)
 
 
 def _pick_rows(manifest: Manifest, samples: int, seed: int) -> list[tuple[int, int]]:
@@ -104,6 +120,74 @@ def contact_sheet(manifest: Manifest, samples: int = 24, seed: int = 0, tile: in
         for j, text in enumerate(textwrap.wrap(row["caption"], 34)[:3]):
             cv2.putText(sheet, text, (x + 3, y + tile + 17 + 12 * j), font, 0.33, (20, 20, 20), 1, cv2.LINE_AA)
     return sheet
+
+
+def _near_duplicate_pairs(manifest: Manifest, limit: int) -> list[dict]:
+    """Up to `limit` rows marked duplicate_of, each as a thumbnail beside its original."""
+    marked, wanted = [], set()
+    for i in range(len(manifest.summary["shards"])):
+        t = manifest.read_shard(i, ["sample_id", "duplicate_of"]).to_pylist()
+        for j, r in enumerate(t):
+            if r["duplicate_of"] is not None and len(marked) < limit:
+                marked.append((i, j, r))
+                wanted.update((r["sample_id"], r["duplicate_of"]))
+        if len(marked) >= limit:
+            break
+    if not marked:
+        return []
+    images = {}
+    for i in range(len(manifest.summary["shards"])):
+        t = manifest.read_shard(i, ["sample_id"]).column("sample_id").to_pylist()
+        take = [j for j, sid in enumerate(t) if sid in wanted]
+        if take:
+            for r in manifest.read_shard(i, ["sample_id", "image"]).take(take).to_pylist():
+                images[r["sample_id"]] = r["image"]
+    out = []
+    for _, _, r in marked:
+        pair = [_decode(images[r["sample_id"]]), _decode(images[r["duplicate_of"]])]
+        out.append({"image": np.concatenate(pair, axis=1), "label": f"{r['sample_id']}",
+                    "detail": f"duplicate of {r['duplicate_of']}"})
+    return out
+
+
+def _decode(data: bytes) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+
+
+def rejected_sheet(manifest: Manifest, per_reason: int = 12, tile: int = 128) -> tuple[np.ndarray, int]:
+    """One band per filter: rejected frames with clip, frame and the measured value; near-duplicate
+    rows of the cross-clip pass as (duplicate | original) pairs. Returns (image, tiles drawn)."""
+    bands: dict[str, list[dict]] = {}
+    for r in manifest.rejected().to_pylist():
+        band = bands.setdefault(r["reason"], [])
+        if len(band) < per_reason:
+            band.append({"image": _decode(r["image"]), "label": f"{r['clip_id']} f{r['frame_index']}",
+                         "detail": r["detail"]})
+    pairs = _near_duplicate_pairs(manifest, per_reason // 2) if manifest.summary.get("total_duplicate_rows") else []
+    if pairs:
+        bands["near_duplicates (duplicate_of, across clips)"] = pairs
+    font, head_h, label_h, width = cv2.FONT_HERSHEY_SIMPLEX, 26, 34, 6 * tile
+    blocks = []
+    for reason, items in bands.items():
+        total = sum(c.get("rejected_frames", {}).get(reason, 0) for c in manifest.summary["per_source"].values())
+        head = np.full((head_h, width, 3), 235, np.uint8)
+        count = f"{total} frames rejected" if total else f"{len(items)} shown"
+        cv2.putText(head, f"{reason}: {count}", (6, 18), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        blocks.append(head)
+        x, row = 0, np.full((tile + label_h, width, 3), 255, np.uint8)
+        for item in items:
+            h, w = item["image"].shape[:2]
+            tw = tile * max(1, round(w / h))
+            if x + tw > width:
+                blocks.append(row)
+                x, row = 0, np.full((tile + label_h, width, 3), 255, np.uint8)
+            row[:tile, x : x + tw] = cv2.resize(item["image"], (tw, tile), interpolation=cv2.INTER_AREA)
+            for j, text in enumerate((item["label"][-28 * tw // tile:], item["detail"][: 28 * tw // tile])):
+                cv2.putText(row, text, (x + 2, tile + 13 + 13 * j), font, 0.32, (20, 20, 20), 1, cv2.LINE_AA)
+            x += tw
+        blocks.append(row)
+    drawn = sum(len(v) for v in bands.values())
+    return (np.concatenate(blocks) if blocks else np.full((1, width, 3), 255, np.uint8)), drawn
 
 
 def caption_histogram(lengths: list[int], sources: list[str], width: int = 640, height: int = 320) -> np.ndarray:

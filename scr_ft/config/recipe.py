@@ -7,7 +7,7 @@ import hashlib
 import json
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
@@ -117,6 +117,59 @@ SOURCE_CONFIGS: dict[str, type[SourceConfig]] = {
 
 
 @dataclass(kw_only=True)
+class BlurFilter:
+    min_laplacian_var: float  # variance of the Laplacian of the grey image_size frame; below: rejected
+
+
+@dataclass(kw_only=True)
+class ExposureFilter:
+    min_mean: float = 0.0  # mean grey level (0-255) of the image_size frame; darker: rejected
+    max_mean: float = 255.0  # brighter: rejected
+
+
+@dataclass(kw_only=True)
+class NearDuplicateFilter:
+    phash_hamming: int  # 64-bit perceptual hashes this many bits apart or closer are near duplicates
+    # clip: replaced during the build; source / dataset: marked by a pass after it (column duplicate_of)
+    scope: Literal["clip", "source", "dataset"] = "clip"
+
+
+@dataclass(kw_only=True)
+class CaptionFilter:
+    min_words: int  # words of the clip's own text (the caption without the embodiment prefix)
+
+
+@dataclass(kw_only=True)
+class Filters:
+    """Data quality filters, all off by default (the paper filters nothing). See README "Filters"."""
+
+    blur: BlurFilter | None = None
+    exposure: ExposureFilter | None = None
+    near_duplicates: NearDuplicateFilter | None = None
+    caption: CaptionFilter | None = None
+    # frames of the window looked at per clip, first choice included, before a clip keeps what passed
+    max_frames_tried: int = 32
+
+    def frame_filters_on(self) -> bool:
+        dedup_in_clip = self.near_duplicates is not None and self.near_duplicates.scope == "clip"
+        return self.blur is not None or self.exposure is not None or dedup_in_clip
+
+    def check(self, problems: list[str]) -> None:
+        if self.blur is not None and isinstance(self.blur.min_laplacian_var, float) and self.blur.min_laplacian_var < 0:
+            problems.append(f"filters.blur.min_laplacian_var: must be >= 0, got {self.blur.min_laplacian_var}")
+        e = self.exposure
+        numbers = e is not None and isinstance(e.min_mean, float) and isinstance(e.max_mean, float)
+        if numbers and not 0 <= e.min_mean < e.max_mean <= 255:
+            problems.append(f"filters.exposure: need 0 <= min_mean < max_mean <= 255, got min_mean {e.min_mean}, "
+                            f"max_mean {e.max_mean}")
+        if self.near_duplicates is not None:
+            _check_range(self.near_duplicates.phash_hamming, "filters.near_duplicates.phash_hamming", 0, 32, problems)
+        if self.caption is not None:
+            _check_range(self.caption.min_words, "filters.caption.min_words", 1, 1000, problems)
+        _check_range(self.max_frames_tried, "filters.max_frames_tried", 1, 10**6, problems)
+
+
+@dataclass(kw_only=True)
 class DataRecipe:
     name: str  # names the manifest
     sources: list[SourceConfig]
@@ -129,6 +182,7 @@ class DataRecipe:
     caption_template: str = "{embodiment} {text}"  # fields: embodiment, text, source, clip_id
     clips_per_shard: int = 256  # ~1000 rows / ~20 MB per shard at the defaults
     clip_timeout_s: float = 300.0  # a clip taking longer is killed and recorded as failed
+    filters: Filters = field(default_factory=Filters)  # quality filters and near-duplicate removal (off)
 
     def to_dict(self) -> dict[str, Any]:
         def clean(obj: Any) -> Any:
@@ -220,6 +274,10 @@ def parse_recipe(data: Any, origin: str, base_dir: Path, check_paths: bool = Tru
             problems.append(f"clip_timeout_s: must be > 0, got {recipe.clip_timeout_s}")
         if isinstance(recipe.caption_template, str):
             _check_template(recipe.caption_template, "caption_template", problems)
+        if isinstance(recipe.filters, Filters):
+            recipe.filters.check(problems)
+        else:
+            recipe.filters = Filters()  # `filters:` given empty, or already reported
         if isinstance(recipe.name, str) and not re.fullmatch(r"[A-Za-z0-9_.-]+", recipe.name):
             problems.append(f"name: use letters, digits, '_', '.', '-' only, got {recipe.name!r}")
     if problems:

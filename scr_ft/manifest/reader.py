@@ -29,13 +29,15 @@ class Manifest:
         except json.JSONDecodeError as e:
             raise ManifestError(f"{where}/{schema.SUMMARY_FILE}: not valid JSON ({e})") from e
         version = self.summary.get("format_version")
-        if version != schema.FORMAT_VERSION:
+        if version not in schema.READABLE_VERSIONS:
             raise ManifestError(f"{where}/{schema.SUMMARY_FILE}: format_version {version!r}, "
-                                f"this scr-ft reads {schema.FORMAT_VERSION}")
+                                f"this scr-ft reads {', '.join(map(str, schema.READABLE_VERSIONS))}")
+        self.format_version: int = version
         try:
             self._shards = [s["file"] for s in self.summary["shards"]]
             self._errors = [s["errors_file"] for s in self.summary["shards"]]
-            for rel in self._shards + self._errors:
+            self._rejected = [s["rejected_file"] for s in self.summary["shards"] if s.get("rejected_file")]
+            for rel in self._shards + self._errors + self._rejected:
                 self.folder.path(rel)  # refuses absolute paths and `..`
         except (KeyError, TypeError) as e:
             raise ManifestError(f"{where}/{schema.SUMMARY_FILE}: malformed shard list ({e})") from e
@@ -53,11 +55,17 @@ class Manifest:
         return self.num_rows
 
     def read_shard(self, i: int, columns: list[str] | None = None) -> pa.Table:
+        """One shard's rows; a version-1 shard gets the version-2 columns as nulls."""
         rel = self._shards[i]
+        old = self.format_version == 1
+        file_columns = [c for c in columns if c not in schema.QUALITY_COLUMNS] if (old and columns) else columns
         try:
-            table = self.folder.read_parquet(rel, columns)
+            table = self.folder.read_parquet(rel, file_columns)
         except (OSError, pa.ArrowException) as e:
             raise ManifestError(f"{self.folder.uri(rel)}: cannot read shard ({e})") from e
+        if old:
+            table = schema.upgrade_table(table)
+            table = table.select(columns) if columns else table
         missing = set(columns or schema.ROW_SCHEMA.names) - set(table.column_names)
         if missing:
             raise ManifestError(f"{self.folder.uri(rel)}: missing columns {sorted(missing)}")
@@ -72,6 +80,15 @@ class Manifest:
     def rows(self, columns: list[str] | None = None) -> Iterator[dict[str, Any]]:
         for i in range(len(self._shards)):
             yield from self.read_shard(i, columns).to_pylist()
+
+    def rejected(self) -> pa.Table:
+        """Thumbnails of the frames the recipe's filters rejected (a few per shard and filter)."""
+        tables = [self.folder.read_parquet(rel) for rel in self._rejected]
+        return pa.concat_tables(tables) if tables else schema.REJECTED_SCHEMA.empty_table()
+
+    def hf_features(self):
+        """`datasets.Features` for `datasets.load_dataset("parquet", ..., features=...)` (image: datasets.Image)."""
+        return schema.hf_features()
 
     def errors(self) -> pa.Table:
         tables = [self.folder.read_parquet(rel) for rel in self._errors]

@@ -1,12 +1,16 @@
-"""On-disk layout of a manifest folder (format version 1).
+"""On-disk layout of a manifest folder (format version 2; readers also take version 1).
 
     <out>/
       manifest.json               summary, written last: counts, failures by reason, shard list
       recipe.yaml                 the resolved recipe the build ran with
       shards/shard-00000.parquet  rows (ROW_SCHEMA): one row per sampled frame
       errors/shard-00000.parquet  one row per skipped or failed clip (ERROR_SCHEMA)
-      stats/shard-00000.json      per-shard counts; written after both parquet files, so its
+      rejected/shard-00000.parquet  thumbnails of frames the recipe's filters rejected (REJECTED_SCHEMA)
+      stats/shard-00000.json      per-shard counts; written after the parquet files, so its
                                   presence marks the shard complete (resume skips it)
+
+Version 2 added the quality columns (`phash`, `laplacian_var`, `mean_luma`), `duplicate_of` and
+the rejected/ folder; a version-1 shard reads with those columns null (`upgrade_table`).
 
 A shard holds the rows of a fixed, contiguous run of clips of the build plan, so its contents
 do not depend on the number of workers. Every file is written to a temporary name and renamed.
@@ -16,13 +20,15 @@ from __future__ import annotations
 
 import pyarrow as pa
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
 SUMMARY_FILE = "manifest.json"
 RECIPE_FILE = "recipe.yaml"
 SHARD_DIR = "shards"
 ERROR_DIR = "errors"
 STATS_DIR = "stats"
+REJECTED_DIR = "rejected"
 SHARD_PATTERN = "shard-{index:05d}.parquet"
 STATS_PATTERN = "shard-{index:05d}.json"
 
@@ -32,8 +38,7 @@ SOURCES = ("epic_kitchens_100", "ssv2", "bridge_v2", "lerobot", "mcap")
 # no such notion (EPIC-KITCHENS, SS-v2, Bridge raw); sources fill them through Clip.meta (see shard.py).
 PROVENANCE_COLUMNS = ("stream", "episode_index", "log_time_ns", "media_truncated")
 
-ROW_SCHEMA = pa.schema(
-    [
+_V1_FIELDS = [
         pa.field("sample_id", pa.string(), nullable=False),  # "<source>:<clip_id>:<frame_index>", stable
         pa.field("source", pa.string(), nullable=False),
         pa.field("clip_id", pa.string(), nullable=False),  # EPIC narration_id, SS-v2 id, Bridge traj path
@@ -53,9 +58,67 @@ ROW_SCHEMA = pa.schema(
         pa.field("episode_index", pa.int64(), nullable=True),  # LeRobot episode_index
         pa.field("log_time_ns", pa.int64(), nullable=True),  # MCAP message log time (ns, the file's clock)
         pa.field("media_truncated", pa.bool_(), nullable=True),  # MCAP: read from the readable part of a cut file
-    ],
-    metadata={"scr_ft_format_version": str(FORMAT_VERSION)},
+]
+# Version 2: measured on the stored frame (media/quality.py), so later filtering needs no decode.
+# Null only in rows written by code that does not measure (a version-1 shard, synthetic test rows).
+QUALITY_COLUMNS = ("phash", "laplacian_var", "mean_luma", "duplicate_of")
+_V2_FIELDS = [
+    pa.field("phash", pa.uint64(), nullable=True),  # imagehash phash, 64 bits (hex: f"{phash:016x}")
+    pa.field("laplacian_var", pa.float32(), nullable=True),  # sharpness: variance of the Laplacian (grey)
+    pa.field("mean_luma", pa.float32(), nullable=True),  # exposure: mean grey level 0-255
+    # sample_id of an earlier row within phash_hamming bits (near_duplicates scope source/dataset), else null
+    pa.field("duplicate_of", pa.string(), nullable=True),
+]
+
+
+V1_ROW_SCHEMA = pa.schema(_V1_FIELDS, metadata={"scr_ft_format_version": "1"})
+ROW_SCHEMA = pa.schema(_V1_FIELDS + _V2_FIELDS, metadata={"scr_ft_format_version": str(FORMAT_VERSION)})
+
+REJECTED_SCHEMA = pa.schema(
+    [
+        pa.field("source", pa.string(), nullable=False),
+        pa.field("clip_id", pa.string(), nullable=False),
+        pa.field("frame_index", pa.int64(), nullable=False),
+        pa.field("reason", pa.string(), nullable=False),  # the filter: blur | exposure | near_duplicates
+        pa.field("detail", pa.string(), nullable=False),  # the measured value against the threshold
+        pa.field("image", pa.binary(), nullable=False),  # JPEG thumbnail of the rejected frame
+    ]
 )
+
+
+# Hugging Face `datasets` names of the Arrow types above. `image` is declared datasets.Image; that
+# cannot live in the Parquet schema metadata: datasets applies metadata features only where the
+# Arrow type equals the feature's storage (struct<bytes, path> for Image), and `image` is plain
+# binary for every other reader. So the folder carries a dataset card (README.md) instead.
+_HF_DTYPES = {pa.string(): "string", pa.binary(): "binary", pa.int64(): "int64", pa.int32(): "int32",
+              pa.float64(): "float64", pa.float32(): "float32", pa.bool_(): "bool", pa.uint64(): "uint64"}
+CARD_FILE = "README.md"
+
+
+def hf_features():
+    """`datasets.Features` of a row, `image` as datasets.Image (JPEG bytes decode to PIL images)."""
+    import datasets
+
+    return datasets.Features({f.name: datasets.Image() if f.name == "image" else datasets.Value(_HF_DTYPES[f.type])
+                              for f in ROW_SCHEMA})
+
+
+def dataset_card(name: str, total_rows: int) -> str:
+    """README.md of a manifest folder: `datasets.load_dataset(folder)` reads its shards and features."""
+    feats = "\n".join(f"  - name: {f.name}\n    dtype: {'image' if f.name == 'image' else _HF_DTYPES[f.type]}"
+                       for f in ROW_SCHEMA)
+    return (f"---\nconfigs:\n- config_name: default\n  data_files:\n  - split: train\n    path: {SHARD_DIR}/*.parquet\n"
+            f"dataset_info:\n  features:\n{feats}\n---\n# {name}\n\nAn scr-ft manifest (format version "
+            f"{FORMAT_VERSION}), {total_rows} rows: one sampled video frame with its caption per row. Columns and "
+            f"files: scr-ft's manifests/README.md.\n")
+
+
+def upgrade_table(table: pa.Table) -> pa.Table:
+    """A version-1 shard's table with the version-2 columns appended as nulls."""
+    for f in _V2_FIELDS:
+        if f.name not in table.column_names:
+            table = table.append_column(f, pa.nulls(table.num_rows, f.type))
+    return table
 
 ERROR_SCHEMA = pa.schema(
     [

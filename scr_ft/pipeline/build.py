@@ -18,11 +18,11 @@ from typing import Any
 import yaml
 from tqdm import tqdm
 
-from ..config.recipe import DataRecipe
+from ..config.recipe import DataRecipe, parse_recipe
 from ..errors import ManifestError
 from ..io import Folder
 from ..manifest import schema
-from ..manifest.writer import BUILD_FILE, finalize, read_shard_stats
+from ..manifest.writer import BUILD_FILE, PostPass, finalize, read_shard_stats
 from ..sources import build_source
 from ..types import Clip
 from .shard import ShardTask
@@ -58,9 +58,9 @@ def _prepare_folder(out: Folder, overwrite: bool, resume: bool) -> None:
     if out.is_empty():
         return
     if overwrite:
-        for name in (schema.SHARD_DIR, schema.ERROR_DIR, schema.STATS_DIR):
+        for name in (schema.SHARD_DIR, schema.ERROR_DIR, schema.REJECTED_DIR, schema.STATS_DIR):
             out.delete_dir(name)
-        for name in (schema.SUMMARY_FILE, schema.RECIPE_FILE, BUILD_FILE):
+        for name in (schema.SUMMARY_FILE, schema.RECIPE_FILE, schema.CARD_FILE, BUILD_FILE):
             out.delete(name)
     elif not resume:
         state = "a finished manifest" if out.is_file(schema.SUMMARY_FILE) else "a partial build"
@@ -141,22 +141,48 @@ def build_dataset(
         log(f"{scope}done; when every job is done: scr-ft merge-manifests {out.location}")
         return None
     try:
-        return finalize(out)
+        return finalize(out, post_pass=_post_pass(recipe, log))
     except ManifestError as e:
         raise BuildError(str(e)) from e
 
 
+def _post_pass(recipe: DataRecipe, log=lambda msg: None) -> PostPass | None:
+    """The near-duplicate pass across clips, when the recipe asks for one (see dedup.py)."""
+    rule = recipe.filters.near_duplicates
+    if rule is None or rule.scope == "clip":
+        return None
+    from .dedup import mark_near_duplicates
+
+    def run(folder: Folder, all_stats: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        log(f"marking near duplicates (phash within {rule.phash_hamming} bits, scope {rule.scope}) ...")
+        return mark_near_duplicates(folder, all_stats, rule.phash_hamming, rule.scope)
+
+    return run
+
+
 def merge_manifests(out_dir: str | Path) -> dict[str, Any]:
-    """After sliced jobs: check every shard is present, complete and intact; write manifest.json."""
-    return finalize(Folder(out_dir), verify=True)
+    """After sliced jobs: check every shard is present, complete and intact; mark near duplicates
+    across shards if the recipe asks; write manifest.json."""
+    folder = Folder(out_dir)
+    post_pass = None
+    if folder.is_file(BUILD_FILE):
+        recipe_data = json.loads(folder.read_text(BUILD_FILE)).get("recipe")
+        if recipe_data:
+            post_pass = _post_pass(parse_recipe(recipe_data, f"{folder.location}/{BUILD_FILE}", base_dir=Path("."),
+                                                check_paths=False))
+    return finalize(folder, verify=True, post_pass=post_pass)
 
 
 def format_summary(summary: dict[str, Any]) -> str:
     lines = [f"{summary['name']}: {summary['total_rows']} rows in {len(summary['shards'])} shards"]
     for source, c in summary["per_source"].items():
         lines.append(f"  {source}: {c['rows']} rows from {c['clips_ok']}/{c['clips']} clips")
-        for kind in ("skipped", "failed"):
-            if c[kind]:
+        for kind in ("skipped", "failed", "rejected_frames"):
+            if c.get(kind):
                 reasons = ", ".join(f"{r}={n}" for r, n in sorted(c[kind].items()))
-                lines.append(f"    {kind}: {reasons}")
+                lines.append(f"    {kind.replace('_', ' ')}: {reasons}")
+        if c.get("replacement_frames"):
+            lines.append(f"    replacement frames: {c['replacement_frames']}")
+        if c.get("duplicate_rows"):
+            lines.append(f"    near-duplicate rows (duplicate_of set): {c['duplicate_rows']}")
     return "\n".join(lines)

@@ -11,10 +11,11 @@ from ..config.recipe import DataRecipe, SourceConfig
 from ..errors import ClipError, ClipSkipped
 from ..manifest.schema import PROVENANCE_COLUMNS
 from ..manifest.writer import write_shard
-from ..media import encode_jpeg, resize_center_crop
+from ..media import encode_jpeg
 from ..sampling import clip_rng, sample_positions
 from ..sources import Source, build_source
 from ..types import Clip
+from .filters import RejectLog, caption_rejection, select_frames
 
 
 @dataclass
@@ -25,21 +26,36 @@ class ShardTask:
     forced: dict[int, tuple[str, str]] = field(default_factory=dict)
 
 
-def clip_rows(recipe: DataRecipe, cfg: SourceConfig, source: Source, clip: Clip) -> list[dict[str, Any]]:
-    """Rows for one clip, or ClipError. Frame choice depends only on (seed, source, clip_id, length)."""
+def clip_rows(recipe: DataRecipe, cfg: SourceConfig, source: Source, clip: Clip,
+              rejected: RejectLog | None = None) -> list[dict[str, Any]]:
+    """Rows for one clip, or ClipError. Frame choice depends only on (seed, source, clip_id, length)
+    and, with recipe filters, on the frames' pixels (see pipeline/filters.py)."""
     k = recipe.frames_for(cfg)
+    skip = caption_rejection(recipe.filters, clip)
+    if skip is not None:
+        raise skip
     rng = clip_rng(recipe.seed, clip.source, clip.clip_id)
-    frames = source.read_frames(clip, lambda n: sample_positions(n, k, rng, recipe.window, recipe.short_clip))
+    # provenance: per clip in meta["provenance"], per frame in meta["frame_provenance"][position];
+    # a source sets them on each read, so replacement reads add to what the first read gave
+    frame_prov: dict[int, dict[str, Any]] = {}
+
+    def read(choose) -> list:
+        frames = source.read_frames(clip, choose)
+        frame_prov.update(clip.meta.get("frame_provenance", {}))
+        return frames
+
+    first = read(lambda n: sample_positions(n, k, rng, recipe.window, recipe.short_clip))
+    chosen = select_frames(recipe, k, clip, first, lambda positions: read(lambda n: positions), rejected)
     caption = recipe.template_for(cfg).format(
         embodiment=cfg.embodiment, text=clip.text, source=clip.source, clip_id=clip.clip_id
     ).strip()
     num_frames = int(clip.meta["num_frames"])  # set by the source once it has counted
-    # provenance: per clip in meta["provenance"], per frame in meta["frame_provenance"][position]
-    clip_prov, frame_prov = clip.meta.get("provenance", {}), clip.meta.get("frame_provenance", {})
+    clip_prov = clip.meta.get("provenance", {})
     rows = []
-    for frame in frames:
+    for cand in chosen:
+        frame, q = cand.frame, cand.quality
         prov = {**clip_prov, **frame_prov.get(frame.position, {})}
-        jpeg = encode_jpeg(resize_center_crop(frame.image_bgr, recipe.image_size), recipe.jpeg_quality)
+        jpeg = encode_jpeg(cand.image, recipe.jpeg_quality)
         rows.append({
             "sample_id": f"{clip.source}:{clip.clip_id}:{frame.frame_index}",
             "source": clip.source,
@@ -57,6 +73,10 @@ def clip_rows(recipe: DataRecipe, cfg: SourceConfig, source: Source, clip: Clip)
             "media_frame": frame.media_frame,
             "clip_num_frames": num_frames,
             **{name: prov.get(name) for name in PROVENANCE_COLUMNS},
+            "phash": q.phash,
+            "laplacian_var": q.laplacian_var,
+            "mean_luma": q.mean_luma,
+            "duplicate_of": None,  # set by the near-duplicate pass after the build (scope source/dataset)
         })
     return rows
 
@@ -75,7 +95,7 @@ def run_shard(
 ) -> dict[str, Any]:
     """Process every clip of a shard and write it; `on_clip(position)` is called before each clip."""
     sources = sources if sources is not None else {}
-    rows, errors = [], []
+    rows, errors, rejected = [], [], RejectLog()
     for pos, (src_index, clip) in enumerate(task.clips):
         if on_clip is not None:
             on_clip(pos)
@@ -89,11 +109,11 @@ def run_shard(
         if src_index not in sources:
             sources[src_index] = build_source(cfg)
         try:
-            rows.extend(clip_rows(recipe, cfg, sources[src_index], clip))
+            rows.extend(clip_rows(recipe, cfg, sources[src_index], clip, rejected))
         except ClipSkipped as e:
             errors.append(error_row(clip, "skipped", e.reason, e.detail))
         except ClipError as e:
             errors.append(error_row(clip, "failed", e.reason, e.detail))
         except Exception as e:  # noqa: BLE001 - one odd file must not end the build; counted, with its type
             errors.append(error_row(clip, "failed", "unexpected_error", f"{clip.media_path}: {type(e).__name__}: {e}"))
-    return write_shard(out_dir, task.index, rows, errors)
+    return write_shard(out_dir, task.index, rows, errors, rejected=rejected.thumbs, filter_counts=rejected.counts)

@@ -9,6 +9,10 @@ Rule (documented in the README):
   - Then k distinct positions uniformly at random without replacement, returned sorted.
 The generator is seeded from sha256 of "seed/source/clip_id", so the choice never depends on
 worker count, shard size, or order of processing.
+
+With recipe filters, a rejected frame is replaced by the next position of `replacement_order`:
+the window's other positions, shuffled by a second generator seeded from the same key plus
+"/replacements" (so the first choice is exactly the unfiltered one).
 """
 
 from __future__ import annotations
@@ -20,8 +24,9 @@ import numpy as np
 from ..errors import ClipSkipped
 
 
-def clip_rng(seed: int, source: str, clip_id: str) -> np.random.Generator:
-    digest = hashlib.sha256(f"{seed}/{source}/{clip_id}".encode()).digest()
+def clip_rng(seed: int, source: str, clip_id: str, salt: str = "") -> np.random.Generator:
+    key = f"{seed}/{source}/{clip_id}" + (f"/{salt}" if salt else "")
+    digest = hashlib.sha256(key.encode()).digest()
     return np.random.default_rng(int.from_bytes(digest[:8], "little"))
 
 
@@ -58,3 +63,10 @@ def sample_positions(
     if n <= k:
         return list(range(lo, hi))
     return sorted(int(lo + p) for p in rng.choice(n, size=k, replace=False))
+
+
+def replacement_order(bounds: tuple[int, int], chosen: list[int], rng: np.random.Generator) -> list[int]:
+    """The window's positions not in `chosen`, in the seeded order replacements are taken."""
+    taken = set(chosen)
+    rest = np.array([p for p in range(*bounds) if p not in taken], dtype=np.int64)
+    return [int(p) for p in rng.permutation(rest)]
