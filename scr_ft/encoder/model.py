@@ -101,6 +101,17 @@ class SCREncoder(nn.Module):
         self._text_cache: dict[tuple, torch.Tensor] = {}
         self._fixed_noise: dict[tuple, torch.Tensor] = {}
         self._random = torch.Generator().manual_seed(config.seed)
+        # A policy that trains only its compression layer saves only that: the frozen SD parts
+        # (~1 GB for SD-1.5) come from the export, not from each policy checkpoint.
+        self._register_state_dict_hook(_drop_frozen_parts)
+        self._register_load_state_dict_pre_hook(_keep_frozen_parts, with_module=True)
+
+    _SD_PARTS = ("unet", "vae", "text_encoder")
+
+    def frozen_parts(self) -> list[str]:
+        """The SD parts with no trainable parameter: left out of state_dict, kept on load_state_dict."""
+        return [name for name in self._SD_PARTS
+                if not any(p.requires_grad for p in getattr(self, name).parameters())]
 
     # ------------------------------------------------------------------------------------------
     @classmethod
@@ -329,6 +340,22 @@ class SCREncoder(nn.Module):
         else:
             maps = tokens[:, :0]
         return AttentionMaps(words=words, maps=maps, tokens=tokens)
+
+
+def _drop_frozen_parts(module: SCREncoder, state_dict: dict, prefix: str, local_metadata: Any) -> None:
+    for part in module.frozen_parts():
+        for key in [k for k in state_dict if k.startswith(f"{prefix}{part}.")]:
+            del state_dict[key]
+
+
+def _keep_frozen_parts(module: SCREncoder, state_dict: dict, prefix: str, local_metadata: Any, strict: bool,
+                       missing_keys: list, unexpected_keys: list, error_msgs: list) -> None:
+    """A state dict saved without the frozen parts loads strictly: those keep their loaded weights."""
+    for part in module.frozen_parts():
+        full = f"{prefix}{part}."
+        if not any(k.startswith(full) for k in state_dict):
+            for key, value in getattr(module, part).state_dict().items():
+                state_dict[full + key] = value
 
 
 def _hub_file_folder(repo_id: str) -> str | None:
