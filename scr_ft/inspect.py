@@ -37,9 +37,9 @@ def inspect_manifest(root: str | Path, out_dir: str | Path | None = None, sample
     out = Path(out_dir) if out_dir else Path(root) / "inspect"
     out.mkdir(parents=True, exist_ok=True)
     s = manifest.summary
-    lines = [f"manifest {root}: {s['name']}, format v{s['format_version']}, {s['total_rows']} rows, "
-             f"{len(s['shards'])} shards, {s['image_size']} px, {s['frames_per_clip']} frames/clip "
-             f"({s['window']}), seed {s['seed']}"]
+    lines = [(f"manifest {root}: {s['name']}, format v{s['format_version']}, {s['total_rows']} rows, "
+              f"{len(s['shards'])} shards, {s['image_size']} px, {s['frames_per_clip']} frames/clip "
+              f"({s['window']}), seed {s['seed']}")]
     lines.append(f"{'source':<20}{'clips':>9}{'ok':>9}{'rows':>10}  skipped / failed (by reason)")
     for source, c in s["per_source"].items():
         reasons = "; ".join(f"{kind} {r}={n}" for kind in ("skipped", "failed") for r, n in sorted(c[kind].items()))

@@ -139,7 +139,10 @@ class Folder:
 
     def write_parquet_atomic(self, rel: str, table: pa.Table, row_group_size: int = 256) -> None:
         sink = pa.BufferOutputStream()
-        pq.write_table(table, sink, row_group_size=row_group_size, compression="zstd")
+        if table.num_rows:
+            pq.write_table(table, sink, row_group_size=row_group_size, compression="zstd")
+        else:  # no row group at all: readers that size batches by the first row group (datasets) skip it
+            pq.ParquetWriter(sink, table.schema, compression="zstd").close()
         self.write_bytes_atomic(rel, sink.getvalue().to_pybytes())
 
     def read_parquet(self, rel: str, columns: list[str] | None = None) -> pa.Table:

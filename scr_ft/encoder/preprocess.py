@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -16,7 +17,7 @@ import torch.nn.functional as F
 def _as_float_nchw(images: Any) -> torch.Tensor:
     if isinstance(images, (list, tuple)):
         raise TypeError("images: pass one array/tensor [B,H,W,3] uint8 or [B,3,H,W] float, not a list")
-    t = images if isinstance(images, torch.Tensor) else torch.from_numpy(__import__("numpy").asarray(images))
+    t = images if isinstance(images, torch.Tensor) else torch.from_numpy(np.asarray(images))
     if t.dtype == torch.uint8:
         if t.ndim == 3:
             t = t[None]
