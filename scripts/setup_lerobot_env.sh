@@ -15,7 +15,7 @@ ENV=${LEROBOT_ENV:-.venv-lerobot}  # where the environment goes
 "$ENV/bin/python" -m pip install -q --upgrade pip
 "$ENV/bin/python" -m pip install -q "${LEROBOT_SPEC:-lerobot==0.4.4}"
 # scr-ft itself, from this checkout, without its own dependency resolution (its train extra would
-# fight lerobot's pins); the data stage needs only these, all already satisfied by lerobot's set.
-"$ENV/bin/python" -m pip install -q numpy pyarrow pyyaml tqdm opencv-python-headless
+# fight lerobot's pins); the data stage needs only these (imagehash: the rows' perceptual hash).
+"$ENV/bin/python" -m pip install -q numpy pyarrow pyyaml tqdm opencv-python-headless imagehash
 "$ENV/bin/python" -m pip install -q --no-deps -e .
 "$ENV/bin/python" -c "import lerobot, scr_ft.sources.lerobot; print('lerobot', lerobot.__version__, 'ready in $ENV')"
