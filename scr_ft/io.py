@@ -138,12 +138,7 @@ class Folder:
         self.write_bytes_atomic(rel, (json.dumps(obj, indent=2) + "\n").encode())
 
     def write_parquet_atomic(self, rel: str, table: pa.Table, row_group_size: int = 256) -> None:
-        sink = pa.BufferOutputStream()
-        if table.num_rows:
-            pq.write_table(table, sink, row_group_size=row_group_size, compression="zstd")
-        else:  # no row group at all: readers that size batches by the first row group (datasets) skip it
-            pq.ParquetWriter(sink, table.schema, compression="zstd").close()
-        self.write_bytes_atomic(rel, sink.getvalue().to_pybytes())
+        self.write_bytes_atomic(rel, parquet_bytes(table, row_group_size))
 
     def read_parquet(self, rel: str, columns: list[str] | None = None) -> pa.Table:
         return pq.read_table(self.path(rel), columns=columns, filesystem=self.fs)
@@ -163,6 +158,16 @@ class Folder:
     def delete_dir(self, rel: str) -> None:
         if self.exists(rel):
             self.fs.delete_dir(self.path(rel))
+
+
+def parquet_bytes(table: pa.Table, row_group_size: int = 256) -> bytes:
+    """The bytes every manifest Parquet file is written as (zstd)."""
+    sink = pa.BufferOutputStream()
+    if table.num_rows:
+        pq.write_table(table, sink, row_group_size=row_group_size, compression="zstd")
+    else:  # no row group at all: readers that size batches by the first row group (datasets) skip it
+        pq.ParquetWriter(sink, table.schema, compression="zstd").close()
+    return sink.getvalue().to_pybytes()
 
 
 def _filesystem(location: str) -> tuple[pafs.FileSystem, str]:

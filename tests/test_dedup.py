@@ -120,3 +120,23 @@ def test_inspect_draws_duplicates_beside_their_originals(reference, tmp_path, ca
     assert main(["inspect", str(path), "--rejected", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "near-duplicate rows" in out and (tmp_path / "rejected.png").is_file()
+
+
+def test_an_interrupted_pass_is_finished_by_the_next_merge(reference, tmp_path):
+    import json
+    import shutil
+
+    summary, marks, path = reference
+    out = tmp_path / "m"
+    shutil.copytree(path, out)
+    # the state a kill leaves between rewriting a shard and its stats: stats hold the old hash
+    index = next(s["index"] for s in summary["shards"] if s["rows"])
+    stats_file = out / "stats" / f"shard-{index:05d}.json"
+    stats = json.loads(stats_file.read_text())
+    new_sha, stats["sha256"] = stats["sha256"], "0" * 64
+    stats_file.write_text(json.dumps(stats))
+    (out / "dedup.json").write_text(json.dumps({"pending": {str(index): new_sha}}))
+    (out / "manifest.json").unlink()
+    merged = merge_manifests(out)
+    assert [s["sha256"] for s in merged["shards"]] == [s["sha256"] for s in summary["shards"]]
+    assert not (out / "dedup.json").exists() and Manifest(out).verify() == [] and _marks(out) == marks

@@ -18,6 +18,15 @@ from ..io import Folder
 from . import schema
 
 BUILD_FILE = "build.json"  # written before any shard: the plan they belong to, and the summary's info
+# While the near-duplicate pass rewrites shards: {"pending": {shard index: sha256 of the new file}}
+PENDING_FILE = "dedup.json"
+
+
+def pending_hashes(folder: Folder) -> dict[int, str]:
+    """Shard hashes an interrupted near-duplicate pass may have left; verification accepts them."""
+    if not folder.is_file(PENDING_FILE):
+        return {}
+    return {int(k): v for k, v in json.loads(folder.read_text(PENDING_FILE)).get("pending", {}).items()}
 
 
 def write_shard(
@@ -130,13 +139,14 @@ def finalize(location: str | Folder, num_shards: int | None = None, info: dict[s
         raise ManifestError(f"{folder.location}: no {BUILD_FILE}: not a manifest build folder")
     build = json.loads(folder.read_text(BUILD_FILE))
     all_stats, shards, per_source, missing, bad = [], [], {}, [], []
+    rewritten = pending_hashes(folder) if verify else {}
     for i in range(build["num_shards"]):
         stats = read_shard_stats(folder, i)
         if stats is None or not folder.is_file(stats["errors_file"]):
             missing.append(i)
             continue
         if verify:
-            if folder.sha256(stats["file"]) != stats["sha256"]:
+            if folder.sha256(stats["file"]) not in (stats["sha256"], rewritten.get(i)):
                 bad.append(f"{stats['file']}: sha256 differs from its stats")
             elif folder.parquet_rows(stats["file"]) != stats["rows"]:
                 bad.append(f"{stats['file']}: row count differs from its stats")

@@ -22,7 +22,7 @@ from ..config.recipe import DataRecipe, parse_recipe
 from ..errors import ManifestError
 from ..io import Folder
 from ..manifest import schema
-from ..manifest.writer import BUILD_FILE, PostPass, finalize, read_shard_stats
+from ..manifest.writer import BUILD_FILE, PENDING_FILE, PostPass, finalize, read_shard_stats
 from ..sources import build_source
 from ..types import Clip
 from .shard import ShardTask
@@ -60,7 +60,7 @@ def _prepare_folder(out: Folder, overwrite: bool, resume: bool) -> None:
     if overwrite:
         for name in (schema.SHARD_DIR, schema.ERROR_DIR, schema.REJECTED_DIR, schema.STATS_DIR):
             out.delete_dir(name)
-        for name in (schema.SUMMARY_FILE, schema.RECIPE_FILE, schema.CARD_FILE, BUILD_FILE):
+        for name in (schema.SUMMARY_FILE, schema.RECIPE_FILE, schema.CARD_FILE, PENDING_FILE, BUILD_FILE):
             out.delete(name)
     elif not resume:
         state = "a finished manifest" if out.is_file(schema.SUMMARY_FILE) else "a partial build"

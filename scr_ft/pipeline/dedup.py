@@ -11,16 +11,22 @@ pass runs where the summary is written: at the end of build-dataset, or in merge
 Lookup: each 64-bit hash is cut into phash_hamming + 1 bit blocks; two hashes within that many
 bits agree exactly on at least one block (pigeonhole), so only rows sharing a block are compared.
 Only rows kept so far are candidates: a duplicate never becomes the original of another.
+
+A shard is rewritten only when its marks change. Before each rewrite the new file's sha256 goes
+into `dedup.json`, so an interrupted pass is no corruption: verification accepts that hash, the
+next pass (which gives the same marks) brings the shard's stats up to date and removes the file.
 """
 
 from __future__ import annotations
 
+import hashlib
 from typing import Any
 
 import pyarrow as pa
 
-from ..io import Folder
+from ..io import Folder, parquet_bytes
 from ..manifest import schema
+from ..manifest.writer import PENDING_FILE, pending_hashes
 
 
 def _blocks(bits: int) -> list[tuple[int, int]]:
@@ -72,6 +78,7 @@ def mark_near_duplicates(folder: Folder, all_stats: list[dict[str, Any]], max_bi
         hashes += t.column("phash").to_pylist()
         spans.append((start, len(ids)))
     marks = find_near_duplicates(ids, sources, hashes, max_bits, per_source=scope == "source")
+    pending = pending_hashes(folder)
     out = []
     for stats, (lo, hi) in zip(all_stats, spans):
         mine = marks[lo:hi]
@@ -79,7 +86,12 @@ def mark_near_duplicates(folder: Folder, all_stats: list[dict[str, Any]], max_bi
         if table.column("duplicate_of").to_pylist() != mine:
             col = table.schema.get_field_index("duplicate_of")
             table = table.set_column(col, table.schema.field(col), pa.array(mine, pa.string()))
-            folder.write_parquet_atomic(stats["file"], table.replace_schema_metadata(schema.ROW_SCHEMA.metadata))
+            data = parquet_bytes(table.replace_schema_metadata(schema.ROW_SCHEMA.metadata))
+            pending[stats["index"]] = hashlib.sha256(data).hexdigest()
+            folder.write_json_atomic(PENDING_FILE, {"pending": {str(k): v for k, v in pending.items()}})
+            folder.write_bytes_atomic(stats["file"], data)
+            stats = {**stats, "sha256": pending[stats["index"]]}
+        elif stats["index"] in pending:  # rewritten by an interrupted pass, its stats maybe not
             stats = {**stats, "sha256": folder.sha256(stats["file"])}
         counts = {src: {**c, "duplicate_rows": 0} for src, c in stats["counts"].items()}
         for src, mark in zip(sources[lo:hi], mine):
@@ -89,4 +101,5 @@ def mark_near_duplicates(folder: Folder, all_stats: list[dict[str, Any]], max_bi
             stats = {**stats, "counts": counts}
             folder.write_json_atomic(f"{schema.STATS_DIR}/{schema.stats_name(stats['index'])}", stats)
         out.append(stats)
+    folder.delete(PENDING_FILE)
     return out
