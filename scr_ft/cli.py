@@ -203,13 +203,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from .errors import ManifestError, RecipeError
+    from .lock import LockHeld
     from .pipeline.build import BuildError
     from .sources import SourceError
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (RecipeError, ManifestError, BuildError, SourceError) as e:
+    except (RecipeError, ManifestError, BuildError, SourceError, LockHeld) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except ImportError as e:  # an optional extra is missing: the message names it

@@ -13,8 +13,15 @@ import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 
+def tmp_name(name: str) -> str:
+    """Temporary sibling name: host and pid say whose it is (see lock.remove_leftovers)."""
+    from .lock import HOST
+
+    return f".{name}.tmp-{HOST}-{os.getpid()}"
+
+
 def _tmp_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    return path.with_name(tmp_name(path.name))
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
@@ -129,7 +136,7 @@ class Folder:
             write_bytes_atomic(self.path(rel), data)
             return
         final = self.path(rel)
-        tmp = f"{final.rsplit('/', 1)[0]}/.{final.rsplit('/', 1)[-1]}.tmp-{os.getpid()}"
+        tmp = f"{final.rsplit('/', 1)[0]}/{tmp_name(final.rsplit('/', 1)[-1])}"
         with self.fs.open_output_stream(tmp) as f:
             f.write(data)
         self.fs.move(tmp, final)

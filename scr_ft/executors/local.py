@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..config.recipe import DataRecipe, parse_recipe
+from ..lock import die_with_parent
 from ..pipeline.shard import ShardTask, run_shard
 
 _POLL_S = 0.2
@@ -31,9 +32,11 @@ class ShardFailure:
 
 
 def _worker(recipe_data: dict, out_dir: str, tasks: mp.Queue, events: mp.Queue, wid: int) -> None:
+    die_with_parent()  # a killed build leaves no worker behind
     # The recipe crosses the process boundary as plain data, re-validated here (paths are absolute).
     recipe = parse_recipe(recipe_data, "<worker>", base_dir=None, check_paths=False)
     sources: dict = {}
+    events.put(("ready", wid, -1, None))  # the watchdog's clock starts now, not at spawn
     while (task := tasks.get()) is not None:
         try:
             stats = run_shard(recipe, out_dir, task, lambda pos: events.put(("clip", wid, task.index, pos)), sources)
@@ -85,9 +88,11 @@ class _Pool:
         self.events: mp.Queue = self.ctx.Queue()
         self.procs: dict[int, tuple[mp.Process, mp.Queue]] = {}
         self.busy: dict[int, tuple[ShardTask, int, float]] = {}  # wid -> (task, clip pos, last heard)
+        self.ready: set[int] = set()  # workers that finished starting: only they get shards
         self.heard: set[int] = set()  # workers that reached a clip: a death before that is not a clip's fault
         self.progress: dict[int, int] = {}  # shard -> clips counted by the progress bar
         self.next_wid = 0
+        self.start_failures = 0
 
     def _spawn(self) -> int:
         wid, self.next_wid = self.next_wid, self.next_wid + 1
@@ -99,6 +104,7 @@ class _Pool:
 
     def _replace(self, wid: int) -> None:
         proc, q = self.procs.pop(wid)
+        self.ready.discard(wid)
         if proc.is_alive():
             proc.kill()
         proc.join(5)
@@ -119,7 +125,7 @@ class _Pool:
             self._spawn()
         try:
             while pending or self.busy:
-                for wid in [w for w in self.procs if w not in self.busy]:
+                for wid in [w for w in self.procs if w not in self.busy and w in self.ready]:
                     if not pending:
                         break
                     task = pending.pop(0)
@@ -129,7 +135,9 @@ class _Pool:
                     kind, wid, index, payload = self.events.get(timeout=_POLL_S)
                 except queue.Empty:
                     kind = None
-                if kind is not None:
+                if kind == "ready":
+                    self.ready.add(wid)
+                elif kind is not None:
                     self.heard.add(wid)
                 if kind == "clip" and wid in self.busy:
                     task = self.busy[wid][0]
@@ -163,6 +171,14 @@ class _Pool:
     def _watch(self, pending: list[ShardTask], retries: dict[int, int], failures: list[ShardFailure]) -> None:
         """Replace hung or dead workers; their shard is redone with the culprit clip marked failed."""
         now = time.monotonic()
+        for wid in [w for w, (p, _) in self.procs.items() if w not in self.busy and not p.is_alive()]:
+            code = self.procs[wid][0].exitcode
+            self._replace(wid)  # died while starting: no shard was its fault
+            self.start_failures += 1
+            if self.start_failures > _SHARD_RETRIES + len(self.procs):
+                failures.extend(ShardFailure(t.index, f"worker processes exit while starting (exit code {code}; "
+                                                      "see the traceback above)") for t in pending)
+                pending.clear()
         for wid, (task, pos, heard) in list(self.busy.items()):
             proc = self.procs[wid][0]
             if not proc.is_alive() and wid not in self.heard:

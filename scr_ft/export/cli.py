@@ -21,6 +21,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     if not args.run or not args.out:
         print("error: scr-ft export RUN --out DIR (or scr-ft export --verify DIR)", file=sys.stderr)
         return 2
+    from ..lock import LockHeld
     from .export import ExportError, export_checkpoint
 
     try:
@@ -32,6 +33,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     except ExportError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_FAILED
+    except LockHeld as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(f"exported {res.checkpoint.name}/{res.unet_source} (step {res.step}) as {res.dtype} -> {res.out_dir}")
     print(f"  frozen parts copied unchanged from {res.base}: {len(res.copied)} files")
     print(f"  reload check passed (output change from the fp32 checkpoint due to the cast: "

@@ -63,15 +63,20 @@ def resolve_checkpoint(run: str | Path, checkpoint: int | None = None) -> tuple[
     Raises:
         ExportError: no complete checkpoint, or the asked step is not there.
     """
-    from ..train.checkpoint import STATE_FILE, list_checkpoints
+    from ..train.checkpoint import COMPLETE_FILE, STATE_FILE, checkpoint_problems, list_checkpoints
 
     run = Path(run)
-    if (run / STATE_FILE).is_file():  # a checkpoint folder itself
+    if not run.is_dir():
+        raise ExportError(f"{run}: no such run or checkpoint folder")
+    if (run / STATE_FILE).is_file() or (run / COMPLETE_FILE).is_file():  # a checkpoint folder itself
+        problems = checkpoint_problems(run)
+        if problems:
+            raise ExportError(f"{run} is not a complete checkpoint: {'; '.join(problems[:5])}")
         state = json.loads((run / STATE_FILE).read_text())
         return run.parent, run, int(state["step"])
     ckpts = list_checkpoints(run)
     if not ckpts:
-        raise ExportError(f"{run}: no complete checkpoint-<step>/ folder (with its trainer_state.json)")
+        raise ExportError(f"{run}: no complete checkpoint-<step>/ folder (with its {COMPLETE_FILE})")
     if checkpoint is None:
         step, path = ckpts[-1]
         return run, path, step
@@ -191,7 +196,27 @@ def check_reload(ckpt: Path, unet_source: str, exported: Path, dtype: torch.dtyp
     return (out_fp32 - out_new).abs().max().item()
 
 
-def export_checkpoint(run: str | Path, out: str | Path, *, checkpoint: int | None = None, ema: bool = False,
+def export_checkpoint(run: str | Path, out: str | Path, **options: Any) -> ExportResult:
+    """Write the export folder; see the module docstring for its layout and `_export` for options.
+
+    One export at a time writes OUT (a second gets LockHeld naming the first); the temporary and
+    set-aside folders of an export that was killed are cleaned up first, and an OUT that a kill
+    left set aside (between the two renames of --overwrite) is put back.
+    """
+    from ..lock import FolderLock, remove_leftovers
+
+    out = Path(out).absolute()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out.parent, f"export to {out}", name=f".{out.name}.export.lock"):
+        aside = sorted(out.parent.glob(f".{out.name}.old-*"))
+        if aside and not out.exists():
+            aside[-1].rename(out)
+            log.warning("restored %s from %s: the export replacing it was killed", out, aside[-1].name)
+        remove_leftovers(out.parent, all_dead=True, prefix=f".{out.name}.")
+        return _export(run, out, **options)
+
+
+def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, ema: bool = False,
                       dtype: str = "fp32", base: str | None = None, preset: str | None = None,
                       name: str | None = None, base_model_id: str | None = None, license: str | None = None,
                       probe_results: str | Path | None = None, overwrite: bool = False,
@@ -218,9 +243,9 @@ def export_checkpoint(run: str | Path, out: str | Path, *, checkpoint: int | Non
         ExportError: a bad argument, a missing part, or a failed reload check.
     """
     from ..encoder.config import DEFAULT_PRESET, PRESETS, write_encoder_file
+    from ..plots import draw_loss_png
     from ..train.config import PAPER_BASE_MODEL
     from ..train.metrics import METRICS_FILE, read_metrics
-    from ..plots import draw_loss_png
     from .card import DEFAULT_LICENSE, TEMPLATE, build_card
 
     if dtype not in DTYPES:
@@ -235,13 +260,22 @@ def export_checkpoint(run: str | Path, out: str | Path, *, checkpoint: int | Non
     if not template.is_file():
         raise ExportError(f"model card template {template} not found (pass --card-template)")
     run_dir, ckpt, step = resolve_checkpoint(run, checkpoint)
+    from ..train.checkpoint import checkpoint_problems
+
     unet_source = "unet_ema" if ema else "unet"
     if not (ckpt / unet_source / "config.json").is_file():
         hint = " (the run was trained without --ema)" if ema else ""
         raise ExportError(f"{ckpt}: no {unet_source}/ folder{hint}")
+    problems = checkpoint_problems(ckpt, hashes=True)  # every byte, before it is published
+    if problems:
+        raise ExportError(f"{ckpt} is damaged: {'; '.join(problems[:5])}")
     config, derived = _run_info(run_dir, ckpt)
     base = base or config.get("pretrained") or PAPER_BASE_MODEL
-    base_path = base_folder(base)
+    try:
+        base_path = base_folder(base)
+    except Exception as e:  # hub and validation errors come in many types: one readable message
+        raise ExportError(f"base model {base!r}: not a folder here ({Path.cwd()}) and not fetchable from the hub "
+                          f"({type(e).__name__}: {e}); pass --base with the model folder the run used") from e
     if base_model_id is None:
         base_model_id = base if not Path(base).exists() else PAPER_BASE_MODEL
         if Path(base).exists():

@@ -67,7 +67,16 @@ class Manifest:
         tables = [self.read_shard(i, columns) for i in range(len(self._shards))]
         if not tables:
             return schema.ROW_SCHEMA.empty_table().select(columns or schema.ROW_SCHEMA.names)
-        return pa.concat_tables(tables)
+        try:
+            return pa.concat_tables(tables)
+        except pa.ArrowInvalid as e:
+            first = tables[0].schema
+            for rel, t in zip(self._shards, tables):
+                if not t.schema.equals(first):
+                    diff = sorted({f"{f.name}: {f.type}" for f in t.schema} ^ {f"{f.name}: {f.type}" for f in first})
+                    raise ManifestError(f"{self.folder.uri(rel)}: its schema differs from {self._shards[0]}'s "
+                                        f"({'; '.join(diff[:6])}); rebuild it or the manifest") from e
+            raise ManifestError(f"{self.folder.location}: shards cannot be read together ({e})") from e
 
     def rows(self, columns: list[str] | None = None) -> Iterator[dict[str, Any]]:
         for i in range(len(self._shards)):

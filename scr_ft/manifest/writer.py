@@ -26,6 +26,7 @@ def write_shard(
     rows: list[dict[str, Any]],
     errors: list[dict[str, Any]],
     counts: dict[str, Any] | None = None,
+    attempt: int = 1,
 ) -> dict[str, Any]:
     """Write one shard's rows, its error rows, then its stats file (the completion marker)."""
     folder = location if isinstance(location, Folder) else Folder(location)
@@ -41,6 +42,7 @@ def write_shard(
         "sha256": folder.sha256(rel_shard),
         "failed": sum(1 for e in errors if e["status"] == "failed"),
         "counts": counts if counts is not None else count_rows(rows, errors),
+        "attempt": attempt,
     }
     folder.write_json_atomic(f"{schema.STATS_DIR}/{schema.stats_name(index)}", stats)
     return stats

@@ -9,8 +9,10 @@ shards j with j % num_jobs == shard_index and leaves the summary to `merge_manif
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -21,6 +23,7 @@ from tqdm import tqdm
 from ..config.recipe import DataRecipe
 from ..errors import ManifestError
 from ..io import Folder
+from ..lock import LOCK_FILE, FolderLock, leftover_owner, remove_leftovers
 from ..manifest import schema
 from ..manifest.writer import BUILD_FILE, finalize, read_shard_stats
 from ..sources import build_source
@@ -30,6 +33,51 @@ from .shard import ShardTask
 
 class BuildError(RuntimeError):
     pass
+
+
+# failures of the machine, not of the clip: `--resume` redoes a shard holding one, up to this many
+# attempts in all, after which they stay recorded as failures
+TRANSIENT_REASONS = ("worker_crashed", "timeout")
+MAX_SHARD_ATTEMPTS = 3
+
+
+def transient_failures(stats: dict[str, Any]) -> int:
+    return sum(n for c in stats.get("counts", {}).values() for r, n in c.get("failed", {}).items()
+               if r in TRANSIENT_REASONS)
+
+
+def _slice_lock_name(shard_index: int, num_jobs: int) -> str:
+    return f".scr-ft.slice-{shard_index}-of-{num_jobs}.lock"
+
+
+def _is_bookkeeping(name: str) -> bool:
+    """Lock files and temporary files of (dead) writers: not content of the folder."""
+    return name == LOCK_FILE or (name.startswith(".scr-ft.") and name.endswith(".lock")) \
+        or leftover_owner(name) is not None
+
+
+def _lock_build(out: Folder, sliced: bool, shard_index: int | None, num_jobs: int | None, what: str) -> list:
+    """Hold the folder for this build (local folders; object stores have no locks).
+
+    Returns the held locks; raises LockHeld naming the holder.
+    """
+    if not out.is_local:
+        print(f"warning: {out.location} is not a local folder: no lock keeps a second build out of it",
+              file=sys.stderr)
+        return []
+    held = [FolderLock(out.root, what, shared=sliced).acquire()]
+    try:
+        if sliced:
+            held.append(FolderLock(out.root, f"{what} (slice {shard_index} of {num_jobs})",
+                                   name=_slice_lock_name(shard_index, num_jobs)).acquire())
+    except BaseException:
+        for lock in held:
+            lock.release()
+        raise
+    # under the exclusive lock nobody else lives, so every temporary file is stale
+    for rel in ("", schema.SHARD_DIR, schema.ERROR_DIR, schema.STATS_DIR):
+        remove_leftovers(Path(out.root) / rel, all_dead=not sliced)
+    return held
 
 
 def plan_clips(recipe: DataRecipe) -> list[tuple[int, Clip]]:
@@ -55,8 +103,8 @@ def _plan_sha256(plan: list[tuple[int, Clip]]) -> str:
 
 
 def _prepare_folder(out: Folder, overwrite: bool, resume: bool) -> None:
-    if out.is_empty():
-        return
+    if not [n for n in out.list("") if not _is_bookkeeping(n)]:
+        return  # empty, or only a lock and the leftovers of a build killed before build.json
     if overwrite:
         for name in (schema.SHARD_DIR, schema.ERROR_DIR, schema.STATS_DIR):
             out.delete_dir(name)
@@ -69,6 +117,19 @@ def _prepare_folder(out: Folder, overwrite: bool, resume: bool) -> None:
     elif not out.is_file(BUILD_FILE):
         raise BuildError(f"{out.location} is not empty and has no {BUILD_FILE}: not a manifest folder, "
                          "refusing to write")
+
+
+def _write_build_info(out: Folder, recipe: DataRecipe, build_info: dict[str, Any]) -> None:
+    if out.is_file(BUILD_FILE):
+        previous = json.loads(out.read_text(BUILD_FILE))
+        for key in ("recipe_sha256", "plan_sha256"):
+            if previous.get(key) != build_info[key]:
+                what = "the recipe" if key == "recipe_sha256" else "the clip list (annotations or media changed)"
+                raise BuildError(f"{out.location}: {what} differs from the build being resumed; use --overwrite "
+                                 "to rebuild")
+    out.mkdir()
+    out.write_json_atomic(BUILD_FILE, build_info)
+    out.write_bytes_atomic(schema.RECIPE_FILE, yaml.safe_dump(recipe.to_dict(), sort_keys=False).encode())
 
 
 def build_dataset(
@@ -93,6 +154,21 @@ def build_dataset(
     sliced = shard_index is not None
     if sliced and not (num_jobs and 0 <= shard_index < num_jobs):
         raise BuildError(f"--shard-index {shard_index} must be in [0, --num-shards {num_jobs})")
+    created = not out.exists()
+    held = _lock_build(out, sliced, shard_index, num_jobs, "build-dataset")
+    try:
+        return _build_locked(recipe, out, workers, resume, overwrite, retry_failed, log, executor, ray_address,
+                             shard_index, num_jobs, progress)
+    finally:
+        if created and out.is_local and all(_is_bookkeeping(n) for n in out.list("")):
+            shutil.rmtree(out.root, ignore_errors=True)  # failed before writing anything: leave no folder
+        for lock in reversed(held):
+            lock.release()
+
+
+def _build_locked(recipe, out, workers, resume, overwrite, retry_failed, log, executor, ray_address,
+                  shard_index, num_jobs, progress):
+    sliced = shard_index is not None
     # jobs of one array share the folder: each may find the others' build.json
     _prepare_folder(out, overwrite and not sliced, resume or retry_failed or sliced)
 
@@ -106,23 +182,19 @@ def build_dataset(
         "seed": recipe.seed, "frames_per_clip": recipe.frames_per_clip, "window": recipe.window,
         "image_size": recipe.image_size,
     }
-    if out.is_file(BUILD_FILE):
-        previous = json.loads(out.read_text(BUILD_FILE))
-        for key in ("recipe_sha256", "plan_sha256"):
-            if previous.get(key) != build_info[key]:
-                what = "the recipe" if key == "recipe_sha256" else "the clip list (annotations or media changed)"
-                raise BuildError(f"{out.location}: {what} differs from the build being resumed; use --overwrite "
-                                 "to rebuild")
-    out.mkdir()
-    out.write_json_atomic(BUILD_FILE, build_info)
-    out.write_bytes_atomic(schema.RECIPE_FILE, yaml.safe_dump(recipe.to_dict(), sort_keys=False).encode())
-
+    # slices of one array start together: one at a time checks and writes build.json
+    setup = FolderLock(out.root, "build setup", name=".scr-ft.setup.lock", wait=True) if sliced and out.is_local \
+        else contextlib.nullcontext()
+    with setup:
+        _write_build_info(out, recipe, build_info)
     mine = [i for i in range(num_shards) if not sliced or i % num_jobs == shard_index]
     pending = []
     for i in mine:
         stats = read_shard_stats(out, i)
-        if stats is None or (retry_failed and stats["failed"] > 0):
-            pending.append(ShardTask(i, plan[i * per : (i + 1) * per]))
+        attempt = int(stats.get("attempt", 1)) + 1 if stats else 1
+        if stats is None or (retry_failed and stats["failed"] > 0) or \
+                (transient_failures(stats) and attempt <= MAX_SHARD_ATTEMPTS):
+            pending.append(ShardTask(i, plan[i * per : (i + 1) * per], attempt=attempt))
     scope = f"job {shard_index} of {num_jobs}: " if sliced else ""
     log(f"{len(plan)} clips in {num_shards} shards of {per}; {scope}{len(mine) - len(pending)} already complete, "
         f"{len(pending)} to build ({executor}, {workers} worker(s))")
@@ -141,14 +213,45 @@ def build_dataset(
         log(f"{scope}done; when every job is done: scr-ft merge-manifests {out.location}")
         return None
     try:
-        return finalize(out)
+        summary = finalize(out)
     except ManifestError as e:
         raise BuildError(str(e)) from e
+    check_usable(summary, out.location)
+    return summary
+
+
+def check_usable(summary: dict[str, Any], location: str) -> None:
+    """A build that yields no row at all is a failure, not an empty success.
+
+    Raises:
+        BuildError: naming why every clip was dropped.
+    """
+    if summary["total_rows"] > 0:
+        return
+    if not summary.get("num_clips"):
+        raise BuildError(f"{location}: the recipe's sources list no clip at all (empty annotations, or no "
+                         "media where the recipe points); nothing was built")
+    reasons: dict[str, int] = {}
+    for c in summary["per_source"].values():
+        for kind in ("skipped", "failed"):
+            for r, n in c[kind].items():
+                reasons[f"{kind} {r}"] = reasons.get(f"{kind} {r}", 0) + n
+    why = ", ".join(f"{r}={n}" for r, n in sorted(reasons.items()))
+    raise BuildError(f"{location}: all {summary['num_clips']} clips failed or were skipped ({why}); the manifest "
+                     f"has 0 rows. See why per clip: scr-ft inspect {location} (errors/)")
 
 
 def merge_manifests(out_dir: str | Path) -> dict[str, Any]:
     """After sliced jobs: check every shard is present, complete and intact; write manifest.json."""
-    return finalize(Folder(out_dir), verify=True)
+    out = Folder(out_dir)
+    held = _lock_build(out, False, None, None, "merge-manifests")
+    try:
+        summary = finalize(out, verify=True)
+    finally:
+        for lock in held:
+            lock.release()
+    check_usable(summary, out.location)
+    return summary
 
 
 def format_summary(summary: dict[str, Any]) -> str:

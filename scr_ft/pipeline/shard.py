@@ -23,6 +23,7 @@ class ShardTask:
     clips: list[tuple[int, Clip]]  # (index of the source in the recipe, clip)
     # clip position in the shard -> (reason, detail) decided by the executor (timeout, crash)
     forced: dict[int, tuple[str, str]] = field(default_factory=dict)
+    attempt: int = 1  # 1 + how many earlier builds wrote this shard (see TRANSIENT_REASONS)
 
 
 def clip_rows(recipe: DataRecipe, cfg: SourceConfig, source: Source, clip: Clip) -> list[dict[str, Any]]:
@@ -96,4 +97,4 @@ def run_shard(
             errors.append(error_row(clip, "failed", e.reason, e.detail))
         except Exception as e:  # noqa: BLE001 - one odd file must not end the build; counted, with its type
             errors.append(error_row(clip, "failed", "unexpected_error", f"{clip.media_path}: {type(e).__name__}: {e}"))
-    return write_shard(out_dir, task.index, rows, errors)
+    return write_shard(out_dir, task.index, rows, errors, attempt=task.attempt)

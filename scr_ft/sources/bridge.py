@@ -14,10 +14,11 @@ from collections.abc import Iterator
 from ..errors import ClipError
 from ..media import read_image_file
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source
+from .base import ChoosePositions, Source, SourceError
 
 BRIDGE_FPS = 5.0  # the raw release is recorded at 5 Hz
 _IMAGE = re.compile(r"im_(\d+)\.(?:jpg|jpeg|png)$", re.IGNORECASE)
+_CAMERA = re.compile(r"^images?_?\d+$")  # images0..images4 (raw release), image_3 (RLDS ports)
 
 
 class BridgeSource(Source):
@@ -25,13 +26,29 @@ class BridgeSource(Source):
 
     def list_clips(self) -> Iterator[Clip]:
         root, camera = self.cfg.media, self.cfg.camera
-        for dirpath, dirnames, _ in os.walk(root):
+        found, other_cameras = 0, set()
+        for dirpath, dirnames, filenames in os.walk(root):
             dirnames.sort()
             dirnames[:] = [d for d in dirnames if "lmdb" not in d]
-            if camera in dirnames and os.path.basename(dirpath).startswith("traj"):
+            if not os.path.basename(dirpath).startswith("traj"):
+                continue
+            cameras = [d for d in dirnames if _CAMERA.match(d)]
+            rel = os.path.relpath(dirpath, root)
+            if camera in dirnames:
                 dirnames.clear()  # a trajectory: do not descend into its image folders
-                rel = os.path.relpath(dirpath, root)
+                found += 1
                 yield self._clip(dirpath, rel)
+            elif cameras or "lang.txt" in filenames:  # a trajectory without this camera: say so
+                dirnames.clear()
+                other_cameras.update(cameras)
+                clip = Clip(self.kind, rel, f"{rel}/{camera}", "", {})
+                clip.reject = ("skipped", "missing_camera",
+                               f"{rel}: no {camera}/ (has {', '.join(cameras) or 'no camera folder'})")
+                yield clip
+        if not found:
+            have = ", ".join(sorted(other_cameras)) or "none"
+            raise SourceError(f"{root}: no trajectory has camera {camera!r} (camera folders found: {have}); "
+                              "set the source's camera:")
 
     def _clip(self, traj_dir: str, rel: str) -> Clip:
         clip = Clip(self.kind, rel, f"{rel}/{self.cfg.camera}", "", {})

@@ -68,7 +68,8 @@ class EpicKitchensSource(Source):
         return iter(clips)
 
     def _read_csv(self, path: str, keep: set[str] | None) -> list[Clip]:
-        with open(path, newline="", encoding="utf-8") as f:
+        # utf-8-sig: a CSV saved by Excel starts with a BOM that would glue onto `narration_id`
+        with open(path, newline="", encoding="utf-8-sig") as f:
             reader = csv.DictReader(f)
             header = reader.fieldnames or []
             missing = [c for c in COLUMNS if c not in header]
@@ -83,6 +84,8 @@ class EpicKitchensSource(Source):
                 if keep is not None and row["participant_id"] not in keep:
                     continue
                 clips.append(self._clip_from_row(row, f"{os.path.basename(path)}:{line}"))
+            if reader.line_num <= 1:
+                raise SourceError(f"{path}: the CSV has a header and no annotation rows")
             return clips
 
     def _clip_from_row(self, row: dict, where: str) -> Clip:

@@ -56,6 +56,32 @@ _COMPRESSED_FORMATS = ("jpeg", "jpg", "png", "webp")
 _MAGIC = ((b"\xff\xd8", "jpeg"), (b"\x89PNG", "png"), (b"RIFF", "webp"))
 
 
+# The standard ROS 2 definitions (concatenated with their dependencies, as rosbag2 writes them),
+# for recorders that leave a schema record's text empty.
+_ROS2_TIME = "builtin_interfaces/Time stamp\nstring frame_id\n" + "=" * 80 + \
+    "\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n"
+_ROS2_HEADER = "=" * 80 + "\nMSG: std_msgs/Header\n" + _ROS2_TIME
+ROS2_BUILTIN_DEFINITIONS = {
+    "sensor_msgs/msg/CompressedImage": "std_msgs/Header header\nstring format\nuint8[] data\n" + _ROS2_HEADER,
+    "sensor_msgs/msg/Image": "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\n"
+                             "uint8 is_bigendian\nuint32 step\nuint8[] data\n" + _ROS2_HEADER,
+    "std_msgs/msg/String": "string data\n",
+}
+
+
+def _with_builtin_definition(schema, channel):
+    """The schema, or for a ROS 2 schema with an empty definition, one holding the built-in text."""
+    if schema is None or schema.encoding != "ros2msg" or schema.data.strip():
+        return schema
+    name = _schema_key(schema, channel)[2]
+    if name not in ROS2_BUILTIN_DEFINITIONS:
+        raise ClipError("unsupported_encoding", f"schema {schema.name!r} has an empty definition and is not one of "
+                                                f"the built-in ROS 2 types ({', '.join(ROS2_BUILTIN_DEFINITIONS)})")
+    from mcap.records import Schema
+
+    return Schema(id=schema.id, name=name, encoding=schema.encoding, data=ROS2_BUILTIN_DEFINITIONS[name].encode())
+
+
 def _require_mcap() -> None:
     try:
         import mcap.reader  # noqa: F401
@@ -96,8 +122,13 @@ class _Decoders:
             return json.loads(data)
         fn = self._cache.get(channel.id)
         if fn is None:
+            schema = _with_builtin_definition(schema, channel)
             for factory in self._factories:
-                fn = factory.decoder_for(channel.message_encoding, schema)
+                try:
+                    fn = factory.decoder_for(channel.message_encoding, schema)
+                except Exception as e:  # a definition the decoder cannot parse: say so, not a traceback
+                    raise ClipError("unsupported_encoding", f"schema {_describe(_schema_key(schema, channel))}: "
+                                                            f"its definition does not parse ({type(e).__name__}: {e})") from e
                 if fn is not None:
                     break
             if fn is None:
@@ -328,12 +359,16 @@ class McapSource(Source):
                 raise ClipError("no_frames", f"{rel}: the recording holds no messages")
             width = round(cfg.window_s * 1e9)
             first, last = span
-            i, start = 0, first
+            i, start, kept = 0, first, 0
             while start <= last:
                 stop = start + width
                 if stop - 1 <= last or (last - start + 1) * 2 >= width:  # drop a tail shorter than half a window
+                    kept += 1
                     yield self._clip(rel, f"#w{i:04d}", text, start, stop)
                 i, start = i + 1, stop
+            if not kept:
+                raise ClipSkipped("too_short", f"{rel}: the recording spans {(last - first) / 1e9:.3g} s, less than "
+                                               f"half a window (window_s {cfg.window_s:g})")
 
     def _metadata_text(self, rec: _Recording, rel: str) -> str:
         name, _, key = self.cfg.text_metadata.partition("/")

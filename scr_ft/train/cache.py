@@ -49,12 +49,39 @@ def manifest_identity(manifest: Manifest) -> list[str]:
     return [s["sha256"] for s in manifest.summary["shards"]]
 
 
+def read_verified_shard(manifest: Manifest, index: int, columns: list[str]):
+    """Read a shard's bytes once, check them against manifest.json's sha256, then parse them.
+
+    Raises:
+        ManifestError: naming the shard whose bytes changed since the build.
+    """
+    import hashlib
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = Path(manifest.shard_paths[index])
+    data = path.read_bytes()
+    expected = manifest.summary["shards"][index]["sha256"]
+    if hashlib.sha256(data).hexdigest() != expected:
+        raise ManifestError(f"{path}: sha256 differs from manifest.json (the shard changed or is damaged); "
+                            "nothing was cached from it")
+    return pq.read_table(pa.BufferReader(data), columns=columns)
+
+
+def _shard_fingerprint(path: Path) -> str | None:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return (f.metadata() or {}).get("fingerprint")
+
+
 @torch.no_grad()
 def encode_shard(
     manifest: Manifest, index: int, frozen: Frozen, resolution: int, batch: int, device: torch.device
 ) -> dict[str, torch.Tensor]:
     """Encode one manifest shard: posterior mean/std per row, text states per unique caption."""
-    table = manifest.read_shard(index, list(TRAIN_COLUMNS))
+    table = read_verified_shard(manifest, index, list(TRAIN_COLUMNS))
     captions = table.column("caption").to_pylist()
     unique: dict[str, int] = {}
     caption_index = torch.tensor([unique.setdefault(c, len(unique)) for c in captions], dtype=torch.int64)
@@ -99,10 +126,16 @@ def build_cache(
 
     cache_dir = Path(cache_dir)
     cache_dir.mkdir(parents=True, exist_ok=True)
+    if (cache_dir / CACHE_FILE).is_file():
+        check_fingerprint(json.loads((cache_dir / CACHE_FILE).read_text()), fingerprint, cache_dir)
     written = 0
     for i in range(rank, len(manifest.shard_paths), world_size):
         path = cache_shard_path(cache_dir, i)
         if path.is_file():
+            if _shard_fingerprint(path) != fingerprint:  # a partial cache of another model
+                raise ManifestError(f"{path}: encoded with another VAE/text encoder (fingerprint "
+                                    f"{_shard_fingerprint(path)}, this model {fingerprint}); use another "
+                                    "--cache-dir or delete it")
             continue
         tensors = encode_shard(manifest, i, frozen, resolution, batch, device)
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
@@ -135,11 +168,21 @@ def finalize_cache(manifest: Manifest, cache_dir: str | Path, fingerprint: str, 
     return info
 
 
-def read_cache_info(cache_dir: str | Path, manifest: Manifest, resolution: int) -> dict[str, Any]:
-    """The cache's cache.json, checked against the manifest and resolution.
+def check_fingerprint(info: dict[str, Any], fingerprint: str, cache_dir: str | Path) -> None:
+    """Raises ManifestError when the cache was encoded by another VAE / text encoder / resolution."""
+    if info.get("fingerprint") != fingerprint:
+        raise ManifestError(f"{cache_dir}: built with another VAE/text encoder or resolution (fingerprint "
+                            f"{info.get('fingerprint')}, from {info.get('pretrained')}; this run's is {fingerprint}); "
+                            "use another --cache-dir or delete it")
+
+
+def read_cache_info(cache_dir: str | Path, manifest: Manifest, resolution: int,
+                    fingerprint: str | None = None) -> dict[str, Any]:
+    """The cache's cache.json, checked against the manifest, resolution and frozen models' fingerprint.
 
     Raises:
-        ManifestError: incomplete cache, or one built from other data or at another resolution.
+        ManifestError: incomplete cache, or one built from other data, at another resolution or
+            with another VAE / text encoder.
     """
     path = Path(cache_dir) / CACHE_FILE
     if not path.is_file():
@@ -151,6 +194,8 @@ def read_cache_info(cache_dir: str | Path, manifest: Manifest, resolution: int) 
         raise ManifestError(f"{path}: built from different manifest shards than {manifest.root}")
     if info["resolution"] != resolution:
         raise ManifestError(f"{path}: built at resolution {info['resolution']}, training asks for {resolution}")
+    if fingerprint is not None:
+        check_fingerprint(info, fingerprint, cache_dir)
     return info
 
 

@@ -10,11 +10,16 @@
       rng/rank_00000.json         Python `random` state of every rank, and the SHA-256 of the U-Net
                                   weights that rank holds (DDP replicas must agree)
       trainer_state.json          step, data position, batch plan, world size, per-rank weight
-                                  digests, resolved config; written last
+                                  digests, resolved config
+      COMPLETE.json               size and sha256 of every other file; written last
 
-Everything is written into `.checkpoint-<step>.tmp/` and renamed when every rank has finished,
-so a checkpoint folder either is complete or does not exist. Only rank 0 writes shared files;
-each rank writes only its own RNG files. No pickles are written or read.
+A checkpoint counts only when COMPLETE.json is there and every file it lists has its size. It
+is written into `.checkpoint-<step>.tmp/` and renamed when every rank has finished. Replacing a
+checkpoint of the same step renames the old one aside, renames the new one in, then deletes the
+old; pruning deletes the marker first. So a kill -9 at any moment leaves each checkpoint-<step>/
+complete or not counted, and never deletes the last complete one before its successor is in
+place. Only rank 0 writes shared files; each rank writes only its own RNG files. No pickles are
+written or read.
 """
 
 from __future__ import annotations
@@ -30,25 +35,60 @@ from typing import Any
 
 import torch
 
-from ..io import write_json_atomic
+from ..io import sha256_file, write_json_atomic
 from .errors import ReplicaMismatch
 
 log = logging.getLogger(__name__)
 
 CKPT_PREFIX = "checkpoint-"
 STATE_FILE = "trainer_state.json"
+COMPLETE_FILE = "COMPLETE.json"
 _CKPT_RE = re.compile(r"^checkpoint-(\d+)$")
 
 
+def write_complete_marker(ckpt: Path) -> None:
+    """List every file of the checkpoint with size and sha256; written last, atomically."""
+    files = {}
+    for p in sorted(ckpt.rglob("*")):
+        if p.is_file() and p.name != COMPLETE_FILE:
+            files[p.relative_to(ckpt).as_posix()] = {"size": p.stat().st_size, "sha256": sha256_file(p)}
+    write_json_atomic(ckpt / COMPLETE_FILE, {"files": files})
+
+
+def checkpoint_problems(ckpt: str | Path, hashes: bool = False) -> list[str]:
+    """Why `ckpt` is not a complete checkpoint (empty list: it is). Sizes always; sha256 with `hashes`."""
+    ckpt = Path(ckpt)
+    marker = ckpt / COMPLETE_FILE
+    if not marker.is_file():
+        return [f"no {COMPLETE_FILE} (the save or a prune was interrupted)"]
+    try:
+        files = json.loads(marker.read_text())["files"]
+    except (ValueError, KeyError, TypeError) as e:
+        return [f"{COMPLETE_FILE} is unreadable ({e})"]
+    problems = []
+    for rel, entry in files.items():
+        p = ckpt / rel
+        if not p.is_file():
+            problems.append(f"{rel} is missing")
+        elif p.stat().st_size != entry["size"]:
+            problems.append(f"{rel} has {p.stat().st_size} bytes, {COMPLETE_FILE} says {entry['size']}")
+        elif hashes and sha256_file(p) != entry["sha256"]:
+            problems.append(f"{rel}: sha256 differs from {COMPLETE_FILE}")
+    return problems
+
+
 def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
-    """Complete checkpoints in a run folder, oldest first."""
+    """Complete checkpoints in a run folder (marker present, every size right), oldest first."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         return []
     found = []
     for p in run_dir.iterdir():
         m = _CKPT_RE.match(p.name)
-        if m and (p / STATE_FILE).is_file():
+        if m and p.is_dir():
+            if checkpoint_problems(p):
+                log.info("not a complete checkpoint, ignored: %s (%s)", p, "; ".join(checkpoint_problems(p)[:3]))
+                continue
             found.append((int(m.group(1)), p))
     return sorted(found)
 
@@ -65,8 +105,9 @@ def resolve_resume(run_dir: str | Path, resume: str | None) -> Path | None:
         ckpts = list_checkpoints(run_dir)
         return ckpts[-1][1] if ckpts else None
     path = Path(resume).expanduser().resolve()
-    if not (path / STATE_FILE).is_file():
-        raise FileNotFoundError(f"--resume {resume}: {path} is not a complete checkpoint (no {STATE_FILE})")
+    problems = checkpoint_problems(path) if path.is_dir() else ["no such folder"]
+    if problems:
+        raise FileNotFoundError(f"--resume {resume}: {path} is not a complete checkpoint: {'; '.join(problems[:5])}")
     return path
 
 
@@ -145,27 +186,52 @@ class Checkpointer:
         if acc.is_main_process:
             write_json_atomic(tmp / STATE_FILE, {**state, "step": step, "world_size": world,
                                                  "unet_sha256": digests[0]})
+            write_complete_marker(tmp)
         acc.wait_for_everyone()
         if acc.is_main_process:
+            old = self.run_dir / f".{CKPT_PREFIX}{step}.old"
             if final.exists():  # the same step saved again (a run resumed from it): replace it
-                shutil.rmtree(final)
+                shutil.rmtree(old, ignore_errors=True)
+                final.rename(old)  # aside, not deleted: a kill now leaves it to be restored
             tmp.rename(final)
+            shutil.rmtree(old, ignore_errors=True)
             self._prune()
         acc.wait_for_everyone()
         return final
 
     def clean_partial(self) -> None:
-        """Remove half-written checkpoints left by a crash during a save (main process only)."""
-        if self.acc.is_main_process and self.run_dir.is_dir():
-            for p in self.run_dir.glob(f".{CKPT_PREFIX}*.tmp"):
+        """Undo what a kill during a save or prune left (main process only).
+
+        A checkpoint set aside for its replacement comes back when the replacement is not in
+        place; half-written `.tmp` folders and checkpoints whose prune began are removed.
+        """
+        if not (self.acc.is_main_process and self.run_dir.is_dir()):
+            return
+        for old in self.run_dir.glob(f".{CKPT_PREFIX}*.old"):
+            final = self.run_dir / old.name[1:-len(".old")]
+            if not checkpoint_problems(final):
+                shutil.rmtree(old, ignore_errors=True)
+            elif not checkpoint_problems(old):
+                shutil.rmtree(final, ignore_errors=True)
+                old.rename(final)
+                log.warning("restored %s: the save that was replacing it did not finish", final)
+        for p in self.run_dir.glob(f".{CKPT_PREFIX}*.tmp"):
+            shutil.rmtree(p, ignore_errors=True)
+            log.warning("removed the incomplete checkpoint %s", p)
+        for p in self.run_dir.glob(f"{CKPT_PREFIX}*"):
+            # legacy checkpoints (no marker, from before COMPLETE.json) keep their trainer_state.json
+            if _CKPT_RE.match(p.name) and p.is_dir() and not (p / COMPLETE_FILE).is_file() \
+                    and not (p / STATE_FILE).is_file():
                 shutil.rmtree(p, ignore_errors=True)
-                log.warning("removed the incomplete checkpoint %s", p)
+                log.warning("removed %s: its removal (pruning) was interrupted", p)
 
     def _prune(self) -> None:
         if self.total_limit is None:
             return
         ckpts = list_checkpoints(self.run_dir)
         for _, path in ckpts[: max(0, len(ckpts) - self.total_limit)]:
+            (path / COMPLETE_FILE).unlink()  # first: from here on it is not counted, whatever remains
+            (path / STATE_FILE).unlink(missing_ok=True)  # then clean_partial knows it for a half-pruned one
             shutil.rmtree(path, ignore_errors=True)
             log.info("removed old checkpoint %s (--checkpoints-total-limit %d)", path, self.total_limit)
 

@@ -62,6 +62,7 @@ def _setup_console_logging() -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from ..lock import LockHeld
     from .launch import run_train
 
     _setup_console_logging()
@@ -70,7 +71,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     except TrainingDiverged as e:
         print(f"scr-ft train: stopped: {e}", file=sys.stderr)
         return EXIT_DIVERGED
-    except (RecipeError, ManifestError, FileNotFoundError, LaunchError, ReplicaMismatch) as e:
+    except (RecipeError, ManifestError, FileNotFoundError, LaunchError, ReplicaMismatch, LockHeld) as e:
         print(f"scr-ft train: error: {e}", file=sys.stderr)
         return EXIT_USAGE
 

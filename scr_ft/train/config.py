@@ -87,16 +87,18 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], source: str = "config") -> TrainConfig:
-        """Build from a plain dict (YAML file, run.json); an unknown key is an error.
+        """Build from a plain dict (YAML file, run.json), typed by the mechanism recipes use.
 
         Raises:
-            RecipeError: unknown keys.
+            RecipeError: unknown keys or values of the wrong type, each named.
         """
-        known = set(cls.field_names())
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise RecipeError(source, [f"unknown key {k!r} (valid: {', '.join(sorted(known))})" for k in unknown])
-        return cls(**values)
+        from ..config.parse import from_dict
+
+        problems: list[str] = []
+        cfg = from_dict(cls, values, "", problems)
+        if problems:
+            raise RecipeError(source, problems)
+        return cfg
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> TrainConfig:
@@ -173,6 +175,12 @@ class TrainConfig:
 
     def world_size(self) -> int:
         return (self.gpus or 1) * self.nodes
+
+
+def resolve_pretrained(pretrained: str) -> str:
+    """A local model folder as an absolute path (a hub id is kept as it is)."""
+    path = Path(pretrained).expanduser()
+    return str(path.resolve()) if path.is_dir() else pretrained
 
 
 @dataclass(frozen=True)

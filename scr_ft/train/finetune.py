@@ -26,7 +26,7 @@ from ..io import write_json_atomic
 from .cache import build_cache, default_cache_dir, finalize_cache, read_cache_info
 from .checkpoint import Checkpointer, resolve_resume
 from .components import frozen_fingerprint, load_frozen, load_noise_scheduler, load_unet
-from .config import TrainConfig, plan_batch
+from .config import TrainConfig, plan_batch, resolve_pretrained
 from .data import TrainStream, make_loader
 from .ema import EMA
 from .errors import LaunchError, TrainingDiverged
@@ -83,6 +83,7 @@ def _resolve_precision(cfg: TrainConfig) -> str:
 class FinetuneRecipe:
     def __init__(self, cfg: TrainConfig):
         cfg.validate()
+        cfg.pretrained = resolve_pretrained(cfg.pretrained)  # run.json must name it from any folder
         self.cfg = cfg
         self.run_dir = Path(cfg.output_dir)
 
@@ -99,7 +100,11 @@ class FinetuneRecipe:
         self.plan = plan_batch(cfg, self.world, on_gpu=self.device.type == "cuda")
         self.weight_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.acc.mixed_precision,
                                                                                  torch.float32)
-        # 3. what we resume from (a full path is kept as given: never reduced to its basename)
+        # 3. what we resume from (a full path is kept as given: never reduced to its basename), once
+        # what a kill during the last save or prune left is undone
+        self.checkpointer = Checkpointer(self.run_dir, self.acc, cfg.checkpoints_total_limit)
+        self.checkpointer.clean_partial()
+        self.acc.wait_for_everyone()
         self.resume_path = resolve_resume(self.run_dir, cfg.resume)
         self.resume_state = Checkpointer.read_state(self.resume_path) if self.resume_path else None
         if cfg.resume and self.resume_path is None:
@@ -115,8 +120,6 @@ class FinetuneRecipe:
         self.optimizer = self._setup_optimizer()
         self.lr_scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lr_lambda(cfg))
         self.ema = EMA(self.unet, cfg.ema_decay) if cfg.ema else None
-        self.checkpointer = Checkpointer(self.run_dir, self.acc, cfg.checkpoints_total_limit)
-        self.checkpointer.clean_partial()
         if self.resume_path:
             self.checkpointer.load(self.resume_path, self.optimizer, self.lr_scheduler, self.ema, cfg.seed)
             self._warn_config_changes()
@@ -182,26 +185,25 @@ class FinetuneRecipe:
         cfg = self.cfg
         if not cfg.cache_latents:
             return load_frozen(cfg.pretrained, self.device).cast(self.weight_dtype), None
-        cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else None
-        if cache_dir is None or not (cache_dir / "cache.json").is_file():
-            frozen = load_frozen(cfg.pretrained, self.device)
-            fingerprint = frozen_fingerprint(frozen, cfg.resolution)
-            cache_dir = cache_dir or default_cache_dir(cfg.data, fingerprint)
-            if not (cache_dir / "cache.json").is_file():
-                # every rank encodes its own shards: no rank-0-only work while others wait
-                frozen.cast(self.weight_dtype)
-                build_cache(self.manifest, frozen, fingerprint, cache_dir, cfg.resolution, self.device,
-                            self.rank, self.world, batch=max(self.plan.micro_batch, 8))
-                self.acc.wait_for_everyone()
-                if self.acc.is_main_process:
-                    finalize_cache(self.manifest, cache_dir, fingerprint, cfg.resolution,
-                                   float(frozen.vae.config.scaling_factor), cfg.pretrained)
-                self.acc.wait_for_everyone()
-            del frozen
-            if torch.cuda.is_available():
-                torch.cuda.empty_cache()
+        # the frozen models are loaded even for an existing cache: their fingerprint must match it
+        frozen = load_frozen(cfg.pretrained, self.device)
+        fingerprint = frozen_fingerprint(frozen, cfg.resolution)
+        cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else default_cache_dir(cfg.data, fingerprint)
+        if not (cache_dir / "cache.json").is_file():
+            # every rank encodes its own shards: no rank-0-only work while others wait
+            frozen.cast(self.weight_dtype)
+            build_cache(self.manifest, frozen, fingerprint, cache_dir, cfg.resolution, self.device,
+                        self.rank, self.world, batch=max(self.plan.micro_batch, 8))
+            self.acc.wait_for_everyone()
+            if self.acc.is_main_process:
+                finalize_cache(self.manifest, cache_dir, fingerprint, cfg.resolution,
+                               float(frozen.vae.config.scaling_factor), cfg.pretrained)
+            self.acc.wait_for_everyone()
+        del frozen
+        if torch.cuda.is_available():
+            torch.cuda.empty_cache()
         self.cache_dir = cache_dir
-        return None, read_cache_info(cache_dir, self.manifest, cfg.resolution)
+        return None, read_cache_info(cache_dir, self.manifest, cfg.resolution, fingerprint)
 
     def _setup_loader(self):
         cfg, plan = self.cfg, self.plan

@@ -17,13 +17,18 @@ from pathlib import Path
 import torch
 
 from .components import check_pretrained
-from .config import TrainConfig
+from .config import TrainConfig, resolve_pretrained
 from .errors import LaunchError
 from .rows import open_training_manifest
 
 log = logging.getLogger("scr_ft.train")
 
 LAUNCH_CONFIG = ".launch/train.json"
+# set for the ranks `scr-ft train --gpus N` starts: their parent already holds the run's lock
+LOCK_HELD_ENV = "SCR_FT_RUN_LOCK_HELD"
+# torchrun, started so that it (and through its own parent-death setting, each rank) ends with us
+_TORCHRUN = ("import runpy, sys; from scr_ft.lock import die_with_parent; die_with_parent(); "
+             "sys.argv[0] = 'torchrun'; runpy.run_module('torch.distributed.run', run_name='__main__')")
 
 
 def launched_externally() -> bool:
@@ -84,13 +89,52 @@ def run_worker(cfg: TrainConfig) -> dict:
         recipe.cleanup()
 
 
+def verify_shards(manifest) -> None:
+    """Every shard's sha256 against manifest.json, before any training step reads it.
+
+    Raises:
+        ManifestError: naming the shard whose bytes changed.
+    """
+    from ..errors import ManifestError
+
+    problems = manifest.verify()
+    if problems:
+        raise ManifestError(f"--data {manifest.root}: " + "; ".join(problems[:5])
+                            + " (rebuild those shards: scr-ft build-dataset ... --resume after deleting them)")
+
+
+def _run_lock(cfg: TrainConfig):
+    """The run folder's lock, taken by the process that owns the run (global rank 0 or our launcher)."""
+    from contextlib import nullcontext
+
+    from ..lock import FolderLock
+
+    if os.environ.get(LOCK_HELD_ENV) == str(Path(cfg.output_dir).resolve()):
+        return nullcontext()
+    if launched_externally() and int(os.environ.get("RANK", "0")) != 0:
+        return nullcontext()
+    return FolderLock(cfg.output_dir, "train")
+
+
 def run_train(cfg: TrainConfig) -> int:
     """Entry point of `scr-ft train`: validate, then train here or start the processes."""
     cfg.validate()
+    cfg.pretrained = resolve_pretrained(cfg.pretrained)  # the ranks and run.json get the absolute path
     # cheap checks first, in the parent: nothing is spawned for a bad path or manifest
-    open_training_manifest(cfg.data)
+    manifest = open_training_manifest(cfg.data)
     check_pretrained(cfg.pretrained)
     check_tracker(cfg)
+    if launched_externally() and os.environ.get(LOCK_HELD_ENV):
+        from ..lock import die_with_parent
+
+        die_with_parent()  # a rank of ours: it ends when torchrun ends, even by kill -9
+    with _run_lock(cfg):
+        if not cfg.cache_latents:  # the latent cache verifies each shard as it encodes it
+            verify_shards(manifest)
+        return _start(cfg)
+
+
+def _start(cfg: TrainConfig) -> int:
     if launched_externally():
         if cfg.cpu:  # accelerate then joins the launcher's group on gloo instead of one CPU process
             os.environ.setdefault("ACCELERATE_USE_CPU", "1")
@@ -104,11 +148,12 @@ def run_train(cfg: TrainConfig) -> int:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(cfg.to_json())
     cmd = [
-        sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={cfg.gpus}",
+        sys.executable, "-c", _TORCHRUN, "--standalone", f"--nproc_per_node={cfg.gpus}",
         "-m", "scr_ft.train", "--from-config", str(path),
     ]
     env = dict(os.environ)
+    env[LOCK_HELD_ENV] = str(Path(cfg.output_dir).resolve())
     if cfg.cpu:
         env["ACCELERATE_USE_CPU"] = "1"  # with torchrun this gives real gloo DDP on CPU
-    log.info("starting %d processes: %s", cfg.gpus, " ".join(cmd))
+    log.info("starting %d processes: torchrun %s", cfg.gpus, " ".join(cmd[3:]))
     return subprocess.run(cmd, env=env, check=False).returncode

@@ -109,7 +109,7 @@ def test_validate_names_every_bad_key():
 def test_unknown_yaml_key(tmp_path):
     path = tmp_path / "r.yaml"
     path.write_text("max_steps: 10\nlearning_rte: 0.1\n")
-    with pytest.raises(RecipeError, match="unknown key 'learning_rte'"):
+    with pytest.raises(RecipeError, match="learning_rte: unknown key"):
         TrainConfig.from_yaml(path)
 
 
