@@ -65,8 +65,9 @@ class FolderLock:
     """
 
     def __init__(self, folder: str | os.PathLike, what: str, shared: bool = False, name: str = LOCK_FILE,
-                 wait: bool = False):
+                 wait: bool = False, remove_on_release: bool = False):
         self.folder = Path(folder)
+        self.remove_on_release = remove_on_release  # for a lock beside the folder it guards (export)
         self.wait = wait  # block until free (only for short critical sections)
         self.path = self.folder / name
         self.what = what
@@ -87,6 +88,9 @@ class FolderLock:
             holder = _describe(_read_info(self.path))
             raise LockHeld(f"{self.folder} is being written by {holder}; {self.what} needs it alone "
                            "(wait for it, stop it, or choose another folder)") from None
+        if self._replaced(fd):  # unlinked by a releasing holder between our open and flock: retry
+            os.close(fd)
+            return self.acquire()
         previous = _read_info(self.path)
         if previous and previous.get("pid") != os.getpid() and not self.shared:
             log.info("%s: taking over the lock of %s, which is no longer running", self.folder, _describe(previous))
@@ -98,9 +102,17 @@ class FolderLock:
             os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
         return self
 
+    def _replaced(self, fd: int) -> bool:
+        try:
+            return os.stat(self.path).st_ino != os.fstat(fd).st_ino
+        except FileNotFoundError:
+            return True
+
     def release(self) -> None:
         if self._fd is not None:
-            os.close(self._fd)  # closing drops the flock; the file stays (removing it would race)
+            if self.remove_on_release:
+                self.path.unlink(missing_ok=True)  # still held: a newcomer opens a fresh file
+            os.close(self._fd)  # closing drops the flock
             self._fd = None
 
     def __enter__(self) -> FolderLock:  # noqa: PYI034

@@ -19,7 +19,7 @@ from scr_ft.config import load_recipe
 from scr_ft.errors import RecipeError
 from scr_ft.manifest import Manifest
 from scr_ft.media import encode_jpeg
-from scr_ft.pipeline import build_dataset
+from scr_ft.pipeline import BuildError, build_dataset
 from scr_ft.sample_data import decode_index, make_frame
 from tests.conftest import write_recipe
 
@@ -137,9 +137,13 @@ def write_foxglove_protobuf(path: Path, n: int) -> list[int]:
 def _build(tmp: Path, sources: list[dict], name: str = "mcap", **top):
     recipe = load_recipe(write_recipe(tmp / f"{name}.yaml", {"name": name, "clips_per_shard": 4, **top,
                                                              "sources": sources}))
-    summary = build_dataset(recipe, tmp / name, workers=0, progress=False)
+    try:
+        summary = build_dataset(recipe, tmp / name, workers=0, progress=False)
+    except BuildError as e:  # every clip failed: the build says so, manifest.json and errors/ hold why
+        assert "clips failed or were skipped" in str(e)
+        summary = None
     m = Manifest(tmp / name)
-    return summary, list(m.rows()), m.errors().to_pylist()
+    return summary or m.summary, list(m.rows()), m.errors().to_pylist()
 
 
 def _decoded(row) -> int:

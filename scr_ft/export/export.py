@@ -207,7 +207,7 @@ def export_checkpoint(run: str | Path, out: str | Path, **options: Any) -> Expor
 
     out = Path(out).absolute()
     out.parent.mkdir(parents=True, exist_ok=True)
-    with FolderLock(out.parent, f"export to {out}", name=f".{out.name}.export.lock"):
+    with FolderLock(out.parent, f"export to {out}", name=f".{out.name}.export.lock", remove_on_release=True):
         aside = sorted(out.parent.glob(f".{out.name}.old-*"))
         if aside and not out.exists():
             aside[-1].rename(out)

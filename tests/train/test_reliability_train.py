@@ -190,7 +190,7 @@ def test_export_leftovers_are_removed_and_a_set_aside_export_restored(tmp_path, 
     (tmp_path / f".model.export-{dead}.tmp" / "big.safetensors").write_bytes(b"x" * 1000)
     out.rename(tmp_path / f".model.old-{dead}")  # killed between the two renames of --overwrite
     export_checkpoint(trained_run, out, checkpoint=2, overwrite=True)
-    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".model.")) == [".model.export.lock"]
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".model.")) == []
     assert "checkpoint-2" in (out / "README.md").read_text()
 
 

@@ -154,11 +154,12 @@ def test_options_ema_min_snr_offset_bf16_checkpointing(tmp_path, tiny_model, man
 
 
 def test_resume_path_is_kept_whole(tmp_path):
-    from scr_ft.train.checkpoint import STATE_FILE, resolve_resume
+    from scr_ft.train.checkpoint import STATE_FILE, resolve_resume, write_complete_marker
 
     ckpt = tmp_path / "elsewhere" / "checkpoint-7"
     ckpt.mkdir(parents=True)
     (ckpt / STATE_FILE).write_text("{}")
+    write_complete_marker(ckpt)
     assert resolve_resume(tmp_path / "run", str(ckpt)) == ckpt.resolve()
     assert resolve_resume(tmp_path / "run", "latest") is None  # nothing yet: start from step 0
     (tmp_path / "run" / ".checkpoint-9.tmp").mkdir(parents=True)  # an interrupted save is ignored
