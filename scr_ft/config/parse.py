@@ -120,7 +120,7 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
                     raise ValueError(f"override {item!r}: {'.'.join(parts[: i + 1])} is not an index of the list")
                 part = int(part)
             elif not isinstance(node, dict):
-                raise ValueError(f"override {item!r}: {'.'.join(parts[:i])} is not a mapping")
+                raise ValueError(f"override {item!r}: {'.'.join(parts[:i])} is not a mapping")  # noqa: TRY004
             if last:
                 node[part] = value
             else:

@@ -18,7 +18,7 @@ from ..media import VideoReader, decode_image, read_image_file
 from ..types import Clip, Frame
 from .base import ChoosePositions, Source, SourceError
 
-COLUMNS = (
+COLUMNS = (  # noqa: SIM905 - the CSV header as readable lines
     "narration_id participant_id video_id narration_timestamp start_timestamp stop_timestamp "
     "start_frame stop_frame narration verb verb_class noun noun_class all_nouns all_noun_classes"
 ).split()
@@ -35,7 +35,7 @@ class _TarFrames:
     def __init__(self, path: str):
         self.path = path
         try:
-            self.tar = tarfile.open(path)
+            self.tar = tarfile.open(path)  # noqa: SIM115 - kept open while the clip's frames are read
             self.members = {os.path.basename(m.name): m for m in self.tar.getmembers() if m.isfile()}
         except (tarfile.TarError, OSError, EOFError) as e:
             raise ClipError("unreadable_frames", f"{path}: {e}") from e
@@ -101,8 +101,8 @@ class EpicKitchensSource(Source):
             start, stop = int(row["start_frame"]), int(row["stop_frame"])
         except (TypeError, ValueError):
             clip.reject = ("failed", "malformed_row",
-                           f"{where}: start_frame/stop_frame {row.get('start_frame')!r}/{row.get('stop_frame')!r} "
-                           "are not integers")
+                           (f"{where}: start_frame/stop_frame {row.get('start_frame')!r}/{row.get('stop_frame')!r} "
+                            "are not integers"))
             return clip
         clip.meta.update(start_frame=start, stop_frame=stop)
         if not pid or not vid or not row.get("narration_id"):
