@@ -378,3 +378,26 @@ def test_an_unknown_ros2_type_with_an_empty_definition_names_the_cause():
     channel = Channel(id=1, topic="/cam", message_encoding="cdr", schema_id=1, metadata={})
     with pytest.raises(ClipError, match="acme_msgs/msg/Frame' has an empty definition"):
         _Decoders().decode(schema, channel, b"\x00\x01\x00\x00")
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads /proc to find the processes")
+def test_torchrun_and_its_ranks_die_with_scr_ft_train(tmp_path):
+    """The chain `scr-ft train --gpus N` starts: our process -> torchrun (through the wrapper) -> rank."""
+    from scr_ft.train.launch import _TORCHRUN
+
+    rank = tmp_path / "rank.py"
+    rank.write_text("import os, time\nfrom scr_ft.lock import die_with_parent\ndie_with_parent()\n"
+                    f"open({str(tmp_path / 'pid')!r} + os.environ['RANK'], 'w').write(str(os.getpid()))\n"
+                    "time.sleep(300)\n")
+    parent = (f"import subprocess, sys, time; subprocess.run([sys.executable, '-c', {_TORCHRUN!r}, '--standalone', "
+              f"'--nproc_per_node=1', {str(rank)!r}]); time.sleep(300)")
+    proc = subprocess.Popen([sys.executable, "-c", parent], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        assert _wait_for(lambda: (tmp_path / "pid0").is_file() and (tmp_path / "pid0").read_text(), timeout=120)
+        torchrun = _children(proc.pid)
+        rank_pid = int((tmp_path / "pid0").read_text())
+    finally:
+        proc.kill()  # kill -9 of `scr-ft train` only
+        proc.wait()
+    assert torchrun and _wait_for(lambda: not any(_alive(p) for p in [*torchrun, rank_pid]), timeout=30)

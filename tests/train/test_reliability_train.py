@@ -123,6 +123,7 @@ def test_kill_at_every_step_of_replacing_a_checkpoint_keeps_a_complete_one(tmp_p
         assert json.loads((steps[9] / "trainer_state.json").read_text())["seed"] in ((9, 10) if not done else (10,))
 
     kills = _sweep(tmp_path, tiny_model, kill_at, prepare, lambda run: _save(run, tiny_model, 9, seed=10), check)
+    print(f"replace: {kills} kill points, each recovered")
     assert kills >= 5  # every write, rename and delete of the save was a kill point
 
 
@@ -138,6 +139,7 @@ def test_kill_at_every_step_of_pruning_never_counts_a_partial_checkpoint(tmp_pat
 
     kills = _sweep(tmp_path, tiny_model, kill_at, prepare,
                    lambda run: _save(run, tiny_model, 9, seed=9, limit=2), check)
+    print(f"prune: {kills} kill points, each recovered")
     assert kills > 10  # including each file rmtree deletes while pruning checkpoint-3
 
 
