@@ -215,6 +215,7 @@ def _quiet_third_party() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     from .errors import ManifestError, RecipeError
+    from .lock import LockHeld
     from .pipeline.build import BuildError
     from .sources import SourceError
 
@@ -223,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         _quiet_third_party()
     try:
         return args.func(args)
-    except (RecipeError, ManifestError, BuildError, SourceError) as e:
+    except (RecipeError, ManifestError, BuildError, SourceError, LockHeld) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except ImportError as e:  # an optional extra is missing: the message names it

@@ -37,6 +37,7 @@ def write_shard(
     counts: dict[str, Any] | None = None,
     rejected: list[dict[str, Any]] | None = None,
     filter_counts: dict[str, dict[str, Any]] | None = None,
+    attempt: int = 1,
 ) -> dict[str, Any]:
     """Write one shard's rows, its error rows, its rejected-frame thumbnails, then its stats file
     (the completion marker). `filter_counts`: per source, `rejected_frames` by filter and
@@ -62,6 +63,7 @@ def write_shard(
         "sha256": folder.sha256(rel_shard),
         "failed": sum(1 for e in errors if e["status"] == "failed"),
         "counts": counts,
+        "attempt": attempt,
     }
     folder.write_json_atomic(f"{schema.STATS_DIR}/{schema.stats_name(index)}", stats)
     return stats
