@@ -160,6 +160,31 @@ def test_resume_recovers_a_good_clip_lost_to_a_hang(sample_copy, tmp_path):
     assert any(r["clip_id"].endswith("traj25") for r in Manifest(out).rows(["clip_id"]))
 
 
+def test_resume_recovers_a_good_clip_whose_worker_was_killed(sample_copy, tmp_path, monkeypatch):
+    traj = sample_copy / "bridge" / "raw" / Path(*TRAJS) / "traj25"
+    write_bridge_traj(traj, 12, "flip the pot")
+    (traj / "KILL_WORKER").touch()
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    # in worker processes: dying (as by the OOM killer) when listing that clip's images
+    (hook / "sitecustomize.py").write_text(
+        "import os\n_listdir = os.listdir\n"
+        "def listdir(path='.'):\n"
+        "    if os.path.exists(os.path.join(os.path.dirname(str(path)), 'KILL_WORKER')):\n"
+        "        os.kill(os.getpid(), 9)\n"
+        "    return _listdir(path)\n"
+        "os.listdir = listdir\n")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(hook), str(REPO), os.environ.get("PYTHONPATH", "")]))
+    recipe = load_recipe(_bridge_recipe(sample_copy, tmp_path))
+    out = tmp_path / "m"
+    first = build_dataset(recipe, out, workers=1, progress=False)
+    assert first["per_source"]["bridge_v2"]["failed"] == {"worker_crashed": 1}
+    (traj / "KILL_WORKER").unlink()  # the memory pressure is gone
+    summary = build_dataset(recipe, out, workers=1, resume=True, progress=False)
+    assert summary["per_source"]["bridge_v2"]["failed"] == {}
+    assert summary["per_source"]["bridge_v2"]["rows"] == first["per_source"]["bridge_v2"]["rows"] + 4
+
+
 def test_watchdog_clock_starts_when_the_worker_is_ready(sample_root, tmp_path, monkeypatch):
     slow = tmp_path / "slow_start"
     slow.mkdir()
