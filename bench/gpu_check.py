@@ -146,7 +146,8 @@ def part_a(args, device, dtype, peak, results, settings) -> dict[tuple[int, str]
     rates = {}
     for micro, variant in settings:
         torch.manual_seed(0)
-        unet = UNet2DConditionModel.from_config(cfg).to(device).train()
+        with device:  # initialise on the GPU: building 860 M parameters on the CPU takes seconds each time
+            unet = UNet2DConditionModel.from_config(cfg).train()
         if "channels_last" in variant:
             unet = unet.to(memory_format=torch.channels_last)
         opt = torch.optim.AdamW(unet.parameters(), lr=1e-4, fused=device.type == "cuda")
