@@ -222,3 +222,25 @@ def test_square_from_yuv_planes_matches_converting_the_whole_frame(tmp_path):
             assert fast.shape == slow.shape == (size, size, 3)
             assert np.abs(fast.astype(int) - slow.astype(int)).mean() < 3
             assert decode_index(fast) == 500 + i
+
+
+def test_a_later_clips_bad_frame_does_not_fail_the_clip_reading_ahead(epic_shard, monkeypatch):
+    source, entries = _planned_source(epic_shard, ["P01_01_0", "P01_01_1"])
+    video = source._shared_video(str(epic_shard / "EPIC-KITCHENS" / "P01" / "videos" / "P01_01.MP4"), "P01_01")
+    first = next(iter(entries))[0]
+    own = set(epic_kitchens._video_targets(first, entries[0][1], video.reader.fps))
+    ahead = min(t for t in video.pending if t not in own and t < max(own))
+    real = video.reader.frames_at
+
+    calls = []
+
+    def failing(indices):
+        calls.append(list(indices))
+        if ahead in indices:
+            raise ClipError("decode_failed", f"frame {ahead}")
+        return real(indices)
+
+    monkeypatch.setattr(video.reader, "frames_at", failing)
+    frames = source.read_frames(*entries[0])
+    assert source._video is video and len(calls) == 2 and ahead in calls[0] and ahead not in calls[1]
+    assert [decode_index(f.image_bgr) for f in frames] == [f.media_frame for f in frames]

@@ -80,7 +80,13 @@ class _SharedVideo:
             top = max(missing)
             ahead = sorted(t for t in self.pending if t <= top and t not in wanted and t not in self.cache)
             ahead = ahead[: max(0, _MAX_CACHED_FRAMES - len(self.cache))]
-            self.cache.update(self.reader.frames_at(sorted(missing | set(ahead))))
+            try:
+                self.cache.update(self.reader.frames_at(sorted(missing | set(ahead))))
+            except ClipError:
+                if not ahead:
+                    raise
+                # a later clip's frame failed: this clip's own frames decide its fate
+                self.cache.update(self.reader.frames_at(sorted(missing)))
         out = {t: self.cache[t] for t in wanted}
         for t in wanted:
             self.pending[t] -= 1
