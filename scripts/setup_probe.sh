@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# The Franka-Kitchen probe's extra on top of scripts/setup.sh: Mesa's EGL/OSMesa (offscreen MuJoCo
-# rendering without a GPU or display) and the simulator into the main .venv.
+# The probe's extra on top of scripts/setup.sh: Mesa's EGL/OSMesa (offscreen MuJoCo rendering without
+# a GPU or display) and both suites' simulators into the main .venv.
 #   bash scripts/setup_probe.sh            # then: MUJOCO_GL=egl (default) or osmesa
-# mujoco is held below 3.12: FrankaKitchen-v1 fails on 3.12+ (gymnasium-robotics' joint lookup).
+# mujoco: FrankaKitchen-v1 fails on 3.12+ (gymnasium-robotics' joint lookup) and runs on 3.3.0;
+# metaworld 3.1.1 pins mujoco==3.3.0, so both suites share mujoco 3.3.0.
 # torch is pinned on the command line so pip can never swap the installed build.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,6 +19,10 @@ else
 fi
 [ -x .venv/bin/python ] || bash scripts/setup.sh
 TORCH=$(.venv/bin/python -c "import torch; print(torch.__version__)")
-.venv/bin/python -m pip install -q gymnasium gymnasium-robotics "mujoco<3.12" "torch==${TORCH}"
+.venv/bin/python -m pip install -q "gymnasium>=1.1" gymnasium-robotics "metaworld==3.1.1" "mujoco>=3.3.0,<3.12" \
+  "torch==${TORCH}"
 MUJOCO_GL=egl .venv/bin/python -c "from scr_ft.probe.env import KitchenEnv; e = KitchenEnv('light_on', ('left',), 64); \
-e.reset(0); assert e.render('left').std() > 0; e.close(); print('probe extra ready: MuJoCo renders offscreen (EGL)')"
+e.reset(0); assert e.render('left').std() > 0; e.close(); \
+from scr_ft.probe.metaworld_env import MetaWorldEnv; m = MetaWorldEnv('drawer-open', ('top_cap2',), 64); \
+m.reset(0); assert m.render('top_cap2').std() > 0; m.close(); \
+print('probe extra ready: Franka-Kitchen and Meta-World render offscreen (EGL)')"

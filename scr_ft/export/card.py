@@ -108,12 +108,15 @@ def representation_section(encoder_doc: dict[str, Any], unet_config: dict[str, A
 def probe_section(results: Any) -> str:
     """A JSON object of metric -> value, or a list of row objects, as a table."""
     if results is None:
-        return ("No probe results yet: `scr-ft export ... --probe franka-kitchen` runs the probe, or re-export "
-                "with `--probe-results RESULTS.json`.")
+        return ("No probe results yet: `scr-ft export ... --probe metaworld,franka-kitchen` runs the probes, or "
+                "re-export with `--probe-results RESULTS.json`.")
     from ..probe.report import ProbeResult, results_markdown  # light: no simulator import
 
-    if ProbeResult.is_results_doc(results):  # a Franka-Kitchen probe results.json
+    if ProbeResult.is_results_doc(results):  # a probe results.json
         return results_markdown(ProbeResult.from_dict(results))
+    if isinstance(results, dict) and isinstance(results.get("probes"), list) \
+            and all(ProbeResult.is_results_doc(d) for d in results["probes"]):  # several suites
+        return "\n".join(results_markdown(ProbeResult.from_dict(d)) for d in results["probes"])
     if isinstance(results, dict) and all(not isinstance(v, (dict, list)) for v in results.values()):
         return _table(["metric", "value"], [[k, v] for k, v in results.items()])
     if isinstance(results, dict) and isinstance(results.get("results"), list):

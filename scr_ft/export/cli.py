@@ -44,15 +44,14 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def _probe_into_card(args: argparse.Namespace, out_dir) -> int:
     """Probe the fresh export, then export again with the results so the card (and checksums) hold them."""
-    from ..probe import probe_for_export
+    from ..probe import probes_for_export
     from .export import ExportError, export_checkpoint
 
     try:
-        result, table = probe_for_export(out_dir, spec=args.probe)
+        _, table, results = probes_for_export(out_dir, spec=args.probe)
     except (ValueError, ImportError) as e:
         print(f"error: --probe {args.probe}: {e}", file=sys.stderr)
         return 2
-    results = f"{result.out}/results.json"
     print(table)
     try:
         export_checkpoint(args.run, args.out, checkpoint=args.checkpoint, ema=args.ema, dtype=args.dtype,
@@ -113,9 +112,9 @@ def register(subparsers) -> None:
                                            "stable-diffusion-v1-5/stable-diffusion-v1-5)")
     p.add_argument("--license", help="model card license (default: creativeml-openrail-m, SD-1.5's)")
     p.add_argument("--probe-results", help="probe results JSON for the card (default: RUN/probe_results.json)")
-    p.add_argument("--probe", metavar="SUITE[,quick]",
-                   help="run the encoder probe on the export (franka-kitchen or franka-kitchen,quick; needs "
-                        "scr-ft[probe]) and put its table in the model card")
+    p.add_argument("--probe", metavar="SUITE[,SUITE][,quick]",
+                   help="run the encoder probes on the export (franka-kitchen, metaworld or both, e.g. "
+                        "metaworld,franka-kitchen,quick; needs scr-ft[probe]) and put their tables in the model card")
     p.add_argument("--card-template", help="model card template (default: the repo's MODEL_CARD.md)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out after the new one is checked")
     p.add_argument("--verify", metavar="DIR", help="only check DIR against its checksums.sha256 (exit 1 on a mismatch)")

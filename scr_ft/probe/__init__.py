@@ -1,24 +1,30 @@
-"""The Franka-Kitchen encoder probe: scripted demos, BC on frozen features, success rates.
+"""The encoder probe: scripted demos, BC on frozen features, success rates, on two suites
+(`SUITES`: Franka-Kitchen and Meta-World) behind one interface (`Suite`).
 
-Needs the `probe` extra (gymnasium, gymnasium-robotics, mujoco<3.12); every simulator import
-happens inside functions, so importing this package is cheap and works without it.
+Needs the `probe` extra (gymnasium, gymnasium-robotics, metaworld, mujoco 3.3.0-3.11); every
+simulator import happens inside functions, so importing this package is cheap and works without it.
 """
 
 from .config import ProbeConfig
 from .features import KINDS, EncoderSpec, FeatureEncoder
-from .hooks import ensure_proxy_demos, offline_action_error, probe_for_export
+from .hooks import ensure_proxy_demos, offline_action_error, probe_for_export, probes_for_export
 from .report import ProbeResult, results_markdown
 from .run import run_probe
+from .suites import SUITES, Suite, get_suite
 
 __all__ = [
     "KINDS",
+    "SUITES",
     "EncoderSpec",
     "FeatureEncoder",
     "ProbeConfig",
     "ProbeResult",
+    "Suite",
     "ensure_proxy_demos",
+    "get_suite",
     "offline_action_error",
     "probe_for_export",
+    "probes_for_export",
     "results_markdown",
     "run_probe",
 ]

@@ -28,12 +28,12 @@ def _reported(func):
 
 def cmd_probe(args: argparse.Namespace) -> int:
     from .config import ProbeConfig
-    from .env import require_sim
     from .features import EncoderSpec
     from .report import results_markdown
     from .run import run_probe
+    from .suites import get_suite
 
-    require_sim()
+    get_suite(args.suite).require_sim()
     overrides = {}
     for name in ("out", "demos_dir", "cache_dir", "device", "dtype"):
         if getattr(args, name):
@@ -52,8 +52,7 @@ def cmd_probe(args: argparse.Namespace) -> int:
         overrides["cameras"] = _csv(args.cameras)
     if args.seeds is not None:
         overrides["seeds"] = tuple(range(args.seeds))
-    cfg = ProbeConfig.quick(**overrides) if args.quick else ProbeConfig(suite=args.suite, **overrides)
-    cfg.suite = args.suite
+    cfg = ProbeConfig.for_suite(args.suite, quick=args.quick, **overrides)
     kinds = _csv(args.encoder)
     specs = [EncoderSpec(kind=k, path=args.model, preset=args.preset, unet=args.unet,
                          name=k if len(kinds) > 1 else (args.name or k)) for k in kinds]
@@ -70,20 +69,21 @@ def cmd_probe(args: argparse.Namespace) -> int:
 
 def cmd_probe_demos(args: argparse.Namespace) -> int:
     from .demos import DemoConfig, write_demos
-    from .env import require_sim
+    from .suites import get_suite
 
-    require_sim()
-    cfg = DemoConfig(per_task=args.per_task, image_size=args.image_size)
+    get_suite(args.suite).require_sim()
+    cfg = DemoConfig(suite=args.suite, per_task=args.per_task, image_size=args.image_size)
     if args.tasks:
         cfg.tasks = _csv(args.tasks)
     if args.cameras is not None:
         cfg.cameras = _csv(args.cameras)
+    cfg = cfg.resolve()
     summary = write_demos(args.out, cfg, progress=not args.quiet)
     print(f"demos: {args.out} ({', '.join(cfg.cameras) or 'no cameras'}, {cfg.image_size} px)")
     ok = True
     for task, t in summary["tasks"].items():
         if task in cfg.tasks:
-            print(f"  {task:12s} {t['episodes']:4d} kept  expert success {100 * t['expert_success_rate']:.1f}% "
+            print(f"  {task:20s} {t['episodes']:4d} kept  expert success {100 * t['expert_success_rate']:.1f}% "
                   f"({t['tried']} tried)  steps {min(t['steps'], default=0)}-{max(t['steps'], default=0)}")
             ok &= t["episodes"] >= cfg.per_task
     if not ok:
@@ -94,45 +94,52 @@ def cmd_probe_demos(args: argparse.Namespace) -> int:
 def register(subparsers) -> None:
     """Add `probe` and `probe-demos` to scr-ft's subcommands."""
     from .config import ProbeConfig
+    from .suites import SUITES
 
     defaults = ProbeConfig()
+    mw = ProbeConfig.for_suite("metaworld")
     helps = {f.name: f.metadata.get("help", "") for f in dataclasses.fields(ProbeConfig)}
+    suites = list(SUITES)
     p = subparsers.add_parser(
-        "probe", help="Franka-Kitchen probe: BC on frozen features of an encoder, success rates",
-        description="Judge an encoder by behaviour cloning on its frozen features in the MuJoCo Franka Kitchen "
-                    "(offline: scripted demos, rendered on CPU or GPU). Needs scr-ft[probe]. Defaults are the "
-                    "paper's protocol (hours on a GPU); --quick is a minutes-long CPU check.")
+        "probe", help="encoder probe (Franka-Kitchen, Meta-World): BC on frozen features, success rates",
+        description="Judge an encoder by behaviour cloning on its frozen features in MuJoCo: the Franka Kitchen "
+                    "or Meta-World (offline: scripted demos, rendered on CPU or GPU). Needs scr-ft[probe]. Defaults "
+                    "are each suite's published protocol (hours on a GPU); --quick is a minutes-long CPU check.")
     p.add_argument("model", nargs="?", default="", help="scr-ft export, diffusers SD folder or hub id "
                                                         "(not needed for --encoder state)")
-    p.add_argument("--suite", default="franka-kitchen", choices=["franka-kitchen"])
+    p.add_argument("--suite", default="franka-kitchen", choices=suites,
+                   help="franka-kitchen (default) or metaworld; the protocol defaults below follow the suite")
     p.add_argument("--encoder", default="scr", help=ENCODER_HELP)
-    p.add_argument("--preset", default="franka_kitchen", help="SCREncoder preset (default: franka_kitchen)")
+    p.add_argument("--preset", help="SCREncoder preset (default: the suite's, franka_kitchen / metaworld)")
     p.add_argument("--unet", help="U-Net folder replacing MODEL's unet/ (a training checkpoint)")
     p.add_argument("--name", help="label of the encoder in tables (one encoder)")
     p.add_argument("--quick", action="store_true", help="1 task, 1 camera, 4 demos, 40 epochs, 4 evaluation episodes, 128 px (minutes on a CPU)")
-    p.add_argument("--out", help=f"{helps['out']} (default {defaults.out}, quick: probes/franka-kitchen-quick)")
+    p.add_argument("--out", help=f"{helps['out']} (default probes/<suite>, quick: probes/<suite>-quick)")
     p.add_argument("--demos-dir", help=helps["demos_dir"])
     p.add_argument("--cache-dir", help=helps["cache_dir"])
-    p.add_argument("--tasks", help=f"comma list, default {','.join(defaults.tasks)}")
-    p.add_argument("--cameras", help=f"comma list, default {','.join(defaults.cameras)}")
+    p.add_argument("--tasks", help=f"comma list, default {','.join(defaults.tasks)} (metaworld: {','.join(mw.tasks)})")
+    p.add_argument("--cameras", help=f"comma list, default {','.join(defaults.cameras)} (metaworld: "
+                                     f"{','.join(mw.cameras)}; also {','.join(SUITES['metaworld'].cameras[1:])})")
     p.add_argument("--demos-per-task", type=int, help=f"default {defaults.demos_per_task}")
     p.add_argument("--seeds", type=int, help=f"number of training seeds, default {len(defaults.seeds)}")
     for name in ("epochs", "eval_every", "eval_episodes", "horizon", "image_size", "parallel_envs", "batch_size",
                  "cpu_threads"):
-        p.add_argument("--" + name.replace("_", "-"), type=int, help=f"{helps[name]} (default {getattr(defaults, name)})")
-    p.add_argument("--lr", type=float, help=f"default {defaults.lr}")
+        p.add_argument("--" + name.replace("_", "-"), type=int,
+                       help=f"{helps[name]} (default {getattr(defaults, name)}, metaworld {getattr(mw, name)})")
+    p.add_argument("--lr", type=float, help=f"default {defaults.lr} (metaworld {mw.lr})")
     p.add_argument("--device", help=helps["device"])
     p.add_argument("--dtype", help=helps["dtype"])
     p.set_defaults(func=_reported(cmd_probe))
 
-    p = subparsers.add_parser("probe-demos", help="write scripted Franka-Kitchen demos (Parquet + JPEG)",
-                              description="Run the scripted experts on randomised episodes and keep the successful "
-                                          "ones, with per-camera frames. Needs scr-ft[probe].")
-    p.add_argument("--suite", default="franka-kitchen", choices=["franka-kitchen"])
+    p = subparsers.add_parser("probe-demos", help="write scripted demos of a probe suite (Parquet + JPEG)",
+                              description="Run the scripted experts (scr-ft's IK experts for Franka-Kitchen, "
+                                          "metaworld's own policies for Meta-World) on randomised episodes and keep "
+                                          "the successful ones, with per-camera frames. Needs scr-ft[probe].")
+    p.add_argument("--suite", default="franka-kitchen", choices=suites)
     p.add_argument("--out", required=True, help="demos folder")
     p.add_argument("--per-task", type=int, default=25, help="successful demos per task (default 25)")
-    p.add_argument("--tasks", help="comma list (default: all five)")
-    p.add_argument("--cameras", help="comma list (default left,right,top; '' for none)")
+    p.add_argument("--tasks", help="comma list (default: all five of the suite)")
+    p.add_argument("--cameras", help="comma list (default left,right,top; metaworld: top_cap2; '' for none)")
     p.add_argument("--image-size", type=int, default=256)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_reported(cmd_probe_demos))

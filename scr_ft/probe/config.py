@@ -1,4 +1,5 @@
-"""`ProbeConfig`: the Franka-Kitchen probe protocol. Defaults are the paper's; `quick()` is CI-sized."""
+"""`ProbeConfig`: a probe protocol. Defaults are the paper's Franka-Kitchen protocol; `for_suite()`
+gives another suite's (its `Suite.protocol`), `quick()` the CI-sized variant."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-SUITES = ("franka-kitchen",)
+from .suites import SUITES, get_suite
 
 
 def _f(default: Any, help: str) -> Any:
@@ -18,7 +19,7 @@ def _f(default: Any, help: str) -> Any:
 
 @dataclass
 class ProbeConfig:
-    suite: str = _f("franka-kitchen", "benchmark suite (only franka-kitchen ships)")
+    suite: str = _f("franka-kitchen", f"benchmark suite ({', '.join(SUITES)})")
     tasks: tuple[str, ...] = _f(("knob_on", "light_on", "slide_open", "hinge_open", "micro_open"),
                                 "probe tasks (env.TASKS maps them onto the kitchen)")
     cameras: tuple[str, ...] = _f(("left", "right", "top"), "scr-ft cameras (env.CAMERAS); a policy per camera")
@@ -27,7 +28,10 @@ class ProbeConfig:
     epochs: int = _f(500, "BC epochs over the demo frames")
     batch_size: int = _f(128, "BC batch size")
     lr: float = _f(1e-4, "Adam learning rate")
-    hidden: int = _f(256, "width of the 2 hidden layers of the MLP")
+    hidden: int = _f(256, "width of the hidden layers of the MLP")
+    hidden_layers: int = _f(2, "hidden layers of the MLP")
+    activation: str = _f("tanh", "MLP nonlinearity: tanh or relu")
+    history: int = _f(1, "frames whose features are concatenated (the newest last; earlier ones repeat the first)")
     compression_dim: int = _f(0, "compression layer output size; 0: the encoder's preset (2048 for franka_kitchen)")
     eval_every: int = _f(100, "epochs between closed-loop evaluations (best one counts); also after the last")
     eval_episodes: int = _f(25, "evaluation episodes per evaluation (fixed seeds, disjoint from the demos')")
@@ -45,34 +49,40 @@ class ProbeConfig:
     dtype: str = _f("", "encoder dtype fp32/fp16/bf16 (default: fp16 on CUDA, fp32 on CPU)")
 
     @classmethod
+    def for_suite(cls, suite: str = "franka-kitchen", quick: bool = False, **overrides: Any) -> ProbeConfig:
+        """The suite's protocol (or its --quick variant), then `overrides`.
+
+        Raises:
+            ValueError: unknown suite.
+        """
+        s = get_suite(suite)
+        return cls(**{**s.protocol, **(s.quick if quick else {}), **overrides, "suite": suite})
+
+    @classmethod
     def quick(cls, **overrides: Any) -> ProbeConfig:
         """Minutes on a CPU: 1 task, 1 camera, few demos, epochs and rollouts, 128 px."""
-        values: dict[str, Any] = {
-            "tasks": ("light_on",), "cameras": ("left",), "demos_per_task": 4, "image_size": 128, "epochs": 40,
-            "eval_every": 40, "eval_episodes": 4, "horizon": 80, "encoder_resolution": 128, "seeds": (0,),
-            "parallel_envs": 4, "lr": 1e-3, "video_episodes": 1, "out": "probes/franka-kitchen-quick"}
-        values.update(overrides)
-        return cls(**values)
+        return cls.for_suite(overrides.pop("suite", "franka-kitchen"), quick=True, **overrides)
 
     def validate(self) -> None:
         """Raises: ValueError naming every bad field."""
-        from .env import CAMERAS, TASKS
-
-        p = []
         if self.suite not in SUITES:
-            p.append(f"suite: {self.suite!r} unknown; choose from {', '.join(SUITES)}")
+            raise ValueError(f"probe config: suite: {self.suite!r} unknown; choose from {', '.join(SUITES)}")
+        TASKS, CAMERAS = SUITES[self.suite].tasks, SUITES[self.suite].cameras
+        p = []
         p += [f"tasks: {t!r} unknown (choose from {', '.join(TASKS)})" for t in self.tasks if t not in TASKS]
         p += [f"cameras: {c!r} unknown (choose from {', '.join(CAMERAS)})" for c in self.cameras if c not in CAMERAS]
         if not self.tasks:
             p.append("tasks: empty")
         if not self.cameras:
             p.append("cameras: empty")
-        for name in ("demos_per_task", "epochs", "batch_size", "hidden", "eval_episodes", "horizon",
-                     "parallel_envs", "encode_batch"):
+        for name in ("demos_per_task", "epochs", "batch_size", "hidden", "hidden_layers", "history", "eval_episodes",
+                     "horizon", "parallel_envs", "encode_batch"):
             if getattr(self, name) < 1:
                 p.append(f"{name}: must be >= 1, got {getattr(self, name)}")
         if self.image_size < 16:
             p.append(f"image_size: must be >= 16, got {self.image_size}")
+        if self.activation not in ("tanh", "relu"):
+            p.append(f"activation: {self.activation!r} unknown; choose tanh or relu")
         if self.lr <= 0:
             p.append(f"lr: must be > 0, got {self.lr}")
         if not self.seeds:
@@ -100,15 +110,28 @@ class ProbeConfig:
 
     @classmethod
     def from_spec(cls, spec: str, **overrides: Any) -> ProbeConfig:
-        """`franka-kitchen` or `franka-kitchen,quick` (the export hook's syntax).
+        """`franka-kitchen` or `metaworld,quick`: one suite (see `from_specs` for several).
+
+        Raises:
+            ValueError: unknown suite or option, or more than one suite.
+        """
+        configs = cls.from_specs(spec, **overrides)
+        if len(configs) > 1:
+            raise ValueError(f"probe {spec!r}: one suite expected, got {[c.suite for c in configs]}")
+        return configs[0]
+
+    @classmethod
+    def from_specs(cls, spec: str, **overrides: Any) -> list[ProbeConfig]:
+        """`metaworld,franka-kitchen[,quick]` (the export hook's syntax): one config per suite, in order.
 
         Raises:
             ValueError: unknown suite or option.
         """
         parts = [s.strip() for s in spec.split(",") if s.strip()]
-        if not parts or parts[0] not in SUITES:
-            raise ValueError(f"probe {spec!r}: start with a suite ({', '.join(SUITES)}), e.g. franka-kitchen,quick")
-        bad = [o for o in parts[1:] if o != "quick"]
-        if bad:
-            raise ValueError(f"probe {spec!r}: unknown option(s) {bad}; the only option is 'quick'")
-        return cls.quick(**overrides) if "quick" in parts[1:] else cls(**overrides)
+        suites = [p for p in parts if p in SUITES]
+        bad = [p for p in parts if p not in SUITES and p != "quick"]
+        if not suites or bad:
+            raise ValueError(f"probe {spec!r}: give suites ({', '.join(SUITES)}) and optionally 'quick', e.g. "
+                             f"metaworld,franka-kitchen,quick" + (f"; unknown: {bad}" if bad else ""))
+        quick = "quick" in parts
+        return [cls.for_suite(s, quick=quick, **overrides) for s in dict.fromkeys(suites)]

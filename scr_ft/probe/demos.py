@@ -5,8 +5,9 @@
       <task>/episode_00000.parquet        one row per step (DEMO_SCHEMA); written atomically, so
       <task>/episode_00001.parquet        a killed run resumes after its last complete episode
 
-A row is the observation the expert acted on and the action it took: proprio (24, see env.py),
-the task object's privileged state, the action (9) and one JPEG per camera (`image_<camera>`,
+A row is the observation the expert acted on and the action it took: proprio (the suite's: 24
+for Franka-Kitchen, see env.py; 4 for Meta-World, see metaworld_env.py), the task object's
+privileged state, the action (9; 4) and one JPEG per camera (`image_<camera>`,
 RGB, image_size x image_size). Only successful episodes are kept; `demos.json` counts the
 failed tries per task, so the expert's success rate is on record. Evaluation frames go through
 the same JPEG round trip (`jpeg_roundtrip`), so a policy never sees a different image pipeline.
@@ -37,14 +38,14 @@ DEMO_SEED_BASE = 0  # demo episode seeds: base + k; evaluation uses EVAL_SEED_BA
 EVAL_SEED_BASE = 1_000_000
 
 
-def demo_schema(cameras: tuple[str, ...]) -> pa.Schema:
+def demo_schema(cameras: tuple[str, ...], proprio_dim: int = 24, action_dim: int = 9) -> pa.Schema:
     fields = [
         pa.field("episode_index", pa.int64(), nullable=False),
-        pa.field("seed", pa.int64(), nullable=False),  # KitchenEnv.reset(seed) reproduces the start
+        pa.field("seed", pa.int64(), nullable=False),  # env.reset(seed) reproduces the start
         pa.field("frame_index", pa.int64(), nullable=False),
-        pa.field("proprio", pa.list_(pa.float32(), 24), nullable=False),
-        pa.field("state", pa.list_(pa.float32()), nullable=False),  # task object's qpos entries
-        pa.field("action", pa.list_(pa.float32(), 9), nullable=False),
+        pa.field("proprio", pa.list_(pa.float32(), proprio_dim), nullable=False),
+        pa.field("state", pa.list_(pa.float32()), nullable=False),  # task object's privileged state
+        pa.field("action", pa.list_(pa.float32(), action_dim), nullable=False),
         pa.field("success", pa.bool_(), nullable=False),  # task completed at or before this step
     ]
     fields += [pa.field(f"image_{c}", pa.binary(), nullable=False) for c in cameras]
@@ -53,16 +54,32 @@ def demo_schema(cameras: tuple[str, ...]) -> pa.Schema:
 
 @dataclass
 class DemoConfig:
-    tasks: tuple[str, ...] = ("knob_on", "light_on", "slide_open", "hinge_open", "micro_open")
-    cameras: tuple[str, ...] = ("left", "right", "top")
+    suite: str = "franka-kitchen"
+    tasks: tuple[str, ...] = ()  # default: every task of the suite
+    cameras: tuple[str, ...] | None = None  # default: the suite's default cameras; () for none
     per_task: int = 25  # successful demos kept per task
     image_size: int = 256
     max_tries: int = 3  # x per_task: seeds tried before giving up on a task
-    horizon: int = 200  # expert step limit
+    horizon: int = 0  # expert step limit; 0: the suite's (200 kitchen, 500 Meta-World)
+
+    def resolve(self) -> DemoConfig:
+        """A copy with the suite's defaults filled in. Raises: ValueError naming every bad field."""
+        from dataclasses import replace
+
+        from .suites import get_suite
+
+        s = get_suite(self.suite)
+        c = replace(self, tasks=tuple(self.tasks or s.tasks),
+                    cameras=tuple(s.default_cameras if self.cameras is None else self.cameras),
+                    horizon=self.horizon or s.demo_horizon)
+        c.validate()
+        return c
 
     def validate(self) -> None:
-        from .env import CAMERAS, TASKS
+        from .suites import get_suite
 
+        s = get_suite(self.suite)
+        TASKS, CAMERAS = s.tasks, s.cameras
         p = [f"tasks: {t!r} unknown (choose from {', '.join(TASKS)})" for t in self.tasks if t not in TASKS]
         p += [f"cameras: {c!r} unknown (choose from {', '.join(CAMERAS)})" for c in self.cameras if c not in CAMERAS]
         if self.per_task < 1:
@@ -91,17 +108,19 @@ def jpeg_roundtrip(rgb: np.ndarray) -> np.ndarray:
 
 def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict:
     """Generate (or finish) the demos of every task; returns the summary written to demos.json."""
-    from .env import KitchenEnv
-    from .expert import run_expert
+    from .suites import get_suite
 
-    cfg.validate()
+    cfg = cfg.resolve()
+    suite = get_suite(cfg.suite)
     out = Path(out)
     old = read_summary(out, missing_ok=True)
+    if old is not None and old.get("suite", "franka-kitchen") != cfg.suite:
+        raise ValueError(f"{out}: holds {old.get('suite', 'franka-kitchen')} demos; use another --out for {cfg.suite}")
     if old is not None and (tuple(old["config"]["cameras"]) != tuple(cfg.cameras)
                             or old["config"]["image_size"] != cfg.image_size):
         raise ValueError(f"{out}: holds demos with cameras {old['config']['cameras']} at "
                          f"{old['config']['image_size']} px; use another --out for {list(cfg.cameras)} at {cfg.image_size}")
-    schema = demo_schema(cfg.cameras)
+    schema = demo_schema(cfg.cameras, suite.proprio_dim, suite.action_dim)
     tasks = {}
     t_start = time.perf_counter()
     for task in cfg.tasks:
@@ -112,7 +131,7 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict
         kept = len(have)
         tried = max(tried, len(have))  # a killed run wrote episodes but no summary
         next_seed = max([DEMO_SEED_BASE + tried, *[_seed_of(p) + 1 for p in have]])
-        with KitchenEnv(task, cameras=cfg.cameras, image_size=cfg.image_size, horizon=cfg.horizon) as env:
+        with suite.make_env(task, cfg.cameras, cfg.image_size, cfg.horizon) as env:
             while kept < cfg.per_task and tried < cfg.max_tries * cfg.per_task:
                 seed = next_seed
                 next_seed += 1
@@ -127,7 +146,7 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict
                         row[f"image_{cam}"] = jpeg_bytes(img)
                     rows.append(row)
 
-                res = run_expert(env, seed, on_step=record)
+                res = suite.run_expert(env, seed, on_step=record)
                 if not res["success"]:
                     failed.append(seed)
                     log.warning("%s: expert failed on seed %d", task, seed)
@@ -141,11 +160,10 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict
                        "expert_success_rate": (tried - len(failed)) / max(1, tried)}
         if kept < cfg.per_task:
             log.warning("%s: only %d of %d demos after %d tries", task, kept, cfg.per_task, tried)
-    summary = {"format_version": FORMAT_VERSION, "scr_ft_version": __version__, "suite": "franka-kitchen",
+    summary = {"format_version": FORMAT_VERSION, "scr_ft_version": __version__, "suite": cfg.suite,
                "config": {**asdict(cfg), "tasks": list(cfg.tasks), "cameras": list(cfg.cameras)},
                "tasks": {**(old or {}).get("tasks", {}), **tasks},
-               "proprio": "joint pos (9, observed) + joint vel (9, observed) + end-effector position (3) "
-                          "+ XYZ Euler angles (3)",
+               "proprio": suite.proprio_doc,
                "seconds": round(time.perf_counter() - t_start, 2)}
     write_json_atomic(out / SUMMARY_FILE, summary)
     return summary
@@ -171,9 +189,9 @@ def read_summary(root: str | Path, missing_ok: bool = False) -> dict | None:
 @dataclass
 class Episode:
     seed: int
-    proprio: np.ndarray  # [T, 24]
+    proprio: np.ndarray  # [T, P] (the suite's proprio)
     state: np.ndarray  # [T, k]
-    action: np.ndarray  # [T, 9]
+    action: np.ndarray  # [T, A]
     success: np.ndarray  # [T]
     jpegs: dict[str, list[bytes]] = field(default_factory=dict)
 
@@ -190,6 +208,7 @@ class DemoSet:
         self.summary = read_summary(self.root)
         self.cameras = tuple(self.summary["config"]["cameras"])
         self.image_size = int(self.summary["config"]["image_size"])
+        self.suite = self.summary.get("suite", "franka-kitchen")
 
     @property
     def tasks(self) -> tuple[str, ...]:

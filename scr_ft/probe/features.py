@@ -37,7 +37,7 @@ KINDS = ("scr", "sd-vae", "random", "state")
 class EncoderSpec:
     kind: str = "scr"  # one of KINDS
     path: str = ""  # diffusers folder or hub id (unused by `state`)
-    preset: str | None = "franka_kitchen"  # SCREncoder preset (the paper's: t = 0, down_1..3 + mid, 2048)
+    preset: str | None = None  # SCREncoder preset; None: the probe suite's (franka_kitchen / metaworld)
     unet: str | None = None  # a U-Net folder to use instead of the folder's unet/ (training checkpoints)
     name: str = ""  # label in tables; default: the kind
     overrides: dict[str, Any] = field(default_factory=dict)  # EncoderConfig fields, e.g. {"timestep": 10}

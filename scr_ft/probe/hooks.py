@@ -1,7 +1,8 @@
 """Entry points for the other stages.
 
-- `scr-ft export --probe franka-kitchen[,quick]`: `probe_for_export(export_dir, spec)` runs the probe
-  on the fresh export and returns the markdown table for the model card.
+- `scr-ft export --probe metaworld,franka-kitchen[,quick]`: `probes_for_export(export_dir, spec)` runs
+  each suite's probe on the fresh export and returns their markdown tables for the model card
+  (`probe_for_export` for one suite).
 - `scr-ft train --probe-every N`: `offline_action_error(...)` is a cheap proxy that needs no
   simulator at all: features of a few demo episodes from the checkpoint's U-Net, a short BC fit,
   and the action-prediction error on held-out episodes (lower is better).
@@ -28,23 +29,58 @@ def probe_for_export(export_dir: str | Path, spec: str = "franka-kitchen", out: 
     Raises:
         ValueError: a bad spec; ImportError: the probe extra is missing.
     """
-    from .env import require_sim
     from .run import run_probe
+    from .suites import get_suite
 
-    require_sim()
     cfg = ProbeConfig.from_spec(spec, out=str(out or Path("probes") / Path(export_dir).resolve().name), **overrides)
+    get_suite(cfg.suite).require_sim()
     result = run_probe(EncoderSpec(kind="scr", path=str(export_dir), name="this model"), cfg, progress=False)
     return result, results_markdown(result)
 
 
-def ensure_proxy_demos(demos: str | Path, per_task: int = 5, image_size: int = 128,
-                       cameras: tuple[str, ...] = ("left",)) -> Path:
-    """The small demo set `offline_action_error` reads, written once (needs the probe extra then)."""
-    from .demos import DemoConfig, read_summary, write_demos
+def probes_for_export(export_dir: str | Path, spec: str = "franka-kitchen", out: str | Path | None = None,
+                      **overrides) -> tuple[list[ProbeResult], str, Path]:
+    """`probe_for_export` for each suite of `spec` (e.g. `metaworld,franka-kitchen,quick`).
 
+    One suite writes to `out` (default `probes/<export folder name>`), several to `out/<suite>`.
+    Returns the results, their tables joined, and the JSON file for the card: the suite's
+    results.json, or `out/probe_results.json` ({"probes": [results, ...]}) for several.
+
+    Raises:
+        ValueError: a bad spec; ImportError: a suite's simulator is missing (checked before any run).
+    """
+    from ..io import write_json_atomic
+    from .suites import get_suite
+
+    base = Path(out or Path("probes") / Path(export_dir).resolve().name)
+    suites = [c.suite for c in ProbeConfig.from_specs(spec)]
+    for name in suites:
+        get_suite(name).require_sim()
+    quick = ",quick" if "quick" in [p.strip() for p in spec.split(",")] else ""
+    results, tables = [], []
+    for name in suites:
+        where = base if len(suites) == 1 else base / name
+        result, table = probe_for_export(export_dir, name + quick, out=where, **overrides)
+        results.append(result)
+        tables.append(table)
+    if len(suites) == 1:
+        return results, tables[0], Path(results[0].out) / "results.json"
+    doc_path = base / "probe_results.json"
+    write_json_atomic(doc_path, {"probes": [r.to_dict() for r in results]})
+    return results, "\n".join(tables), doc_path
+
+
+def ensure_proxy_demos(demos: str | Path, per_task: int = 5, image_size: int = 128,
+                       cameras: tuple[str, ...] | None = None, suite: str = "franka-kitchen") -> Path:
+    """The small demo set `offline_action_error` reads, written once (needs the suite's simulator then).
+    Cameras default to the suite's first default camera (kitchen: left)."""
+    from .demos import DemoConfig, read_summary, write_demos
+    from .suites import get_suite
+
+    cameras = tuple(cameras) if cameras is not None else get_suite(suite).default_cameras[:1]
     doc = read_summary(demos, missing_ok=True)
     if doc is None or any(t.get("episodes", 0) < per_task for t in doc["tasks"].values()):
-        write_demos(demos, DemoConfig(cameras=tuple(cameras), per_task=per_task, image_size=image_size),
+        write_demos(demos, DemoConfig(suite=suite, cameras=cameras, per_task=per_task, image_size=image_size),
                     progress=False)
     return Path(demos)
 
@@ -80,17 +116,20 @@ def offline_action_error(model: str | Path, demos: str | Path, *, unet: str | Pa
     """
     import torch
 
-    from .bc import train_bc
+    from .bc import history_index, train_bc
     from .demos import DemoSet
+    from .suites import get_suite
 
     t0 = time.perf_counter()
     ds = DemoSet(demos)
+    suite = get_suite(ds.suite)
+    protocol = ProbeConfig.for_suite(ds.suite)  # the suite's MLP and history window
     tasks = tuple(tasks or ds.tasks)
     camera = camera or ds.cameras[0]
     if episodes <= held_out:
         raise ValueError(f"episodes ({episodes}) must exceed held_out ({held_out})")
     enc = encoder or FeatureEncoder(EncoderSpec(kind="scr", path=str(model), unet=str(unet) if unet else None,
-                                                overrides=dict(encoder_overrides or {})),
+                                                preset=suite.preset, overrides=dict(encoder_overrides or {})),
                                     device=device)
     per_task, frames = {}, 0
     for task in tasks:
@@ -99,11 +138,13 @@ def offline_action_error(model: str | Path, demos: str | Path, *, unet: str | Pa
         if len(data.lengths) <= held_out:
             raise ValueError(f"{demos}: task {task} has {len(data.lengths)} episodes, need > {held_out}")
         train, test = _split(data, held_out)
-        res = train_bc(train, epochs, 128, lr, 256, enc.compression_dim or 2048, seed, device=device or "cpu")
+        res = train_bc(train, epochs, 128, lr, 256, enc.compression_dim or 2048, seed, device=device or "cpu",
+                       hidden_layers=protocol.hidden_layers, activation=protocol.activation, history=protocol.history)
         policy = res.policy.eval()
         with torch.no_grad():
             dev = policy.p_mean.device
-            pred = policy(test.features.to(dev), torch.from_numpy(test.proprio).to(dev))
+            window = history_index(test.lengths, protocol.history).to(dev)
+            pred = policy(test.features.to(dev)[window], torch.from_numpy(test.proprio).to(dev))
             target = (torch.from_numpy(test.action).to(dev) - policy.a_mean) / policy.a_std
             per_task[task] = float(torch.mean((pred - target) ** 2))
     return {"action_mse": float(np.mean(list(per_task.values()))), "per_task": per_task, "frames_encoded": frames,

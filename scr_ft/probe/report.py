@@ -88,9 +88,13 @@ def results_markdown(result: ProbeResult) -> str:
     for e in result.encoder_names:
         cells = [_pct(*result.mean_se(e, t)) for t in tasks]
         lines.append(f"| {e} | " + " | ".join(cells) + f" | **{_pct(*result.mean_se(e))}** |")
-    note = (f"Franka-Kitchen probe (scr-ft, offline MuJoCo kitchen, scripted demos): success %, "
-            f"mean ± s.e. over {len(cfg['seeds'])} seed(s); {cfg['demos_per_task']} demos/task, "
-            f"cameras {', '.join(cfg['cameras'])}, {cfg['image_size']} px, {cfg['epochs']} epochs, "
+    from .suites import SUITES
+
+    suite = SUITES.get(cfg.get("suite", "franka-kitchen"))
+    title = suite.title if suite else f"{cfg.get('suite')} probe"
+    history = f", history {cfg['history']} frames" if cfg.get("history", 1) > 1 else ""
+    note = (f"{title}: success %, mean ± s.e. over {len(cfg['seeds'])} seed(s); {cfg['demos_per_task']} demos/task, "
+            f"cameras {', '.join(cfg['cameras'])}, {cfg['image_size']} px{history}, {cfg['epochs']} epochs, "
             f"best of evaluations every {cfg['eval_every']} epochs x {cfg['eval_episodes']} episodes.")
     return note + "\n\n" + "\n".join(lines) + "\n"
 

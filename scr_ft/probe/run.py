@@ -24,6 +24,9 @@ log = logging.getLogger(__name__)
 def ensure_demos(cfg: ProbeConfig, progress: bool = True) -> DemoSet:
     """The demos `cfg` needs, generating (or finishing) them when the folder falls short."""
     doc = read_summary(cfg.demos_dir, missing_ok=True)
+    if doc is not None and doc.get("suite", "franka-kitchen") != cfg.suite:
+        raise ValueError(f"{cfg.demos_dir}: holds {doc.get('suite', 'franka-kitchen')} demos, the probe runs "
+                         f"{cfg.suite}; point demos_dir elsewhere")
     enough = doc is not None and all(doc["tasks"].get(t, {}).get("episodes", 0) >= cfg.demos_per_task for t in cfg.tasks)
     if enough and set(cfg.cameras) <= set(doc["config"]["cameras"]) and doc["config"]["image_size"] == cfg.image_size:
         return DemoSet(cfg.demos_dir)
@@ -31,7 +34,7 @@ def ensure_demos(cfg: ProbeConfig, progress: bool = True) -> DemoSet:
     if not set(cfg.cameras) <= set(cams):
         raise ValueError(f"{cfg.demos_dir}: demos have cameras {list(cams)}, the probe needs {list(cfg.cameras)}; "
                          f"point demos_dir elsewhere")
-    write_demos(cfg.demos_dir, DemoConfig(tasks=cfg.tasks, cameras=cams, per_task=cfg.demos_per_task,
+    write_demos(cfg.demos_dir, DemoConfig(suite=cfg.suite, tasks=cfg.tasks, cameras=cams, per_task=cfg.demos_per_task,
                                           image_size=cfg.image_size), progress=progress)
     return DemoSet(cfg.demos_dir)
 
@@ -53,7 +56,7 @@ def run_probe(encoders, cfg: ProbeConfig | None = None, progress: bool = True,
     """
     import torch
 
-    cfg = (cfg or ProbeConfig()).resolve()
+    cfg = (cfg or ProbeConfig()).resolve()  # the config names its suite
     threads = torch.get_num_threads()
     if cfg.cpu_threads:
         torch.set_num_threads(cfg.cpu_threads)
@@ -66,13 +69,18 @@ def run_probe(encoders, cfg: ProbeConfig | None = None, progress: bool = True,
 def _run(encoders, cfg: ProbeConfig, progress: bool, loaded) -> ProbeResult:
     import torch
 
-    from .env import KitchenEnv
+    from .suites import get_suite
 
+    suite = get_suite(cfg.suite)
     specs = _as_specs(encoders)
     for s in specs:
         s.validate()
+        if s.preset is None:
+            s.preset = suite.preset
         if cfg.encoder_resolution and s.kind != "state":
             s.overrides.setdefault("resolution", cfg.encoder_resolution)
+        if s.kind == "sd-vae":
+            s.overrides.setdefault("timestep", 0)  # the latent baseline is the clean latent, whatever the preset
     labels = [s.label for s in specs]
     if len(set(labels)) != len(labels):
         raise ValueError(f"encoders: labels {labels} repeat; give each a name")
@@ -96,7 +104,7 @@ def _run(encoders, cfg: ProbeConfig, progress: bool, loaded) -> ProbeResult:
         cams = cfg.cameras if enc.is_image else (None,)
         for task in cfg.tasks:
             n_envs = min(cfg.parallel_envs, cfg.eval_episodes)
-            envs = [KitchenEnv(task, image_size=cfg.image_size, horizon=cfg.horizon) for _ in range(n_envs)]
+            envs = [suite.make_env(task, (), cfg.image_size, cfg.horizon) for _ in range(n_envs)]
             try:
                 for cam in cams:
                     t0 = time.perf_counter()
@@ -105,7 +113,7 @@ def _run(encoders, cfg: ProbeConfig, progress: bool, loaded) -> ProbeResult:
                     seconds["features"] += time.perf_counter() - t0
                     computed += data.computed
                     rows += _train_seeds(cfg, enc, spec, task, cam, data, envs, comp, eval_seeds, out, seconds,
-                                         progress)
+                                         progress, stop_at_success=not suite.success_at_end)
             finally:
                 for e in envs:
                     e.close()
@@ -122,7 +130,8 @@ def _run(encoders, cfg: ProbeConfig, progress: bool, loaded) -> ProbeResult:
     return result
 
 
-def _train_seeds(cfg, enc, spec, task, cam, data, envs, comp, eval_seeds, out, seconds, progress) -> list[RunRow]:
+def _train_seeds(cfg, enc, spec, task, cam, data, envs, comp, eval_seeds, out, seconds, progress,
+                 stop_at_success=True) -> list[RunRow]:
     from .bc import rollout, train_bc
 
     rows = []
@@ -130,10 +139,12 @@ def _train_seeds(cfg, enc, spec, task, cam, data, envs, comp, eval_seeds, out, s
         want_video = cfg.video_episodes if (seed == cfg.seeds[0] and cam is not None) else 0
 
         def evaluate(policy, want_video=want_video):
-            return rollout(policy, enc, envs, cam, eval_seeds, video_episodes=want_video, encode_batch=cfg.encode_batch)
+            return rollout(policy, enc, envs, cam, eval_seeds, video_episodes=want_video, encode_batch=cfg.encode_batch,
+                           stop_at_success=stop_at_success)
 
         res = train_bc(data, cfg.epochs, cfg.batch_size, cfg.lr, cfg.hidden, comp, seed, evaluate=evaluate,
-                       eval_every=cfg.eval_every, device=cfg.device)
+                       eval_every=cfg.eval_every, device=cfg.device, hidden_layers=cfg.hidden_layers,
+                       activation=cfg.activation, history=cfg.history)
         seconds["train"] += res.seconds_train
         seconds["eval"] += res.seconds_eval
         rows.append(RunRow(spec.label, task, cam or "state", seed, res.best_success, res.best_epoch, res.history))
