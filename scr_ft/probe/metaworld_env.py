@@ -204,6 +204,8 @@ def run_expert(env: MetaWorldEnv, seed: int, max_steps: int | None = None, extra
     Returns:
         {"success", "steps", "seed"}: success is the env's `success` at the last step.
     """
+    import warnings
+
     from metaworld import policies
 
     max_steps = max_steps or env.horizon
@@ -211,7 +213,9 @@ def run_expert(env: MetaWorldEnv, seed: int, max_steps: int | None = None, extra
     policy = getattr(policies, TASKS[env.task])()
     after = 0
     for t in range(max_steps):
-        action = np.clip(policy.get_action(env.obs), -1.0, 1.0).astype(np.float32)
+        with warnings.catch_warnings():  # "Constant(s) may be too high": the env clips, and so do we
+            warnings.filterwarnings("ignore", message="Constant", category=UserWarning)
+            action = np.clip(policy.get_action(env.obs), -1.0, 1.0).astype(np.float32)
         if on_step is not None:
             on_step(t, res.proprio, action)
         res = env.step(action)

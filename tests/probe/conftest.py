@@ -31,3 +31,17 @@ def light_demos(tmp_path_factory):
     root = tmp_path_factory.mktemp("demos")
     write_demos(root, DemoConfig(tasks=("light_on",), cameras=("left",), per_task=4, image_size=128), progress=False)
     return root
+
+
+@pytest.fixture(scope="session")
+def mw_demos(tmp_path_factory):
+    """4 button-press-topdown demos from top_cap2 at 128 px (the Meta-World quick probe's demos)."""
+    from scr_ft.probe.demos import DemoConfig, write_demos
+    from scr_ft.probe.suites import METAWORLD
+
+    if METAWORLD.sim_available() is not None:
+        pytest.skip(f"needs metaworld (scripts/setup_probe.sh): {METAWORLD.sim_available()}")
+    root = tmp_path_factory.mktemp("mw_demos")
+    write_demos(root, DemoConfig(suite="metaworld", tasks=("button-press-topdown",), cameras=("top_cap2",),
+                                 per_task=4, image_size=128), progress=False)
+    return root
