@@ -1,4 +1,4 @@
-"""`scr-ft export --probe franka-kitchen,quick`: the probe table lands in the model card."""
+"""`scr-ft export --probe ...`: the probe tables land in the model card."""
 
 import re
 
@@ -6,18 +6,30 @@ from scr_ft.cli import main
 from scr_ft.export.checksums import verify_checksums
 
 
-def test_export_probe_writes_the_table_into_the_card(trained_run, tmp_path, monkeypatch, capsys):
-    monkeypatch.chdir(tmp_path)  # probe outputs go to ./probes/<export name>
-    out = tmp_path / "exports" / "fk"
-    assert main(["export", str(trained_run), "--out", str(out), "--probe", "franka-kitchen,quick"]) == 0
+def test_export_probe_both_suites_put_both_tables_in_the_card(trained_run, mw_demos, tmp_path, monkeypatch):
+    import shutil
+
+    from scr_ft.probe.demos import DemoConfig, write_demos
+
+    monkeypatch.chdir(tmp_path)  # probe outputs go to ./probes/<export name>/<suite>
+    # the quick protocols' demos, written small beforehand so the test stays CI-sized
+    write_demos(tmp_path / "probes" / "both" / "franka-kitchen" / "demos",
+                DemoConfig(tasks=("light_on",), cameras=("left",), per_task=4, image_size=128), progress=False)
+    shutil.copytree(mw_demos, tmp_path / "probes" / "both" / "metaworld" / "demos")
+    out = tmp_path / "exports" / "both"
+    assert main(["export", str(trained_run), "--out", str(out), "--probe", "metaworld,franka-kitchen,quick"]) == 0
     card = (out / "README.md").read_text()
-    assert "Franka-Kitchen probe (scr-ft, offline MuJoCo kitchen" in card
-    assert re.search(r"\| this model \| [0-9.]+ ± [0-9.]+ \|", card), card
+    assert "Meta-World probe (scr-ft, metaworld" in card and "Franka-Kitchen probe (scr-ft" in card
+    assert card.index("Meta-World probe") < card.index("Franka-Kitchen probe")
+    assert re.search(r"\| encoder \| button-press-topdown \| \*\*mean\*\* \|", card), card
+    assert re.search(r"\| encoder \| light_on \| \*\*mean\*\* \|", card), card
+    assert len(re.findall(r"\| this model \| [0-9.]+ ± [0-9.]+ \|", card)) == 2, card
     assert "No probe results yet" not in card
-    assert (tmp_path / "probes" / "fk" / "results.json").is_file()
+    assert (tmp_path / "probes" / "both" / "probe_results.json").is_file()
+    assert (tmp_path / "probes" / "both" / "metaworld" / "results.json").is_file()
     assert verify_checksums(out) == []  # the card change is in checksums.sha256
 
 
 def test_export_probe_bad_suite_exits_2(trained_run, tmp_path, capsys):
-    assert main(["export", str(trained_run), "--out", str(tmp_path / "x"), "--probe", "metaworld"]) == 2
-    assert "--probe metaworld" in capsys.readouterr().err
+    assert main(["export", str(trained_run), "--out", str(tmp_path / "x"), "--probe", "atari"]) == 2
+    assert "--probe atari" in capsys.readouterr().err

@@ -22,8 +22,19 @@ def test_config_spec_and_validation():
     assert ProbeConfig.from_spec("franka-kitchen").epochs == 500
     q = ProbeConfig.from_spec("franka-kitchen,quick", out="x")
     assert q.tasks == ("light_on",) and q.out == "x"
-    with pytest.raises(ValueError, match="only option"):
+    with pytest.raises(ValueError, match="unknown: \\['slow'\\]"):
         ProbeConfig.from_spec("franka-kitchen,slow")
+    both = ProbeConfig.from_specs("metaworld,franka-kitchen,quick")
+    assert [c.suite for c in both] == ["metaworld", "franka-kitchen"]
+    assert both[0].tasks == ("button-press-topdown",) and both[1].tasks == ("light_on",)
+    with pytest.raises(ValueError, match="one suite"):
+        ProbeConfig.from_spec("metaworld,franka-kitchen")
+    mw = ProbeConfig.for_suite("metaworld")
+    assert (mw.epochs, mw.batch_size, mw.lr, mw.history, mw.hidden_layers, mw.activation, mw.horizon) == \
+        (100, 256, 1e-3, 3, 3, "relu", 500)
+    assert mw.seeds == (12345, 23451, 34512) and mw.cameras == ("top_cap2",)
+    with pytest.raises(ValueError, match="cameras: 'left' unknown"):
+        ProbeConfig.for_suite("metaworld", cameras=("left",)).validate()
     with pytest.raises(ValueError) as e:
         ProbeConfig(tasks=("fly",), epochs=0).validate()
     assert "tasks" in str(e.value) and "epochs" in str(e.value)

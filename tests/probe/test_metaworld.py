@@ -15,7 +15,7 @@ _missing = METAWORLD.sim_available()
 if _missing is not None:
     pytest.skip(f"needs metaworld (scripts/setup_probe.sh): {_missing}", allow_module_level=True)
 
-from scr_ft.probe.metaworld_env import CAMERAS, PROPRIO_DIM, TASKS, MetaWorldEnv, run_expert  # noqa: E402
+from scr_ft.probe.metaworld_env import CAMERAS, PROPRIO_DIM, TASKS, MetaWorldEnv, run_expert
 
 
 @pytest.mark.parametrize("task", list(TASKS))
