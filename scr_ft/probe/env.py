@@ -54,15 +54,20 @@ OBJECT_PERTURB = 0.02  # rad or m, each object joint, clipped inside its range a
 PROPRIO_DIM = 24
 
 
+def offscreen_gl() -> None:
+    """MuJoCo's GL backend before mujoco is imported: EGL unless the user chose (osmesa needs PyOpenGL told)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    if os.environ["MUJOCO_GL"] == "osmesa":
+        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+
 def require_sim():
     """Import mujoco + gymnasium-robotics (EGL by default), or fail naming the extra.
 
     Raises:
         ImportError: the `probe` extra is not installed.
     """
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    if os.environ["MUJOCO_GL"] == "osmesa":
-        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    offscreen_gl()
     try:
         import gymnasium as gym
         import gymnasium_robotics
@@ -93,15 +98,64 @@ class StepResult:
     done: bool  # horizon reached
 
 
-class KitchenEnv:
+class SimEnv:
+    """What every suite's env shares: argument checks, an offscreen renderer sized to the image
+    (the models' own settings render ~100x slower on a CPU), close() and the context manager.
+    A subclass sets `model`, `data`, `image_size`, `_mj` and implements `render(camera)`."""
+
+    _renderer = None
+
+    @staticmethod
+    def _check(task: str, cameras: tuple[str, ...], tasks, all_cameras) -> None:
+        if task not in tasks:
+            raise ValueError(f"task {task!r} unknown; choose from {', '.join(tasks)}")
+        bad = [c for c in cameras if c not in all_cameras]
+        if bad:
+            raise ValueError(f"cameras {bad} unknown; choose from {', '.join(all_cameras)}")
+
+    def _setup_renderer(self) -> None:
+        m, s = self.model, self.image_size
+        m.vis.global_.offwidth, m.vis.global_.offheight = s, s  # a default 2560x1920 buffer is slow
+        m.vis.quality.offsamples = 0
+        m.vis.quality.shadowsize = 0
+        self._renderer = self._mj.Renderer(m, s, s)
+
+    def _render(self, camera) -> np.ndarray:
+        """RGB uint8 [S, S, 3] (a view into the renderer's buffer) from a camera name or MjvCamera."""
+        if self._renderer is None:
+            self._setup_renderer()
+        mj, r = self._mj, self._renderer
+        r.update_scene(self.data, camera=camera)
+        flags = r.scene.flags
+        flags[mj.mjtRndFlag.mjRND_SHADOW] = 0
+        flags[mj.mjtRndFlag.mjRND_REFLECTION] = 0
+        flags[mj.mjtRndFlag.mjRND_SKYBOX] = 0
+        return r.render()
+
+    def render_all(self) -> dict[str, np.ndarray]:
+        return {c: self.render(c) for c in self.cameras}
+
+    def _close_sim(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()  # before interpreter exit, or EGL complains
+            self._renderer = None
+        self._close_sim()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class KitchenEnv(SimEnv):
     """One task of Franka Kitchen, with randomised resets, proprio and scr-ft's cameras."""
 
     def __init__(self, task: str, cameras: tuple[str, ...] = (), image_size: int = 256, horizon: int = 200):
-        if task not in TASKS:
-            raise ValueError(f"task {task!r} unknown; choose from {', '.join(TASKS)}")
-        bad = [c for c in cameras if c not in CAMERAS]
-        if bad:
-            raise ValueError(f"cameras {bad} unknown; choose from {', '.join(CAMERAS)}")
+        self._check(task, cameras, TASKS, CAMERAS)
         gym, self._mj = require_sim()
         self.task, self.env_task, self.cameras = task, TASKS[task], tuple(cameras)
         self.image_size, self.horizon = image_size, horizon
@@ -114,7 +168,6 @@ class KitchenEnv:
         self.model, self.data = self.u.model, self.u.data
         self.dt = float(self.robot.dt)
         self._ee = self._mj.mj_name2id(self.model, self._mj.mjtObj.mjOBJ_SITE, "end_effector")
-        self._renderer = None
         self.t, self.success, self._obs = 0, False, None
 
     # ------------------------------------------------------------------------------------------
@@ -156,11 +209,8 @@ class KitchenEnv:
 
     # ------------------------------------------------------------------------------------------
     def _setup_renderer(self):
-        mj, m, s = self._mj, self.model, self.image_size
-        m.vis.global_.offwidth, m.vis.global_.offheight = s, s  # the default 2560x1920 buffer is slow
-        m.vis.quality.offsamples = 0
-        m.vis.quality.shadowsize = 0
-        self._renderer = mj.Renderer(m, s, s)
+        super()._setup_renderer()
+        mj = self._mj
         self._cams = {}
         for name, pose in CAMERAS.items():
             cam = mj.MjvCamera()
@@ -173,28 +223,10 @@ class KitchenEnv:
         """RGB uint8 [S, S, 3] from one of scr-ft's cameras."""
         if self._renderer is None:
             self._setup_renderer()
-        mj, r = self._mj, self._renderer
-        r.update_scene(self.data, camera=self._cams[camera])
-        flags = r.scene.flags
-        flags[mj.mjtRndFlag.mjRND_SHADOW] = 0
-        flags[mj.mjtRndFlag.mjRND_REFLECTION] = 0
-        flags[mj.mjtRndFlag.mjRND_SKYBOX] = 0
-        return r.render().copy()
+        return self._render(self._cams[camera]).copy()
 
-    def render_all(self) -> dict[str, np.ndarray]:
-        return {c: self.render(c) for c in self.cameras}
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()  # before interpreter exit, or EGL complains
-            self._renderer = None
+    def _close_sim(self) -> None:
         self.gym_env.close()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def mat_to_euler_xyz(m: np.ndarray) -> np.ndarray:

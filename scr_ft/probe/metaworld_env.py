@@ -24,12 +24,11 @@
 
 from __future__ import annotations
 
-import os
-from typing import Any, Self
+from typing import Any
 
 import numpy as np
 
-from .env import StepResult
+from .env import SimEnv, StepResult, offscreen_gl
 
 EXTRA_HINT = ("pip install 'scr-ft[probe]' or bash scripts/setup_probe.sh (metaworld 3.1.1 pins mujoco==3.3.0; "
               "with another mujoco, pip install --no-deps metaworld==3.1.1 scipy: the pin is its only conflict)")
@@ -59,9 +58,7 @@ def require_sim():
     Raises:
         ImportError: metaworld (or the probe extra) is not installed.
     """
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    if os.environ["MUJOCO_GL"] == "osmesa":
-        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    offscreen_gl()
     try:
         import metaworld  # noqa: F401
         import mujoco
@@ -116,15 +113,11 @@ def env_class(task: str) -> type:
     return cls
 
 
-class MetaWorldEnv:
+class MetaWorldEnv(SimEnv):
     """One Meta-World task with seeded randomised resets, 4-d proprio and the probe's cameras."""
 
     def __init__(self, task: str, cameras: tuple[str, ...] = (), image_size: int = 256, horizon: int = 500):
-        if task not in TASKS:
-            raise ValueError(f"task {task!r} unknown; choose from {', '.join(TASKS)}")
-        bad = [c for c in cameras if c not in CAMERAS]
-        if bad:
-            raise ValueError(f"cameras {bad} unknown; choose from {', '.join(CAMERAS)}")
+        self._check(task, cameras, TASKS, CAMERAS)
         self._mj = require_sim()
         self.task, self.cameras, self.image_size, self.horizon = task, tuple(cameras), image_size, horizon
         self.u = env_class(task)()
@@ -132,7 +125,6 @@ class MetaWorldEnv:
         self.u._freeze_rand_vec = False  # metaworld's goal-observable constructor freezes it; ours must not
         self.u.seeded_rand_vec = True  # positions from the env's seeded generator, not numpy's global one
         self.model, self.data = self.u.model, self.u.data
-        self._renderer = None
         self.t, self.success, self.ever_success, self.obs = 0, False, False, None
 
     def reset(self, seed: int) -> StepResult:
@@ -157,12 +149,8 @@ class MetaWorldEnv:
         return np.concatenate([self.obs[4:18], self.obs[36:39]]).astype(np.float32)
 
     def _setup_renderer(self):
-        m, s = self.model, self.image_size
-        m.vis.global_.offwidth, m.vis.global_.offheight = s, s
-        m.vis.quality.offsamples = 0
-        m.vis.quality.shadowsize = 0
-        self._renderer = self._mj.Renderer(m, s, s)
-        mj = self._mj
+        super()._setup_renderer()
+        mj, m = self._mj, self.model
         # the stock corner cameras are mounted upside down (their image y axis points down in the
         # world, for mujoco-py's bottom-up buffers): turn those frames by 180 degrees
         self._turn = {c: float(self.data.cam_xmat[mj.mj_name2id(m, mj.mjtObj.mjOBJ_CAMERA, c)].reshape(3, 3)[2, 1]) < 0
@@ -172,29 +160,11 @@ class MetaWorldEnv:
         """RGB uint8 [S, S, 3], upright, from a model camera."""
         if self._renderer is None:
             self._setup_renderer()
-        mj, r = self._mj, self._renderer
-        r.update_scene(self.data, camera=camera)
-        flags = r.scene.flags
-        flags[mj.mjtRndFlag.mjRND_SHADOW] = 0
-        flags[mj.mjtRndFlag.mjRND_REFLECTION] = 0
-        flags[mj.mjtRndFlag.mjRND_SKYBOX] = 0
-        img = r.render()
+        img = self._render(camera)
         return np.ascontiguousarray(img[::-1, ::-1]) if self._turn[camera] else img.copy()
 
-    def render_all(self) -> dict[str, np.ndarray]:
-        return {c: self.render(c) for c in self.cameras}
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+    def _close_sim(self) -> None:
         self.u.close()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def run_expert(env: MetaWorldEnv, seed: int, max_steps: int | None = None, extra_steps: int = 10,
