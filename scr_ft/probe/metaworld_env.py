@@ -67,15 +67,6 @@ def require_sim():
     return mujoco
 
 
-def sim_available() -> str | None:
-    """None when metaworld imports, else the reason (for test skips)."""
-    try:
-        require_sim()
-    except ImportError as e:
-        return str(e)
-    return None
-
-
 _CLASSES: dict[str, type] = {}
 
 
