@@ -257,19 +257,23 @@ def test_second_train_into_a_busy_run_folder_exits_2(tmp_path, tiny_model, manif
 # --- 9. integrity on the read side ----------------------------------------------------------------
 
 def _tampered_copy(manifest: Path, dst: Path) -> Path:
-    shutil.copytree(manifest, dst)
+    # without the latent cache other tests may have built in the shared manifest: the tampered
+    # shard must be read again
+    shutil.copytree(manifest, dst, ignore=shutil.ignore_patterns("latent_cache"))
     shard = dst / "shards" / "shard-00000.parquet"
     table = pq.read_table(shard)
     pq.write_table(table.take(list(range(table.num_rows))[::-1]), shard)  # valid Parquet, other bytes
     return dst
 
 
-def test_image_path_training_refuses_a_shard_whose_bytes_changed(tmp_path, tiny_model, manifest):
+@pytest.mark.parametrize("cache_latents", [False, True], ids=["image_path", "cached_default"])
+def test_training_refuses_a_shard_whose_bytes_changed(tmp_path, tiny_model, manifest, cache_latents):
     from scr_ft.train.launch import run_train
 
     data = _tampered_copy(manifest, tmp_path / "m")
     cfg = TrainConfig(data=str(data), pretrained=str(tiny_model), output_dir=str(tmp_path / "run"), cpu=True,
-                      gpus=1, batch_size=2, resolution=64, num_workers=0, max_steps=1, report_to="none")
+                      gpus=1, batch_size=2, resolution=64, num_workers=0, max_steps=1, report_to="none",
+                      cache_latents=cache_latents)
     with pytest.raises(ManifestError, match="shard-00000.parquet: sha256 differs"):
         run_train(cfg)
     assert not list((tmp_path / "run").glob("checkpoint-*"))
