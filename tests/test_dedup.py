@@ -140,3 +140,40 @@ def test_an_interrupted_pass_is_finished_by_the_next_merge(reference, tmp_path):
     merged = merge_manifests(out)
     assert [s["sha256"] for s in merged["shards"]] == [s["sha256"] for s in summary["shards"]]
     assert not (out / "dedup.json").exists() and Manifest(out).verify() == [] and _marks(out) == marks
+
+
+def test_training_reads_every_row_but_the_marked_duplicates_once_per_epoch(reference):
+    import hashlib
+
+    import torch
+
+    from scr_ft.train.data import TrainStream
+    from scr_ft.train.rows import KeptRows, ManifestImageRows, rows_without_duplicates
+
+    _, marks, path = reference
+    manifest = Manifest(path)
+    kept = rows_without_duplicates(manifest)
+    originals = [r["image"] for r in manifest.rows(["image", "duplicate_of"]) if r["duplicate_of"] is None]
+    assert kept is not None and sum(len(k) for k in kept) == len(originals) < len(marks)
+    stream = TrainStream(KeptRows(ManifestImageRows(manifest), kept),
+                         lambda row: {"h": torch.tensor(list(hashlib.sha256(row["image"]).digest()[:8]))},
+                         micro_batch=1, seed=0, rank=0, world_size=1, shuffle_buffer=8)
+    seen = sorted(tuple(stream.batch(b)["h"][0].tolist()) for b in range(len(originals)))
+    assert seen == sorted(tuple(hashlib.sha256(img).digest()[:8]) for img in originals)
+
+
+def test_train_leaves_out_the_marked_duplicates(reference, tiny_model, tmp_path):
+    import json
+
+    from scr_ft.train.config import TrainConfig
+    from scr_ft.train.launch import run_train
+
+    _, marks, path = reference
+    kept = sum(m is None for _, m in marks)
+    for skip, rows in ((True, kept), (False, len(marks))):
+        out = tmp_path / f"run-{skip}"
+        cfg = TrainConfig(data=str(path), pretrained=str(tiny_model), output_dir=str(out), cpu=True, batch_size=2,
+                          resolution=64, num_workers=0, max_steps=1, report_to="none", skip_duplicates=skip,
+                          cache_dir=str(tmp_path / "cache"))
+        assert run_train(cfg) == 0
+        assert json.loads((out / "run.json").read_text())["derived"]["rows"] == rows

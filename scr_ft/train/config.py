@@ -63,6 +63,8 @@ class TrainConfig:
     cache_dir: str | None = _f(None, "latent cache folder (default: <data>/latent_cache/<fingerprint>)")
     num_workers: int = _f(4, "data-loader worker processes per rank (0: load in the training process)")
     shuffle_buffer: int = _f(4096, "rows in each rank's seeded shuffle buffer")
+    skip_duplicates: bool = _f(True, "leave out rows the manifest marks `duplicate_of` (recipe filters: "
+                                     "near_duplicates); --no-skip-duplicates trains on them too")
     # --- optional objective variants, all off by default ----------------------------------------
     ema: bool = _f(False, "keep an EMA of the U-Net weights, saved as unet_ema/ beside unet/")
     ema_decay: float = _f(0.9999, "EMA decay per optimizer step")

@@ -34,11 +34,13 @@ from .metrics import MetricsLog, plot_loss
 from .objective import denoising_loss, lr_lambda, step_generator
 from .rows import (
     ImageTransform,
+    KeptRows,
     LatentCacheRows,
     ManifestImageRows,
     cached_transform,
     lru_size,
     open_training_manifest,
+    rows_without_duplicates,
     shard_sizes,
 )
 
@@ -217,9 +219,15 @@ class FinetuneRecipe:
         else:
             source = ManifestImageRows(self.manifest, lru_size(shard_sizes(self.manifest), cfg.shuffle_buffer))
             transform = ImageTransform(self.frozen.tokenizer, cfg.resolution)
+        kept = rows_without_duplicates(self.manifest) if cfg.skip_duplicates else None
+        if kept is not None:
+            left_out = sum(source.shard_sizes) - sum(len(k) for k in kept)
+            log.info("leaving out %d rows marked duplicate_of (--no-skip-duplicates keeps them)", left_out)
+            source = KeptRows(source, kept)
         stream = TrainStream(source, transform, plan.micro_batch, cfg.seed, self.rank, self.world,
                              start_sample=start_sample, shuffle_buffer=cfg.shuffle_buffer)
         self.rows_per_rank = stream.order.length
+        self.train_rows = sum(source.shard_sizes)  # the manifest's rows less those left out
         return make_loader(stream, cfg.num_workers, pin_memory=self.device.type == "cuda")
 
     def _report_resume_split(self, start_sample: int) -> None:
@@ -268,11 +276,11 @@ class FinetuneRecipe:
 
     def _setup_tracking(self) -> None:
         cfg, plan = self.cfg, self.plan
-        epoch_steps = self.manifest.num_rows / plan.global_batch
+        epoch_steps = self.train_rows / plan.global_batch
         self.derived = {
             "world_size": plan.world_size, "micro_batch": plan.micro_batch, "grad_accum": plan.grad_accum,
             "global_batch": plan.global_batch, "mixed_precision": self.acc.mixed_precision,
-            "rows": self.manifest.num_rows, "rows_per_rank": self.rows_per_rank,
+            "rows": self.train_rows, "rows_per_rank": self.rows_per_rank,
             "steps_per_epoch": round(epoch_steps, 3), "epochs": round(cfg.max_steps / epoch_steps, 3),
             "cached_latents": self.cache_info is not None,
             "resumed_from": None if not self.resume_state else {
@@ -355,7 +363,7 @@ class FinetuneRecipe:
                 t_last, step_last = now, done
                 record = {"step": done, "loss": loss_value, "lr": lr, "grad_norm": grad_norm,
                           "images_per_s": round(ips, 2),
-                          "epoch": round(done * plan.global_batch / self.manifest.num_rows, 4)}
+                          "epoch": round(done * plan.global_batch / self.train_rows, 4)}
                 if acc.is_main_process:
                     self.metrics.write(record)
                 acc.log({k: v for k, v in record.items() if k != "step"}, step=done)

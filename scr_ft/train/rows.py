@@ -96,6 +96,27 @@ class ManifestImageRows:
         return table.to_pylist()
 
 
+class KeptRows:
+    """A row source restricted to some rows of each shard (the rows not marked as near duplicates)."""
+
+    def __init__(self, source: Any, kept: list[np.ndarray]):
+        self.source, self.kept = source, kept
+        self.shard_sizes = [len(k) for k in kept]
+
+    def fetch(self, shard: int, rows: list[int]) -> list[dict[str, Any]]:
+        return self.source.fetch(shard, [int(self.kept[shard][r]) for r in rows])
+
+
+def rows_without_duplicates(manifest: Manifest) -> list[np.ndarray] | None:
+    """Per shard, the rows whose `duplicate_of` is empty; None when the manifest marks no row
+    (no near-duplicate filter, or a format-1 manifest), so the common case reads nothing."""
+    if not manifest.summary.get("total_duplicate_rows"):
+        return None
+    return [np.flatnonzero(manifest.read_shard(i, ["duplicate_of"]).column("duplicate_of").is_null()
+                           .to_numpy(zero_copy_only=False))
+            for i in range(len(manifest.shard_paths))]
+
+
 class ImageTransform:
     """Decode + resize the image and tokenize the caption (run in loader workers)."""
 
