@@ -19,7 +19,7 @@ from .parse import apply_overrides, from_dict
 
 @dataclass(kw_only=True)
 class SourceConfig:
-    kind: str  # registry key: epic_kitchens_100 | ssv2 | bridge_v2 | lerobot | mcap
+    kind: str  # registry key: epic_kitchens_100 | ssv2 | bridge_v2 | lerobot | mcap | probe_demos
     media: str  # root folder of the source's media (relative paths: to the recipe file)
     embodiment: str = ""  # caption prefix; default per kind ("Human hand" / "Robot hand")
     max_clips: int | None = None  # a seeded random subset of this many clips (None: all)
@@ -107,12 +107,21 @@ class McapConfig(SourceConfig):
                 problems.append(f"{key}.sidecar: bad name template {self.sidecar!r} ({e}); its one field is {{stem}}")
 
 
+@dataclass(kw_only=True)
+class ProbeDemosConfig(SourceConfig):
+    # media: a `scr-ft probe-demos` folder (demos.json + <task>/episode_*.parquet)
+    cameras: list[str] | None = None  # one clip per episode and camera (default: the demos' first camera)
+    tasks: list[str] | None = None  # keep only these probe tasks (default: every task in demos.json)
+    default_embodiment: ClassVar[str] = "Robot hand"
+
+
 SOURCE_CONFIGS: dict[str, type[SourceConfig]] = {
     "epic_kitchens_100": EpicKitchensConfig,
     "ssv2": SSv2Config,
     "bridge_v2": BridgeConfig,
     "lerobot": LeRobotConfig,
     "mcap": McapConfig,
+    "probe_demos": ProbeDemosConfig,
 }
 
 

@@ -42,7 +42,7 @@ class BCPolicy(nn.Module):
         p, a = torch.from_numpy(data.proprio), torch.from_numpy(data.action)
         self.p_mean, self.p_std = p.mean(0), p.std(0).clamp_min(1e-3)
         self.a_mean, self.a_std = a.mean(0), a.std(0).clamp_min(1e-3)
-        if data.features.ndim == 2:  # a state vector is normalised too; image maps go through GroupNorm
+        if data.features.ndim == 2 and data.features.shape[1]:  # vectors are normalised too; maps go through GroupNorm
             self.f_mean, self.f_std = data.features.mean(0), data.features.std(0).clamp_min(1e-3)
 
     def forward(self, features: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
@@ -73,70 +73,111 @@ def train_bc(data: TaskFeatures, epochs: int, batch_size: int, lr: float, hidden
              seed: int, evaluate=None, eval_every: int = 0, device: str = "cpu") -> TrainResult:
     """Train one policy; `evaluate(policy) -> (success_rate, frames)` runs every `eval_every` epochs and
     after the last one. The best evaluation is kept (the paper's protocol)."""
-    torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
-    policy = BCPolicy(tuple(data.features.shape[1:]), compression_dim, data.proprio.shape[1], hidden).to(device)
-    policy.set_normalisation(data)
-    policy.to(device)
-    feats = data.features.to(device)
-    prop = torch.from_numpy(data.proprio).to(device)
-    target = ((torch.from_numpy(data.action).to(device) - policy.a_mean) / policy.a_std)
-    opt = torch.optim.Adam(policy.parameters(), lr=lr)
-    n = len(feats)
-    res = TrainResult(best_success=-1.0, best_epoch=-1)
-    t_train = t_eval = 0.0
-    loss_sum = 0.0
+    many = None if evaluate is None else (lambda policies: [evaluate(policies[0])])
+    return train_bc_many([(data, seed)], epochs, batch_size, lr, hidden, compression_dim, many, eval_every, device)[0]
+
+
+def train_bc_many(jobs: list[tuple[TaskFeatures, int]], epochs: int, batch_size: int, lr: float, hidden: int,
+                  compression_dim: int, evaluate=None, eval_every: int = 0, device: str = "cpu") -> list[TrainResult]:
+    """Train one policy per (features, seed) job in lockstep, so that every evaluation sees them all at once:
+    `evaluate(policies) -> [(success_rate, frames), ...]` (one closed-loop run whose encoder forwards batch
+    across the jobs' cameras and seeds). Each job's result equals what `train_bc` alone gives it."""
+    states, on_device = [], {}
+    for data, seed in jobs:
+        torch.manual_seed(seed)
+        gen = torch.Generator().manual_seed(seed)
+        policy = BCPolicy(tuple(data.features.shape[1:]), compression_dim, data.proprio.shape[1], hidden).to(device)
+        policy.set_normalisation(data)
+        policy.to(device)
+        if id(data) not in on_device:  # seeds of one camera share one device copy of its features
+            on_device[id(data)] = (data.features.to(device), torch.from_numpy(data.proprio).to(device),
+                                   torch.from_numpy(data.action).to(device))
+        feats, prop, action = on_device[id(data)]
+        target = (action - policy.a_mean) / policy.a_std
+        states.append({"policy": policy, "gen": gen, "feats": feats, "prop": prop, "target": target,
+                       "opt": torch.optim.Adam(policy.parameters(), lr=lr), "loss": 0.0,
+                       "res": TrainResult(best_success=-1.0, best_epoch=-1)})
+    t_eval = 0.0
     for epoch in range(1, epochs + 1):
-        t0 = time.perf_counter()
-        policy.train()
-        order = torch.randperm(n, generator=gen).to(device)
-        loss_sum, batches = 0.0, 0
-        for i in range(0, n, batch_size):
-            idx = order[i:i + batch_size]
-            loss = nn.functional.mse_loss(policy(feats[idx], prop[idx]), target[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            loss_sum, batches = loss_sum + loss.item(), batches + 1
-        t_train += time.perf_counter() - t0
+        for st in states:
+            t0 = time.perf_counter()
+            policy, feats = st["policy"], st["feats"]
+            policy.train()
+            n = len(feats)
+            order = torch.randperm(n, generator=st["gen"]).to(device)
+            loss_sum, batches = 0.0, 0
+            for i in range(0, n, batch_size):
+                idx = order[i:i + batch_size]
+                loss = nn.functional.mse_loss(policy(feats[idx], st["prop"][idx]), st["target"][idx])
+                st["opt"].zero_grad(set_to_none=True)
+                loss.backward()
+                st["opt"].step()
+                loss_sum, batches = loss_sum + loss.item(), batches + 1
+            st["loss"] = loss_sum / max(1, batches)
+            st["res"].seconds_train += time.perf_counter() - t0
         if evaluate is not None and ((eval_every and epoch % eval_every == 0) or epoch == epochs):
             t0 = time.perf_counter()
-            policy.eval()
-            success, frames = evaluate(policy)
-            t_eval += time.perf_counter() - t0
-            res.history.append({"epoch": epoch, "loss": loss_sum / max(1, batches), "success": success})
-            if success > res.best_success:
-                res.best_success, res.best_epoch, res.best_frames = success, epoch, frames
-    res.seconds_train, res.seconds_eval = t_train, t_eval
-    if evaluate is None:
-        res.history.append({"epoch": epochs, "loss": loss_sum, "success": None})
-    res.policy = policy
-    return res
+            for st in states:
+                st["policy"].eval()
+            outcomes = evaluate([st["policy"] for st in states])
+            dt = (time.perf_counter() - t0) / len(states)  # one shared run: each job carries its share
+            t_eval += dt * len(states)
+            for st, (success, frames) in zip(states, outcomes, strict=True):
+                res = st["res"]
+                res.seconds_eval += dt
+                res.history.append({"epoch": epoch, "loss": st["loss"], "success": success})
+                if success > res.best_success:
+                    res.best_success, res.best_epoch, res.best_frames = success, epoch, frames
+    out = []
+    for st in states:
+        res = st["res"]
+        if evaluate is None:
+            res.history.append({"epoch": epochs, "loss": st["loss"], "success": None})
+        res.policy = st["policy"]
+        out.append(res)
+    return out
 
 
 def rollout(policy: BCPolicy, encoder: FeatureEncoder, envs: list, camera: str | None, seeds: list[int],
             video_episodes: int = 0, encode_batch: int = 32, action_fn=None) -> tuple[float, list[list[np.ndarray]]]:
-    """Success rate over `seeds`, running `len(envs)` episodes in lockstep so the encoder sees batches.
+    """Success rate of one policy over `seeds` (see `rollout_many`).
 
     `action_fn(proprio [B,24]) -> actions` replaces the policy (e.g. a random-action baseline).
     Returns the success rate and the frames of the first `video_episodes` episodes.
     """
+    return rollout_many([(policy, camera)], encoder, envs, seeds, [video_episodes], encode_batch, action_fn)[0]
+
+
+def rollout_many(jobs: list[tuple[BCPolicy | None, str | None]], encoder: FeatureEncoder, envs: list,
+                 seeds: list[int], video_episodes: list[int] | None = None, encode_batch: int = 32,
+                 action_fn=None) -> list[tuple[float, list[list[np.ndarray]]]]:
+    """Every (policy, camera) job on every evaluation seed, `len(envs)` episodes in lockstep.
+
+    At each step the frames of all running episodes - whatever their job's camera or training seed -
+    go through the encoder in one batched call (in chunks of `encode_batch`), then each job's policy
+    acts on its own rows. Any env renders any camera. Returns per job (success rate, video frames of
+    its first `video_episodes[j]` episodes).
+    """
     from .demos import jpeg_roundtrip
 
-    successes, videos = [], []
-    for start in range(0, len(seeds), len(envs)):
-        wave = seeds[start:start + len(envs)]
+    video_episodes = video_episodes or [0] * len(jobs)
+    episodes = [(j, k, s) for j in range(len(jobs)) for k, s in enumerate(seeds)]
+    successes: list[list[bool]] = [[] for _ in jobs]
+    videos: list[list[list[np.ndarray]]] = [[] for _ in jobs]
+    for start in range(0, len(episodes), len(envs)):
+        wave = episodes[start:start + len(envs)]
         active = envs[:len(wave)]
-        obs = [env.reset(s).proprio for env, s in zip(active, wave, strict=True)]
+        obs = [env.reset(s).proprio for env, (_, _, s) in zip(active, wave, strict=True)]
         alive = list(range(len(wave)))
-        frames: dict[int, list[np.ndarray]] = {i: [] for i in range(len(wave)) if start + i < video_episodes}
+        frames = {i: [] for i, (j, k, _) in enumerate(wave) if k < video_episodes[j] and jobs[j][1] is not None}
         while alive:
-            imgs = None
-            if camera is not None and (encoder.is_image or frames):
-                imgs = {i: jpeg_roundtrip(active[i].render(camera)) for i in alive}  # the demos' JPEG path
-                for i, seq in frames.items():
-                    if i in imgs:
-                        seq.append(imgs[i])
+            imgs = {}
+            for i in alive:
+                cam = jobs[wave[i][0]][1]
+                if cam is not None and (encoder.is_image or i in frames):
+                    imgs[i] = jpeg_roundtrip(active[i].render(cam))  # the demos' JPEG path
+                    if i in frames:
+                        frames[i].append(imgs[i])
             proprio = np.stack([obs[i] for i in alive])
             if action_fn is not None:
                 actions = action_fn(proprio)
@@ -144,15 +185,20 @@ def rollout(policy: BCPolicy, encoder: FeatureEncoder, envs: list, camera: str |
                 if encoder.is_image:
                     feats = encoder.encode(np.stack([imgs[i] for i in alive]), batch=encode_batch)
                 else:
-                    feats = torch.from_numpy(np.stack([active[i].task_state() for i in alive]))
-                actions = policy.act(feats, proprio)
+                    feats = encoder.vector_features(np.stack([active[i].task_state() for i in alive]))
+                actions = np.zeros((len(alive), 9), np.float32)
+                for j in sorted({wave[i][0] for i in alive}):
+                    rows = [r for r, i in enumerate(alive) if wave[i][0] == j]
+                    actions[rows] = jobs[j][0].act(feats[rows], proprio[rows])
             still = []
-            for k, i in enumerate(alive):
-                r = active[i].step(actions[k])
-                obs[i] = r.proprio
-                if not (r.success or r.done):
+            for r, i in enumerate(alive):
+                res = active[i].step(actions[r])
+                obs[i] = res.proprio
+                if not (res.success or res.done):
                     still.append(i)
             alive = still
-        successes += [env.success for env in active]
-        videos += [frames[i] for i in sorted(frames)]
-    return float(np.mean(successes)) if successes else 0.0, videos
+        for i, (j, _, _) in enumerate(wave):
+            successes[j].append(active[i].success)
+            if i in frames:
+                videos[j].append(frames[i])
+    return [(float(np.mean(s)) if s else 0.0, v) for s, v in zip(successes, videos, strict=True)]

@@ -7,7 +7,9 @@ import dataclasses
 import sys
 
 ENCODER_HELP = ("comma list of encoder kinds run on MODEL: scr (SCREncoder, presets from scr_encoder.json), "
-                "sd-vae (VAE latent baseline), random (random-init floor), state (privileged object state)")
+                "sd-vae (VAE latent baseline), random (random-init floor), state (privileged object state, the "
+                "ceiling), pixels (the image average-pooled to 8x8x3, the floor), blind (proprioception only); "
+                "state, pixels and blind need no MODEL")
 
 
 def _csv(text: str) -> tuple[str, ...]:
@@ -52,7 +54,11 @@ def cmd_probe(args: argparse.Namespace) -> int:
         overrides["cameras"] = _csv(args.cameras)
     if args.seeds is not None:
         overrides["seeds"] = tuple(range(args.seeds))
-    cfg = ProbeConfig.quick(**overrides) if args.quick else ProbeConfig(suite=args.suite, **overrides)
+    if args.scene_shift is not None:
+        overrides["scene_shift"] = args.scene_shift
+    if args.quick and args.protocol not in (None, "quick"):
+        raise ValueError(f"--quick and --protocol {args.protocol} contradict each other; give one")
+    cfg = ProbeConfig.protocol("quick" if args.quick else (args.protocol or "full"), **overrides)
     cfg.suite = args.suite
     kinds = _csv(args.encoder)
     specs = [EncoderSpec(kind=k, path=args.model, preset=args.preset, unet=args.unet,
@@ -91,6 +97,18 @@ def cmd_probe_demos(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from .env import require_sim
+    from .reproduce import MiniConfig, reproduce_mini
+
+    if not args.mini:
+        raise ValueError("only the miniature reproduction exists on a CPU: scr-ft reproduce --mini OUT")
+    require_sim()
+    cfg = MiniConfig(seeds=args.seeds, steps=args.steps, train_demos_per_task=args.train_demos)
+    reproduce_mini(args.out, cfg, progress=not args.quiet)
+    return 0
+
+
 def register(subparsers) -> None:
     """Add `probe` and `probe-demos` to scr-ft's subcommands."""
     from .config import ProbeConfig
@@ -109,7 +127,11 @@ def register(subparsers) -> None:
     p.add_argument("--preset", default="franka_kitchen", help="SCREncoder preset (default: franka_kitchen)")
     p.add_argument("--unet", help="U-Net folder replacing MODEL's unet/ (a training checkpoint)")
     p.add_argument("--name", help="label of the encoder in tables (one encoder)")
-    p.add_argument("--quick", action="store_true", help="1 task, 1 camera, 4 demos, 40 epochs, 4 evaluation episodes, 128 px (minutes on a CPU)")
+    p.add_argument("--protocol", choices=["full", "small", "quick"],
+                   help="full: the paper's (default; hours on a GPU); small: the CPU protocol with statistical power "
+                        "(2 tasks, moving kitchen, 64 px, 3 seeds; ~20 min for five cheap-to-medium encoders on 2 "
+                        "cores); quick: the smoke test")
+    p.add_argument("--quick", action="store_true", help="= --protocol quick: 1 task, 1 camera, 4 demos, 40 epochs, 4 evaluation episodes, 128 px (minutes on a CPU)")
     p.add_argument("--out", help=f"{helps['out']} (default {defaults.out}, quick: probes/franka-kitchen-quick)")
     p.add_argument("--demos-dir", help=helps["demos_dir"])
     p.add_argument("--cache-dir", help=helps["cache_dir"])
@@ -121,6 +143,7 @@ def register(subparsers) -> None:
                  "cpu_threads"):
         p.add_argument("--" + name.replace("_", "-"), type=int, help=f"{helps[name]} (default {getattr(defaults, name)})")
     p.add_argument("--lr", type=float, help=f"default {defaults.lr}")
+    p.add_argument("--scene-shift", type=float, help=helps["scene_shift"])
     p.add_argument("--device", help=helps["device"])
     p.add_argument("--dtype", help=helps["dtype"])
     p.set_defaults(func=_reported(cmd_probe))
@@ -136,3 +159,18 @@ def register(subparsers) -> None:
     p.add_argument("--image-size", type=int, default=256)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_reported(cmd_probe_demos))
+
+    p = subparsers.add_parser(
+        "reproduce", help="miniature SCR-FT: kitchen demos -> manifest -> train the tiny model -> export -> probe",
+        description="The whole chain in one command on a CPU (~30 min on 2 cores): scripted Franka-Kitchen demos "
+                    "(their own seeds) become a manifest through build-dataset (probe_demos source, 4 frames from the "
+                    "middle third, 'Robot hand <instruction>'), the tiny model is fine-tuned with the denoising loss "
+                    "and exported, then --protocol small probes untrained, trained, pixels, blind and state. Writes "
+                    "OUT/results.json/.csv/.md/.png and loss.png. Needs scr-ft[probe].")
+    p.add_argument("out", help="output folder")
+    p.add_argument("--mini", action="store_true", help="the CPU-sized reproduction (the only one so far)")
+    p.add_argument("--seeds", type=int, default=3, help="BC seeds of the probe (default 3)")
+    p.add_argument("--steps", type=int, default=200, help="training steps of the tiny model (default 200)")
+    p.add_argument("--train-demos", type=int, default=20, help="fine-tuning demos per task (default 20)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_reported(cmd_reproduce))

@@ -8,6 +8,14 @@ from pathlib import Path
 from typing import Any
 
 SUITES = ("franka-kitchen",)
+PROTOCOLS = ("full", "small", "quick")
+
+# `--protocol small`: see ProbeConfig.small and the README's table of the settings tried
+SMALL: dict[str, Any] = {
+    "tasks": ("light_on", "slide_open"), "cameras": ("left",), "demos_per_task": 20, "image_size": 64,
+    "encoder_resolution": 64, "epochs": 200, "eval_every": 100, "eval_episodes": 10, "horizon": 120,
+    "seeds": (0, 1, 2), "parallel_envs": 10, "lr": 1e-3, "scene_shift": 0.05, "video_episodes": 1,
+    "cpu_threads": 1, "out": "probes/franka-kitchen-small"}
 
 
 def _f(default: Any, help: str) -> Any:
@@ -32,6 +40,8 @@ class ProbeConfig:
     eval_every: int = _f(100, "epochs between closed-loop evaluations (best one counts); also after the last")
     eval_episodes: int = _f(25, "evaluation episodes per evaluation (fixed seeds, disjoint from the demos')")
     horizon: int = _f(150, "evaluation step limit (experts need 55-115 steps)")
+    scene_shift: float = _f(0.0, "m: per episode the kitchen moves by U(-s, s) in x and y (demos and evaluation), "
+                                 "so where to reach is seen, not felt; 0: fixed kitchen (the paper's)")
     seeds: tuple[int, ...] = _f((0, 1, 2), "training seeds; results are mean +- standard error over them")
     parallel_envs: int = _f(8, "evaluation episodes run in lockstep, so the encoder sees batches")
     encoder_resolution: int = _f(0, "resize images to this side before the encoder; 0: the encoder's own (256)")
@@ -54,6 +64,25 @@ class ProbeConfig:
         values.update(overrides)
         return cls(**values)
 
+    @classmethod
+    def small(cls, **overrides: Any) -> ProbeConfig:
+        """The CPU protocol with statistical power (chosen by measurement, see the README):
+        2 tasks, 1 camera, a kitchen that moves per episode, 64 px, 3 seeds."""
+        values: dict[str, Any] = dict(SMALL)
+        values.update(overrides)
+        return cls(**values)
+
+    @classmethod
+    def protocol(cls, name: str, **overrides: Any) -> ProbeConfig:
+        """`full` (the paper's), `small` or `quick`.
+
+        Raises:
+            ValueError: unknown protocol.
+        """
+        if name not in PROTOCOLS:
+            raise ValueError(f"protocol {name!r} unknown; choose from {', '.join(PROTOCOLS)}")
+        return {"full": cls, "small": cls.small, "quick": cls.quick}[name](**overrides)
+
     def validate(self) -> None:
         """Raises: ValueError naming every bad field."""
         from .env import CAMERAS, TASKS
@@ -73,6 +102,8 @@ class ProbeConfig:
                 p.append(f"{name}: must be >= 1, got {getattr(self, name)}")
         if self.image_size < 16:
             p.append(f"image_size: must be >= 16, got {self.image_size}")
+        if self.scene_shift < 0:
+            p.append(f"scene_shift: must be >= 0 m, got {self.scene_shift}")
         if self.lr <= 0:
             p.append(f"lr: must be > 0, got {self.lr}")
         if not self.seeds:

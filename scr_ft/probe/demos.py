@@ -59,6 +59,8 @@ class DemoConfig:
     image_size: int = 256
     max_tries: int = 3  # x per_task: seeds tried before giving up on a task
     horizon: int = 200  # expert step limit
+    scene_shift: float = 0.0  # m: the kitchen moves by up to this in x and y per episode (env.KitchenEnv)
+    seed_base: int = DEMO_SEED_BASE  # episode seeds: seed_base + k (another range keeps demo sets disjoint)
 
     def validate(self) -> None:
         from .env import CAMERAS, TASKS
@@ -98,9 +100,11 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict
     out = Path(out)
     old = read_summary(out, missing_ok=True)
     if old is not None and (tuple(old["config"]["cameras"]) != tuple(cfg.cameras)
-                            or old["config"]["image_size"] != cfg.image_size):
+                            or old["config"]["image_size"] != cfg.image_size
+                            or old["config"].get("scene_shift", 0.0) != cfg.scene_shift):
         raise ValueError(f"{out}: holds demos with cameras {old['config']['cameras']} at "
-                         f"{old['config']['image_size']} px; use another --out for {list(cfg.cameras)} at {cfg.image_size}")
+                         f"{old['config']['image_size']} px, scene shift {old['config'].get('scene_shift', 0.0)}; "
+                         f"use another --out for {list(cfg.cameras)} at {cfg.image_size} px, shift {cfg.scene_shift}")
     schema = demo_schema(cfg.cameras)
     tasks = {}
     t_start = time.perf_counter()
@@ -111,8 +115,9 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict
         tried, failed, steps = prev.get("tried", 0), prev.get("failed_seeds", []), prev.get("steps", [])
         kept = len(have)
         tried = max(tried, len(have))  # a killed run wrote episodes but no summary
-        next_seed = max([DEMO_SEED_BASE + tried, *[_seed_of(p) + 1 for p in have]])
-        with KitchenEnv(task, cameras=cfg.cameras, image_size=cfg.image_size, horizon=cfg.horizon) as env:
+        next_seed = max([cfg.seed_base + tried, *[_seed_of(p) + 1 for p in have]])
+        with KitchenEnv(task, cameras=cfg.cameras, image_size=cfg.image_size, horizon=cfg.horizon,
+                        scene_shift=cfg.scene_shift) as env:
             while kept < cfg.per_task and tried < cfg.max_tries * cfg.per_task:
                 seed = next_seed
                 next_seed += 1

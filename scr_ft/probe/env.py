@@ -12,7 +12,10 @@ completion test, `||qpos[idx] - goal|| < 0.3` (`info['episode_task_completions']
 
 Episodes are randomised from a seed (the env's reset is deterministic; its seed only changes
 observation noise): the 7 arm joints get U(-0.2, 0.2) rad and the articulated objects small
-offsets that never move them towards their goals.
+offsets that never move them towards their goals. With `scene_shift` > 0 the whole kitchen (the
+`desk` body, which carries every articulated object) also moves by U(-shift, shift) m in x and y,
+so where to reach is visible in the image but not in proprioception; `task_state` then appends the
+shift, so the privileged `state` policy still knows everything.
 
 Cameras are scr-ft's own: three fixed free-camera poses (`CAMERAS`) rendered with a private
 `mujoco.Renderer`, so the installed package is not edited. Rendering uses an offscreen buffer
@@ -40,6 +43,15 @@ TASKS: dict[str, str] = {
     "slide_open": "slide cabinet",
     "hinge_open": "hinge cabinet",
     "micro_open": "microwave",
+}
+
+# each task's instruction: the caption text of its demo frames in a fine-tuning manifest
+INSTRUCTIONS: dict[str, str] = {
+    "knob_on": "turn on the bottom burner",
+    "light_on": "turn on the light switch",
+    "slide_open": "slide the cabinet door open",
+    "hinge_open": "open the hinged cabinet door",
+    "micro_open": "open the microwave door",
 }
 
 # lookat (x, y, z), distance, azimuth, elevation: three fixed views of the whole workspace
@@ -96,7 +108,8 @@ class StepResult:
 class KitchenEnv:
     """One task of Franka Kitchen, with randomised resets, proprio and scr-ft's cameras."""
 
-    def __init__(self, task: str, cameras: tuple[str, ...] = (), image_size: int = 256, horizon: int = 200):
+    def __init__(self, task: str, cameras: tuple[str, ...] = (), image_size: int = 256, horizon: int = 200,
+                 scene_shift: float = 0.0):
         if task not in TASKS:
             raise ValueError(f"task {task!r} unknown; choose from {', '.join(TASKS)}")
         bad = [c for c in cameras if c not in CAMERAS]
@@ -116,6 +129,10 @@ class KitchenEnv:
         self._ee = self._mj.mj_name2id(self.model, self._mj.mjtObj.mjOBJ_SITE, "end_effector")
         self._renderer = None
         self.t, self.success, self._obs = 0, False, None
+        self.scene_shift = float(scene_shift)
+        self._desk = self._mj.mj_name2id(self.model, self._mj.mjtObj.mjOBJ_BODY, "desk")
+        self._desk_pos = self.model.body_pos[self._desk].copy()
+        self.shift = np.zeros(2)
 
     # ------------------------------------------------------------------------------------------
     def reset(self, seed: int) -> StepResult:
@@ -131,6 +148,9 @@ class KitchenEnv:
             jlo, jhi = self.model.jnt_range[j]
             # objects start closed; a positive or negative nudge stays inside the range (away from goals)
             qpos[a] = np.clip(qpos[a] + rng.uniform(-OBJECT_PERTURB, OBJECT_PERTURB), jlo, jhi)
+        if self.scene_shift > 0:  # drawn after the joints, so a shift leaves the other draws unchanged
+            self.shift = rng.uniform(-self.scene_shift, self.scene_shift, 2)
+            self.model.body_pos[self._desk] = self._desk_pos + np.array([*self.shift, 0.0])
         self.robot.set_state(qpos, qvel)
         self._obs = self.robot._get_obs()  # refreshes the env's servo reference (its last observed qpos)
         self.t, self.success = 0, False
@@ -152,7 +172,10 @@ class KitchenEnv:
         """The privileged state of the task's object: its qpos entries (for the state sanity check)."""
         from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_INDICES
 
-        return self.data.qpos[OBS_ELEMENT_INDICES[self.env_task]].astype(np.float32)
+        state = self.data.qpos[OBS_ELEMENT_INDICES[self.env_task]]
+        if self.scene_shift > 0:
+            state = np.concatenate([state, self.shift])
+        return state.astype(np.float32)
 
     # ------------------------------------------------------------------------------------------
     def _setup_renderer(self):

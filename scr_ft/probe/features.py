@@ -4,7 +4,9 @@ Kinds (`EncoderSpec.kind`):
     scr     SCREncoder.from_pretrained(path, preset=...) on any scr-ft export or diffusers SD folder
     sd-vae  the SD-VAE latent baseline: the same folder's VAE posterior mean x scaling factor
     random  the folder's architecture with freshly initialised U-Net and VAE weights (a floor)
-    state   no image: the task object's privileged qpos (the harness sanity check)
+    state   no image: the task object's privileged qpos (the harness sanity check, a ceiling)
+    pixels  the raw frame average-pooled to a `grid` x `grid` x 3 vector (the classic floor)
+    blind   no image and no state: the policy sees proprioception only (does vision matter at all?)
 
 Image scaling, explicitly: every image kind takes the rendered RGB uint8 frame and goes through
 SCREncoder's one preprocessing path (`encoder/preprocess.py`): /255 -> [0, 1] (done here, as a
@@ -30,7 +32,9 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-KINDS = ("scr", "sd-vae", "random", "state")
+KINDS = ("scr", "sd-vae", "random", "state", "pixels", "blind")
+MODEL_FREE = ("state", "pixels", "blind")  # kinds that need no model folder
+PIXEL_GRID = 8  # `pixels`: side of the average-pooled grid
 
 
 @dataclass
@@ -45,7 +49,7 @@ class EncoderSpec:
     def validate(self) -> None:
         if self.kind not in KINDS:
             raise ValueError(f"encoder kind {self.kind!r} unknown; choose from {', '.join(KINDS)}")
-        if self.kind != "state" and not self.path:
+        if self.kind not in MODEL_FREE and not self.path:
             raise ValueError(f"encoder {self.kind}: needs a model folder or hub id (path)")
 
     @property
@@ -60,7 +64,8 @@ class FeatureEncoder:
         spec.validate()
         self.spec, self.calls, self.frames = spec, 0, 0
         self.scr = None
-        if spec.kind == "state":
+        if spec.kind in MODEL_FREE:
+            self.grid = int(spec.overrides.get("grid", PIXEL_GRID))
             return
         import torch
 
@@ -83,13 +88,23 @@ class FeatureEncoder:
 
     @property
     def is_image(self) -> bool:
-        return self.spec.kind != "state"
+        return self.spec.kind not in ("state", "blind")
+
+    def vector_features(self, state: np.ndarray):
+        """The non-image kinds' features from the task objects' states [B, k]: `state` keeps them,
+        `blind` drops them (an empty [B, 0] vector, so the policy sees proprioception alone)."""
+        import torch
+
+        state = np.asarray(state, np.float32)
+        return torch.from_numpy(state if self.spec.kind == "state" else state[:, :0].copy())
 
     @property
     def compression_dim(self) -> int:
         return self.scr.config.compression_dim if self.scr is not None else 0
 
     def output_shape(self) -> tuple[int, ...]:
+        if self.spec.kind == "pixels":
+            return (3 * self.grid * self.grid,)
         if self.spec.kind == "sd-vae":
             lat = self.scr.config.resolution // 8
             return (self.scr.vae.config.latent_channels, lat, lat)
@@ -98,6 +113,10 @@ class FeatureEncoder:
     def encode(self, images: np.ndarray, batch: int = 32):
         import torch
 
+        if self.spec.kind == "pixels":
+            self.calls += 1
+            self.frames += len(images)
+            return torch.from_numpy(pool_pixels(images, self.grid))
         out = []
         for i in range(0, len(images), batch):
             # uint8 NHWC -> contiguous float NCHW in [0, 1] (SCREncoder's float input): a permuted
@@ -117,11 +136,23 @@ class FeatureEncoder:
     def identity(self) -> dict[str, Any]:
         spec = self.spec
         ident: dict[str, Any] = {"kind": spec.kind}
+        if self.spec.kind == "pixels":
+            ident["grid"] = self.grid
         if self.scr is not None:
             ident.update(path=_resolved(spec.path), unet=_resolved(spec.unet) if spec.unet else None,
                          config=self.scr.config.to_dict(), weights=_weights_fingerprint(spec.path, spec.unet),
                          dtype=str(self.scr.dtype))
         return ident
+
+
+def pool_pixels(images: np.ndarray, grid: int) -> np.ndarray:
+    """uint8 [B, S, S, 3] -> float32 [B, grid * grid * 3] in [0, 1]: block means (OpenCV's area resize)."""
+    import cv2
+
+    out = np.empty((len(images), grid * grid * 3), np.float32)
+    for k, img in enumerate(images):
+        out[k] = cv2.resize(img, (grid, grid), interpolation=cv2.INTER_AREA).reshape(-1) / 255.0
+    return out
 
 
 def _resolved(path: str | None) -> str | None:
@@ -167,7 +198,7 @@ def demo_features(encoder: FeatureEncoder, demos, task: str, camera: str, cache_
     action = np.concatenate([e.action for e in eps])
     lengths = [len(e.action) for e in eps]
     if not encoder.is_image:
-        return TaskFeatures(torch.from_numpy(np.concatenate([e.state for e in eps])), proprio, action, lengths)
+        return TaskFeatures(encoder.vector_features(np.concatenate([e.state for e in eps])), proprio, action, lengths)
     path = None
     if cache_dir is not None:
         key = cache_key(encoder, demos.fingerprint())

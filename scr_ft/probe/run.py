@@ -15,7 +15,7 @@ from pathlib import Path
 
 from .config import ProbeConfig
 from .demos import EVAL_SEED_BASE, DemoConfig, DemoSet, read_summary, write_demos
-from .features import EncoderSpec, FeatureEncoder, demo_features
+from .features import MODEL_FREE, EncoderSpec, FeatureEncoder, demo_features
 from .report import ProbeResult, RunRow, write_mp4, write_outputs
 
 log = logging.getLogger(__name__)
@@ -25,14 +25,16 @@ def ensure_demos(cfg: ProbeConfig, progress: bool = True) -> DemoSet:
     """The demos `cfg` needs, generating (or finishing) them when the folder falls short."""
     doc = read_summary(cfg.demos_dir, missing_ok=True)
     enough = doc is not None and all(doc["tasks"].get(t, {}).get("episodes", 0) >= cfg.demos_per_task for t in cfg.tasks)
-    if enough and set(cfg.cameras) <= set(doc["config"]["cameras"]) and doc["config"]["image_size"] == cfg.image_size:
+    same = doc is not None and doc["config"]["image_size"] == cfg.image_size \
+        and doc["config"].get("scene_shift", 0.0) == cfg.scene_shift
+    if enough and same and set(cfg.cameras) <= set(doc["config"]["cameras"]):
         return DemoSet(cfg.demos_dir)
     cams = tuple(doc["config"]["cameras"]) if doc else cfg.cameras
     if not set(cfg.cameras) <= set(cams):
         raise ValueError(f"{cfg.demos_dir}: demos have cameras {list(cams)}, the probe needs {list(cfg.cameras)}; "
                          f"point demos_dir elsewhere")
     write_demos(cfg.demos_dir, DemoConfig(tasks=cfg.tasks, cameras=cams, per_task=cfg.demos_per_task,
-                                          image_size=cfg.image_size), progress=progress)
+                                          image_size=cfg.image_size, scene_shift=cfg.scene_shift), progress=progress)
     return DemoSet(cfg.demos_dir)
 
 
@@ -71,7 +73,7 @@ def _run(encoders, cfg: ProbeConfig, progress: bool, loaded) -> ProbeResult:
     specs = _as_specs(encoders)
     for s in specs:
         s.validate()
-        if cfg.encoder_resolution and s.kind != "state":
+        if cfg.encoder_resolution and s.kind not in MODEL_FREE:
             s.overrides.setdefault("resolution", cfg.encoder_resolution)
     labels = [s.label for s in specs]
     if len(set(labels)) != len(labels):
@@ -95,17 +97,19 @@ def _run(encoders, cfg: ProbeConfig, progress: bool, loaded) -> ProbeResult:
         comp = cfg.compression_dim or enc.compression_dim or 2048
         cams = cfg.cameras if enc.is_image else (None,)
         for task in cfg.tasks:
-            n_envs = min(cfg.parallel_envs, cfg.eval_episodes)
-            envs = [KitchenEnv(task, image_size=cfg.image_size, horizon=cfg.horizon) for _ in range(n_envs)]
+            datas = {}
+            for cam in cams:
+                t0 = time.perf_counter()
+                datas[cam] = demo_features(enc, demos, task, cam, cache, batch=cfg.encode_batch,
+                                           limit=cfg.demos_per_task)
+                seconds["features"] += time.perf_counter() - t0
+                computed += datas[cam].computed
+            # one lockstep evaluation for every camera x seed policy: the encoder's batches span them all
+            n_envs = min(cfg.parallel_envs, cfg.eval_episodes * len(cams) * len(cfg.seeds))
+            envs = [KitchenEnv(task, image_size=cfg.image_size, horizon=cfg.horizon, scene_shift=cfg.scene_shift)
+                    for _ in range(n_envs)]
             try:
-                for cam in cams:
-                    t0 = time.perf_counter()
-                    data = demo_features(enc, demos, task, cam, cache, batch=cfg.encode_batch,
-                                         limit=cfg.demos_per_task)
-                    seconds["features"] += time.perf_counter() - t0
-                    computed += data.computed
-                    rows += _train_seeds(cfg, enc, spec, task, cam, data, envs, comp, eval_seeds, out, seconds,
-                                         progress)
+                rows += _train_jobs(cfg, enc, spec, task, datas, envs, comp, eval_seeds, out, seconds, progress)
             finally:
                 for e in envs:
                     e.close()
@@ -122,25 +126,28 @@ def _run(encoders, cfg: ProbeConfig, progress: bool, loaded) -> ProbeResult:
     return result
 
 
-def _train_seeds(cfg, enc, spec, task, cam, data, envs, comp, eval_seeds, out, seconds, progress) -> list[RunRow]:
-    from .bc import rollout, train_bc
+def _train_jobs(cfg, enc, spec, task, datas, envs, comp, eval_seeds, out, seconds, progress) -> list[RunRow]:
+    from .bc import rollout_many, train_bc_many
 
+    jobs = [(cam, seed) for cam in datas for seed in cfg.seeds]
+    videos = [cfg.video_episodes if (seed == cfg.seeds[0] and cam is not None) else 0 for cam, seed in jobs]
+
+    def evaluate(policies):
+        return rollout_many(list(zip(policies, [cam for cam, _ in jobs], strict=True)), enc, envs, eval_seeds,
+                            video_episodes=videos, encode_batch=cfg.encode_batch)
+
+    results = train_bc_many([(datas[cam], seed) for cam, seed in jobs], cfg.epochs, cfg.batch_size, cfg.lr,
+                            cfg.hidden, comp, evaluate=evaluate, eval_every=cfg.eval_every, device=cfg.device)
     rows = []
-    for seed in cfg.seeds:
-        want_video = cfg.video_episodes if (seed == cfg.seeds[0] and cam is not None) else 0
-
-        def evaluate(policy, want_video=want_video):
-            return rollout(policy, enc, envs, cam, eval_seeds, video_episodes=want_video, encode_batch=cfg.encode_batch)
-
-        res = train_bc(data, cfg.epochs, cfg.batch_size, cfg.lr, cfg.hidden, comp, seed, evaluate=evaluate,
-                       eval_every=cfg.eval_every, device=cfg.device)
+    for (cam, seed), res in zip(jobs, results, strict=True):
         seconds["train"] += res.seconds_train
         seconds["eval"] += res.seconds_eval
-        rows.append(RunRow(spec.label, task, cam or "state", seed, res.best_success, res.best_epoch, res.history))
+        camera = cam or ("state" if spec.kind == "state" else "none")
+        rows.append(RunRow(spec.label, task, camera, seed, res.best_success, res.best_epoch, res.history))
         for k, frames in enumerate(res.best_frames):
             if frames:
                 write_mp4(out / "videos" / f"{spec.label}_{task}_{cam}_seed{seed}_ep{k}.mp4", frames)
         if progress:
-            print(f"  {spec.label} {task} {cam or 'state'} seed {seed}: best success {res.best_success:.2f} "
+            print(f"  {spec.label} {task} {camera} seed {seed}: best success {res.best_success:.2f} "
                   f"(epoch {res.best_epoch})", flush=True)
     return rows

@@ -6,10 +6,11 @@ from .bridge import BridgeSource
 from .epic_kitchens import EpicKitchensSource
 from .lerobot import LeRobotSource
 from .mcap_source import McapSource
+from .probe_demos import ProbeDemosSource
 from .ssv2 import SSv2Source
 
 SOURCES: dict[str, type[Source]] = {
-    s.kind: s for s in (EpicKitchensSource, SSv2Source, BridgeSource, LeRobotSource, McapSource)
+    s.kind: s for s in (EpicKitchensSource, SSv2Source, BridgeSource, LeRobotSource, McapSource, ProbeDemosSource)
 }
 
 

@@ -1,0 +1,80 @@
+"""scr-ft's own probe demos (`scr-ft probe-demos`): <demos>/<task>/episode_*.parquet, one JPEG per camera per row.
+
+A clip is one episode seen from one camera (`cameras`, default the demos' first); its caption text
+is the task's instruction (`scr_ft.probe.env.INSTRUCTIONS`, e.g. "turn on the light switch"), so
+with the default embodiment a caption reads "Robot hand turn on the light switch". Only the
+chosen rows' JPEGs are decoded. The folder's demos.json names its tasks and cameras; this source
+needs pyarrow only, not the simulator.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+
+import pyarrow.parquet as pq
+
+from ..errors import ClipError
+from ..media.image import decode_image
+from ..types import Clip, Frame
+from .base import ChoosePositions, Source, SourceError
+
+DEMO_FPS = 12.5  # the kitchen's control step is 0.08 s
+
+
+class ProbeDemosSource(Source):
+    kind = "probe_demos"
+
+    def _summary(self) -> dict:
+        path = os.path.join(self.cfg.media, "demos.json")
+        try:
+            with open(path, encoding="utf-8") as f:
+                return json.load(f)
+        except OSError as e:
+            raise SourceError(f"{path}: {e.strerror}; write demos with `scr-ft probe-demos --out {self.cfg.media}`") from e
+        except json.JSONDecodeError as e:
+            raise SourceError(f"{path}: not valid JSON ({e})") from e
+
+    def list_clips(self) -> Iterator[Clip]:
+        from ..probe.env import INSTRUCTIONS
+
+        doc = self._summary()
+        have = list(doc.get("config", {}).get("cameras", []))
+        cameras = list(self.cfg.cameras or have[:1])
+        missing = [c for c in cameras if c not in have]
+        if missing or not cameras:
+            raise SourceError(f"{self.cfg.media}: demos have cameras {have}, the recipe asks for {missing or cameras}")
+        tasks = self.cfg.tasks or sorted(doc.get("tasks", {}))
+        for task in tasks:
+            if task not in INSTRUCTIONS:
+                raise SourceError(f"{self.cfg.media}: task {task!r} has no instruction (known: {', '.join(INSTRUCTIONS)})")
+            folder = os.path.join(self.cfg.media, task)
+            names = sorted(n for n in os.listdir(folder) if n.startswith("episode_") and n.endswith(".parquet")) \
+                if os.path.isdir(folder) else []
+            for name in names:
+                for cam in cameras:
+                    rel = f"{task}/{name}"
+                    yield Clip(self.kind, f"{task}/{name[:-len('.parquet')]}/{cam}", rel, INSTRUCTIONS[task],
+                               {"camera": cam, "task": task})
+
+    def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
+        path = os.path.join(self.cfg.media, clip.media_path)
+        column = f"image_{clip.meta['camera']}"
+        try:
+            table = pq.read_table(path, columns=["frame_index", column])
+        except FileNotFoundError as e:
+            raise ClipError("missing_media", f"{path}: no such file") from e
+        except (OSError, KeyError, ValueError) as e:  # pyarrow raises ArrowInvalid (a ValueError) on a bad file
+            raise ClipError("decode_failed", f"{path}: {e}") from e
+        n = table.num_rows
+        if n == 0:
+            raise ClipError("missing_media", f"{path}: no rows")
+        clip.meta["num_frames"] = n
+        index, images = table.column("frame_index"), table.column(column)
+        frames = []
+        for p in choose(n):
+            fi = int(index[p].as_py())
+            frames.append(Frame(position=p, frame_index=fi, timestamp_s=fi / DEMO_FPS, media_frame=p,
+                                image_bgr=decode_image(images[p].as_py(), f"{path} row {p} {column}")))
+        return frames

@@ -1,0 +1,35 @@
+"""`scr-ft reproduce --mini` end to end at a toy size: every stage runs and every output is written."""
+
+from __future__ import annotations
+
+import json
+
+from scr_ft.probe.reproduce import LABELS, MiniConfig, reproduce_mini
+
+
+def test_reproduce_mini_writes_table_chart_and_loss_curve(tmp_path):
+    out = tmp_path / "mini"
+    cfg = MiniConfig(train_demos_per_task=1, steps=4, batch_size=4, seeds=2,
+                     probe_overrides={"tasks": ("light_on",), "demos_per_task": 2, "epochs": 2, "eval_every": 2,
+                                      "eval_episodes": 1, "parallel_envs": 1, "horizon": 3, "video_episodes": 0})
+    doc = reproduce_mini(out, cfg, progress=False)
+    assert list(doc["summary"]) == list(LABELS)
+    for v in doc["summary"].values():
+        assert 0.0 <= v["mean"] <= 1.0 and v["se"] >= 0.0
+    assert {"state-pixels", "trained-untrained", "pixels-blind"} <= set(doc["gaps"])
+    assert doc["loss"]["curve"] and doc["wall_seconds"] > 0
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["summary"] == doc["summary"]
+    for name in ("results.png", "loss.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG"
+    assert "| trained |" in (out / "results.md").read_text() and "untrained" in (out / "results.csv").read_text()
+    # the fine-tuning demos are their own episodes: none shares a seed with the probe's demos or evaluation
+    from scr_ft.probe.demos import EVAL_SEED_BASE, DemoSet
+
+    train = {e.seed for e in DemoSet(out / "train_demos").episodes("light_on")}
+    probe = {e.seed for e in DemoSet(out / "probe" / "demos").episodes("light_on")}
+    assert train and probe and not train & probe and all(s < EVAL_SEED_BASE for s in train)
+    from scr_ft.manifest import Manifest
+
+    captions = {r["caption"] for r in Manifest(out / "manifest").rows(["caption"])}
+    assert captions == {"Robot hand turn on the light switch"}
