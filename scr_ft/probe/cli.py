@@ -104,7 +104,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     if not args.mini:
         raise ValueError("only the miniature reproduction exists on a CPU: scr-ft reproduce --mini OUT")
     require_sim()
-    cfg = MiniConfig(seeds=args.seeds, steps=args.steps, train_demos_per_task=args.train_demos)
+    overrides = {"tasks": _csv(args.tasks)} if args.tasks else {}
+    cfg = MiniConfig(seeds=args.seeds, steps=args.steps, train_demos_per_task=args.train_demos,
+                     probe_overrides=overrides, resume=args.resume)
     reproduce_mini(args.out, cfg, progress=not args.quiet)
     return 0
 
@@ -172,5 +174,7 @@ def register(subparsers) -> None:
     p.add_argument("--seeds", type=int, default=3, help="BC seeds of the probe (default 3)")
     p.add_argument("--steps", type=int, default=200, help="training steps of the tiny model (default 200)")
     p.add_argument("--train-demos", type=int, default=20, help="fine-tuning demos per task (default 20)")
+    p.add_argument("--tasks", help="probe (and fine-tuning) tasks, comma list (default: the small protocol's)")
+    p.add_argument("--resume", action="store_true", help="keep OUT's finished training run instead of training again")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_reported(cmd_reproduce))

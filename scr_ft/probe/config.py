@@ -12,9 +12,9 @@ PROTOCOLS = ("full", "small", "quick")
 
 # `--protocol small`: see ProbeConfig.small and the README's table of the settings tried
 SMALL: dict[str, Any] = {
-    "tasks": ("light_on", "slide_open"), "cameras": ("left",), "demos_per_task": 20, "image_size": 64,
-    "encoder_resolution": 64, "epochs": 200, "eval_every": 100, "eval_episodes": 10, "horizon": 120,
-    "seeds": (0, 1, 2), "parallel_envs": 10, "lr": 1e-3, "scene_shift": 0.05, "video_episodes": 1,
+    "tasks": ("light_on", "slide_open"), "cameras": ("left",), "demos_per_task": 10, "image_size": 64,
+    "encoder_resolution": 64, "epochs": 100, "eval_every": 50, "eval_episodes": 10, "horizon": 120,
+    "seeds": (0, 1, 2), "parallel_envs": 10, "lr": 1e-3, "scene_shift": 0.0, "video_episodes": 1,
     "cpu_threads": 1, "out": "probes/franka-kitchen-small"}
 
 
@@ -43,7 +43,8 @@ class ProbeConfig:
     scene_shift: float = _f(0.0, "m: per episode the kitchen moves by U(-s, s) in x and y (demos and evaluation), "
                                  "so where to reach is seen, not felt; 0: fixed kitchen (the paper's)")
     seeds: tuple[int, ...] = _f((0, 1, 2), "training seeds; results are mean +- standard error over them")
-    parallel_envs: int = _f(8, "evaluation episodes run in lockstep, so the encoder sees batches")
+    parallel_envs: int = _f(0, "evaluation episodes run in lockstep (over cameras, seeds and episodes), so the encoder "
+                               "sees batches; 0: 75 on CUDA (3 seeds x 25 episodes), 8 on CPU")
     encoder_resolution: int = _f(0, "resize images to this side before the encoder; 0: the encoder's own (256)")
     encode_batch: int = _f(32, "images per encoder forward")
     video_episodes: int = _f(2, "episodes of the best evaluation saved as MP4 per task x camera (first seed)")
@@ -66,8 +67,8 @@ class ProbeConfig:
 
     @classmethod
     def small(cls, **overrides: Any) -> ProbeConfig:
-        """The CPU protocol with statistical power (chosen by measurement, see the README):
-        2 tasks, 1 camera, a kitchen that moves per episode, 64 px, 3 seeds."""
+        """The CPU protocol (chosen by measurement, see the README's table of settings tried):
+        2 tasks, 1 camera, 10 demos, 64 px, 100 epochs, 2 x 10 evaluation episodes, 3 seeds."""
         values: dict[str, Any] = dict(SMALL)
         values.update(overrides)
         return cls(**values)
@@ -96,8 +97,9 @@ class ProbeConfig:
             p.append("tasks: empty")
         if not self.cameras:
             p.append("cameras: empty")
-        for name in ("demos_per_task", "epochs", "batch_size", "hidden", "eval_episodes", "horizon",
-                     "parallel_envs", "encode_batch"):
+        if self.parallel_envs < 0:
+            p.append(f"parallel_envs: must be >= 0 (0: automatic), got {self.parallel_envs}")
+        for name in ("demos_per_task", "epochs", "batch_size", "hidden", "eval_episodes", "horizon", "encode_batch"):
             if getattr(self, name) < 1:
                 p.append(f"{name}: must be >= 1, got {getattr(self, name)}")
         if self.image_size < 16:
@@ -121,6 +123,8 @@ class ProbeConfig:
             import torch
 
             c.device = "cuda" if torch.cuda.is_available() else "cpu"
+        if not c.parallel_envs:
+            c.parallel_envs = 75 if c.device.startswith("cuda") else 8
         return c
 
     def to_dict(self) -> dict[str, Any]:

@@ -31,6 +31,7 @@ LABELS = ("untrained", "trained", "pixels", "blind", "state")
 @dataclass
 class MiniConfig:
     train_demos_per_task: int = 20  # fine-tuning episodes per task (x cameras x 4 frames = manifest rows)
+    train_scene_shift: float = 0.05  # m: the fine-tuning demos' kitchen moves by up to this (more varied frames)
     image_size: int = 64  # manifest / training side (the tiny VAE's x8 gives the U-Net's 8 x 8 latents)
     steps: int = 200  # optimizer steps
     batch_size: int = 16
@@ -38,6 +39,7 @@ class MiniConfig:
     seeds: int = 3  # BC seeds in the probe
     probe_overrides: dict[str, Any] = field(default_factory=dict)  # ProbeConfig fields over the small protocol
     workers: int = 1
+    resume: bool = False  # keep a finished training run (OUT/run/checkpoint-<steps>) instead of training again
 
 
 def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: bool = True) -> dict[str, Any]:
@@ -71,7 +73,7 @@ def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: boo
                   f"{TRAIN_DEMO_SEED_BASE})")
     write_demos(out / "train_demos", DemoConfig(tasks=probe_cfg.tasks, cameras=probe_cfg.cameras,
                                                 per_task=cfg.train_demos_per_task, image_size=cfg.image_size,
-                                                scene_shift=probe_cfg.scene_shift, seed_base=TRAIN_DEMO_SEED_BASE),
+                                                scene_shift=cfg.train_scene_shift, seed_base=TRAIN_DEMO_SEED_BASE),
                 progress=progress)
     seconds["demos"] = time.perf_counter() - t0
 
@@ -84,15 +86,20 @@ def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: boo
     seconds["dataset"] = time.perf_counter() - t0
 
     t0 = stage(3, f"train the tiny model {cfg.steps} steps -> {out / 'run'}")
-    build_tiny_pipeline(out / "tiny_model", seed=0)
-    shutil.rmtree(out / "run", ignore_errors=True)
+    last = out / "run" / f"checkpoint-{cfg.steps}"
+    reuse = cfg.resume and (last / "unet").is_dir() and (out / "tiny_model" / "model_index.json").is_file()
+    if reuse:
+        print(f"  reusing {last} (--resume)")
+    else:
+        build_tiny_pipeline(out / "tiny_model", seed=0)
+        shutil.rmtree(out / "run", ignore_errors=True)
     tcfg = TrainConfig(data=str(out / "manifest"), output_dir=str(out / "run"), pretrained=str(out / "tiny_model"),
                        cpu=True, max_steps=cfg.steps, batch_size=cfg.batch_size, learning_rate=cfg.learning_rate,
                        resolution=cfg.image_size, checkpoint_every=cfg.steps, num_workers=0, report_to="none",
                        cache_latents=True, shuffle_buffer=256, log_every=max(1, cfg.steps // 50))
     threads = torch.get_num_threads()
     try:
-        if run_train(tcfg) != 0:
+        if not reuse and run_train(tcfg) != 0:
             raise RuntimeError(f"training failed; see {out / 'run'}")
     finally:
         torch.set_num_threads(threads)
@@ -136,7 +143,7 @@ def _recipe_yaml(cfg: MiniConfig, probe_cfg) -> str:
              "name: mini_kitchen", "seed: 0", "frames_per_clip: 4", "window: middle_third",
              f"image_size: {cfg.image_size}", "clips_per_shard: 64", "sources:", "  - kind: probe_demos",
              "    media: train_demos", f"    cameras: [{', '.join(probe_cfg.cameras)}]",
-             f"    tasks: [{', '.join(probe_cfg.tasks)}]", "    embodiment: Robot hand"]
+             "    embodiment: Robot hand"]  # every task the fine-tuning demos hold
     return "\n".join(lines) + "\n"
 
 

@@ -1,4 +1,5 @@
-"""`scr-ft probe --quick` end to end on the tiny model; the feature cache makes a rerun encode nothing."""
+"""`scr-ft probe --quick` end to end on the tiny model; the feature cache makes a rerun encode nothing;
+the small protocol's harness tells a good input from a bad one."""
 
 from __future__ import annotations
 
@@ -26,8 +27,10 @@ def test_quick_probe_writes_all_outputs_then_reuses_the_cache(tiny_model, light_
     assert doc["config"]["tasks"] == ["light_on"] and doc["config"]["cameras"] == ["left"]
     for stage in ("demos", "features", "train", "eval"):
         assert stage in doc["seconds"]
-    for run in doc["runs"]:
-        assert 0.0 <= run["best_success"] <= 1.0 and run["history"]
+    for run in doc["runs"]:  # the best evaluation is the one reported, at the epoch it happened
+        best = max(run["history"], key=lambda h: h["success"])
+        assert run["best_success"] == best["success"] and run["best_epoch"] == best["epoch"]
+        assert [h["epoch"] for h in run["history"]] == [40]
     assert "light_on" in (out / "results.csv").read_text()
     assert (out / "results.png").read_bytes()[:4] == b"\x89PNG"
     assert "mean" in (out / "results.md").read_text()
@@ -47,6 +50,20 @@ def test_quick_probe_writes_all_outputs_then_reuses_the_cache(tiny_model, light_
     assert result.features_computed == 0
     assert enc.frames == 2  # the evaluation's 2 steps only; not one demo frame
     assert [p.stat().st_mtime_ns for p in caches] == mtimes
+
+
+def test_state_beats_pixels_on_fixed_seeds(tmp_path):
+    """A reduced `--protocol small` (one task, the moving kitchen, fixed demo / evaluation / training seeds):
+    the object state plus the kitchen's shift must give a higher closed-loop success rate than the
+    8 x 8 x 3 average-pooled image. Deterministic on CPU (MuJoCo, one torch thread)."""
+    cfg = ProbeConfig.small(tasks=("slide_open",), demos_per_task=10, eval_episodes=10, seeds=(0,), scene_shift=0.0,
+                            epochs=100, eval_every=50, horizon=100, video_episodes=0, out=str(tmp_path / "p"),
+                            cache_dir="-")
+    result = run_probe([EncoderSpec("state"), EncoderSpec("pixels")], cfg, progress=False)
+    state, pixels = result.mean_se("state")[0], result.mean_se("pixels")[0]
+    print(f"state {state:.2f} pixels {pixels:.2f}")
+    assert state > pixels, result.to_dict()["summary"]
+    assert state >= 0.5
 
 
 def _eps(root):
