@@ -151,7 +151,7 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict
                "tasks": {**(old or {}).get("tasks", {}), **tasks},
                "proprio": "joint pos (9, observed) + joint vel (9, observed) + end-effector position (3) "
                           "+ XYZ Euler angles (3)",
-               "seconds": round(time.perf_counter() - t_start, 2)}
+               "seconds": round((old or {}).get("seconds", 0.0) + time.perf_counter() - t_start, 2)}  # over resumed calls
     write_json_atomic(out / SUMMARY_FILE, summary)
     return summary
 
