@@ -10,6 +10,8 @@ from typing import Any
 
 from .suites import SUITES, get_suite
 
+PROTOCOLS = ("full", "small", "quick")
+
 
 def _f(default: Any, help: str) -> Any:
     if isinstance(default, (list, tuple, dict)):
@@ -36,8 +38,11 @@ class ProbeConfig:
     eval_every: int = _f(100, "epochs between closed-loop evaluations (best one counts); also after the last")
     eval_episodes: int = _f(25, "evaluation episodes per evaluation (fixed seeds, disjoint from the demos')")
     horizon: int = _f(150, "evaluation step limit (experts need 55-115 steps)")
+    scene_shift: float = _f(0.0, "m: per episode the kitchen moves by U(-s, s) in x and y (demos and evaluation), "
+                                 "so where to reach is seen, not felt; 0: fixed kitchen (the paper's)")
     seeds: tuple[int, ...] = _f((0, 1, 2), "training seeds; results are mean +- standard error over them")
-    parallel_envs: int = _f(8, "evaluation episodes run in lockstep, so the encoder sees batches")
+    parallel_envs: int = _f(0, "evaluation episodes run in lockstep (over cameras, seeds and episodes), so the encoder "
+                               "sees batches; 0: 75 on CUDA (3 seeds x 25 episodes), 8 on CPU")
     encoder_resolution: int = _f(0, "resize images to this side before the encoder; 0: the encoder's own (256)")
     encode_batch: int = _f(32, "images per encoder forward")
     video_episodes: int = _f(2, "episodes of the best evaluation saved as MP4 per task x camera (first seed)")
@@ -49,19 +54,42 @@ class ProbeConfig:
     dtype: str = _f("", "encoder dtype fp32/fp16/bf16 (default: fp16 on CUDA, fp32 on CPU)")
 
     @classmethod
-    def for_suite(cls, suite: str = "franka-kitchen", quick: bool = False, **overrides: Any) -> ProbeConfig:
-        """The suite's protocol (or its --quick variant), then `overrides`.
+    def for_suite(cls, suite: str = "franka-kitchen", quick: bool = False, protocol: str | None = None,
+                  **overrides: Any) -> ProbeConfig:
+        """The suite's protocol, then `overrides`. `protocol`: `full` (the published one, default),
+        `small` (the CPU protocol, where the suite has one) or `quick` (= `quick=True`).
 
         Raises:
-            ValueError: unknown suite.
+            ValueError: unknown suite or protocol, or one the suite does not define.
         """
+        name = protocol or ("quick" if quick else "full")
+        if name not in PROTOCOLS:
+            raise ValueError(f"protocol {name!r} unknown; choose from {', '.join(PROTOCOLS)}")
         s = get_suite(suite)
-        return cls(**{**s.protocol, **(s.quick if quick else {}), **overrides, "suite": suite})
+        variant = {"full": {}, "small": s.small, "quick": s.quick}[name]
+        if variant is None:
+            raise ValueError(f"protocol {name!r} is not defined for the {suite} suite")
+        return cls(**{**s.protocol, **variant, **overrides, "suite": suite})
 
     @classmethod
     def quick(cls, **overrides: Any) -> ProbeConfig:
         """Minutes on a CPU: 1 task, 1 camera, few demos, epochs and rollouts, 128 px."""
         return cls.for_suite(overrides.pop("suite", "franka-kitchen"), quick=True, **overrides)
+
+    @classmethod
+    def small(cls, **overrides: Any) -> ProbeConfig:
+        """The CPU protocol (chosen by measurement, see the README's table of settings tried):
+        2 tasks, 1 camera, 10 demos, 64 px, 100 epochs, 2 x 10 evaluation episodes, 3 seeds."""
+        return cls.for_suite(overrides.pop("suite", "franka-kitchen"), protocol="small", **overrides)
+
+    @classmethod
+    def protocol(cls, name: str, **overrides: Any) -> ProbeConfig:
+        """`full` (the paper's), `small` or `quick` of a suite (`suite=`, default franka-kitchen).
+
+        Raises:
+            ValueError: unknown protocol.
+        """
+        return cls.for_suite(overrides.pop("suite", "franka-kitchen"), protocol=name, **overrides)
 
     def validate(self) -> None:
         """Raises: ValueError naming every bad field."""
@@ -75,14 +103,18 @@ class ProbeConfig:
             p.append("tasks: empty")
         if not self.cameras:
             p.append("cameras: empty")
+        if self.parallel_envs < 0:
+            p.append(f"parallel_envs: must be >= 0 (0: automatic), got {self.parallel_envs}")
         for name in ("demos_per_task", "epochs", "batch_size", "hidden", "hidden_layers", "history", "eval_episodes",
-                     "horizon", "parallel_envs", "encode_batch"):
+                     "horizon", "encode_batch"):
             if getattr(self, name) < 1:
                 p.append(f"{name}: must be >= 1, got {getattr(self, name)}")
         if self.image_size < 16:
             p.append(f"image_size: must be >= 16, got {self.image_size}")
         if self.activation not in ("tanh", "relu"):
             p.append(f"activation: {self.activation!r} unknown; choose tanh or relu")
+        if self.scene_shift < 0:
+            p.append(f"scene_shift: must be >= 0 m, got {self.scene_shift}")
         if self.lr <= 0:
             p.append(f"lr: must be > 0, got {self.lr}")
         if not self.seeds:
@@ -100,6 +132,8 @@ class ProbeConfig:
             import torch
 
             c.device = "cuda" if torch.cuda.is_available() else "cpu"
+        if not c.parallel_envs:
+            c.parallel_envs = 75 if c.device.startswith("cuda") else 8
         return c
 
     def to_dict(self) -> dict[str, Any]:

@@ -61,6 +61,8 @@ class DemoConfig:
     image_size: int = 256
     max_tries: int = 3  # x per_task: seeds tried before giving up on a task
     horizon: int = 0  # expert step limit; 0: the suite's (200 kitchen, 500 Meta-World)
+    scene_shift: float = 0.0  # m: the kitchen moves by up to this in x and y per episode (env.KitchenEnv)
+    seed_base: int = DEMO_SEED_BASE  # episode seeds: seed_base + k (another range keeps demo sets disjoint)
 
     def resolve(self) -> DemoConfig:
         """A copy with the suite's defaults filled in. Raises: ValueError naming every bad field."""
@@ -86,6 +88,8 @@ class DemoConfig:
             p.append("per_task: must be >= 1")
         if self.image_size < 16:
             p.append("image_size: must be >= 16")
+        if self.scene_shift < 0 or (self.scene_shift and self.suite != "franka-kitchen"):
+            p.append(f"scene_shift: {self.scene_shift} (a kitchen-only setting, >= 0 m)")
         if p:
             raise ValueError("demo config: " + "; ".join(p))
 
@@ -117,9 +121,11 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict
     if old is not None and old.get("suite", "franka-kitchen") != cfg.suite:
         raise ValueError(f"{out}: holds {old.get('suite', 'franka-kitchen')} demos; use another --out for {cfg.suite}")
     if old is not None and (tuple(old["config"]["cameras"]) != tuple(cfg.cameras)
-                            or old["config"]["image_size"] != cfg.image_size):
+                            or old["config"]["image_size"] != cfg.image_size
+                            or old["config"].get("scene_shift", 0.0) != cfg.scene_shift):
         raise ValueError(f"{out}: holds demos with cameras {old['config']['cameras']} at "
-                         f"{old['config']['image_size']} px; use another --out for {list(cfg.cameras)} at {cfg.image_size}")
+                         f"{old['config']['image_size']} px, scene shift {old['config'].get('scene_shift', 0.0)}; "
+                         f"use another --out for {list(cfg.cameras)} at {cfg.image_size} px, shift {cfg.scene_shift}")
     schema = demo_schema(cfg.cameras, suite.proprio_dim, suite.action_dim)
     tasks = {}
     t_start = time.perf_counter()
@@ -130,8 +136,9 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict
         tried, failed, steps = prev.get("tried", 0), prev.get("failed_seeds", []), prev.get("steps", [])
         kept = len(have)
         tried = max(tried, len(have))  # a killed run wrote episodes but no summary
-        next_seed = max([DEMO_SEED_BASE + tried, *[_seed_of(p) + 1 for p in have]])
-        with suite.make_env(task, cfg.cameras, cfg.image_size, cfg.horizon) as env:
+        next_seed = max([cfg.seed_base + tried, *[_seed_of(p) + 1 for p in have]])
+        options = {"scene_shift": cfg.scene_shift} if cfg.scene_shift else {}
+        with suite.make_env(task, cfg.cameras, cfg.image_size, cfg.horizon, **options) as env:
             while kept < cfg.per_task and tried < cfg.max_tries * cfg.per_task:
                 seed = next_seed
                 next_seed += 1
@@ -164,7 +171,7 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict
                "config": {**asdict(cfg), "tasks": list(cfg.tasks), "cameras": list(cfg.cameras)},
                "tasks": {**(old or {}).get("tasks", {}), **tasks},
                "proprio": suite.proprio_doc,
-               "seconds": round(time.perf_counter() - t_start, 2)}
+               "seconds": round((old or {}).get("seconds", 0.0) + time.perf_counter() - t_start, 2)}  # over resumed calls
     write_json_atomic(out / SUMMARY_FILE, summary)
     return summary
 

@@ -40,9 +40,12 @@ class Suite:
     sim: str  # "module:callable()" raising ImportError naming what to install
     protocol: dict[str, Any] = field(default_factory=dict)  # ProbeConfig fields of the full protocol
     quick: dict[str, Any] = field(default_factory=dict)  # ProbeConfig fields of --quick
+    small: dict[str, Any] | None = None  # ProbeConfig fields of --protocol small; None: not defined
 
-    def make_env(self, task: str, cameras: tuple[str, ...] = (), image_size: int = 256, horizon: int | None = None):
-        return _load(self.env_factory)(task, cameras, image_size, horizon or self.demo_horizon)
+    def make_env(self, task: str, cameras: tuple[str, ...] = (), image_size: int = 256, horizon: int | None = None,
+                 **options: Any):
+        """`options`: suite-specific env settings (Franka-Kitchen: scene_shift)."""
+        return _load(self.env_factory)(task, cameras, image_size, horizon or self.demo_horizon, **options)
 
     def run_expert(self, env, seed: int, **kwargs) -> dict:
         return _load(self.expert)(env, seed, **kwargs)
@@ -71,6 +74,11 @@ FRANKA_KITCHEN = Suite(
     quick={"tasks": ("light_on",), "cameras": ("left",), "demos_per_task": 4, "image_size": 128, "epochs": 40,
            "eval_every": 40, "eval_episodes": 4, "horizon": 80, "encoder_resolution": 128, "seeds": (0,),
            "parallel_envs": 4, "lr": 1e-3, "video_episodes": 1, "out": "probes/franka-kitchen-quick"},
+    # --protocol small: chosen by measurement (README, "Franka-Kitchen probe": the settings tried)
+    small={"tasks": ("light_on", "slide_open"), "cameras": ("left",), "demos_per_task": 10, "image_size": 64,
+           "encoder_resolution": 64, "epochs": 100, "eval_every": 50, "eval_episodes": 10, "horizon": 120,
+           "seeds": (0, 1, 2), "parallel_envs": 10, "lr": 1e-3, "scene_shift": 0.0, "video_episodes": 1,
+           "cpu_threads": 1, "out": "probes/franka-kitchen-small"},
 )
 
 METAWORLD = Suite(
