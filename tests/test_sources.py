@@ -100,3 +100,17 @@ def test_fixture_videos_are_what_they_claim(sample_root):
         with av.open(str(webm)) as c:
             codecs.add(c.streams.video[0].codec_context.name)
     assert codecs == {"vp8", "vp9"}
+
+
+def test_source_json_errors_name_the_file_and_what_it_means(tmp_path):
+    import pytest
+
+    from scr_ft.sources.base import SourceError, read_json
+
+    with pytest.raises(SourceError, match=r"demos\.json: missing; write demos with"):
+        read_json(str(tmp_path / "demos.json"), "write demos with `scr-ft probe-demos`")
+    (tmp_path / "info.json").write_text("{not json")
+    with pytest.raises(SourceError, match=r"info\.json: not valid JSON"):
+        read_json(str(tmp_path / "info.json"), "not a LeRobot dataset root")
+    (tmp_path / "ok.json").write_text('{"a": 1}')
+    assert read_json(str(tmp_path / "ok.json"), "") == {"a": 1}

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Iterator
+from typing import Any
 
 from ..config.recipe import SourceConfig
 from ..types import Clip, Frame
@@ -13,6 +15,20 @@ ChoosePositions = Callable[[int], list[int]]
 
 class SourceError(ValueError):
     """The source's annotations cannot be read at all (wrong columns, not JSON...): fails the build early."""
+
+
+def read_json(path: str, when_missing: str) -> Any:
+    """A source's JSON metadata file. Raises: SourceError naming the file (`when_missing` says what
+    a missing one means)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except FileNotFoundError as e:
+        raise SourceError(f"{path}: missing; {when_missing}") from e
+    except OSError as e:
+        raise SourceError(f"{path}: {e.strerror}") from e
+    except json.JSONDecodeError as e:
+        raise SourceError(f"{path}: not valid JSON ({e})") from e
 
 
 class Source:

@@ -31,7 +31,7 @@ import numpy as np
 
 from ..errors import ClipError
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError
+from .base import ChoosePositions, Source, SourceError, read_json
 
 EXTRA = "pip install 'scr-ft[lerobot]'"
 TOLERANCE_S = 1e-4  # lerobot's own default: a frame must sit this close to its row's timestamp
@@ -56,13 +56,7 @@ def _have_lerobot() -> bool:
 
 
 def _read_json(path: str) -> Any:
-    try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
-    except FileNotFoundError as e:
-        raise SourceError(f"{path}: missing; not a LeRobot dataset root") from e
-    except json.JSONDecodeError as e:
-        raise SourceError(f"{path}: not valid JSON ({e})") from e
+    return read_json(path, "not a LeRobot dataset root")
 
 
 def _read_jsonl(path: str) -> list[dict]:

@@ -9,7 +9,6 @@ needs pyarrow only, not the simulator.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterator
 
@@ -18,7 +17,7 @@ import pyarrow.parquet as pq
 from ..errors import ClipError
 from ..media.image import decode_image
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError
+from .base import ChoosePositions, Source, SourceError, read_json
 
 DEMO_FPS = 12.5  # the kitchen's control step is 0.08 s
 
@@ -27,14 +26,8 @@ class ProbeDemosSource(Source):
     kind = "probe_demos"
 
     def _summary(self) -> dict:
-        path = os.path.join(self.cfg.media, "demos.json")
-        try:
-            with open(path, encoding="utf-8") as f:
-                return json.load(f)
-        except OSError as e:
-            raise SourceError(f"{path}: {e.strerror}; write demos with `scr-ft probe-demos --out {self.cfg.media}`") from e
-        except json.JSONDecodeError as e:
-            raise SourceError(f"{path}: not valid JSON ({e})") from e
+        return read_json(os.path.join(self.cfg.media, "demos.json"),
+                         f"write demos with `scr-ft probe-demos --out {self.cfg.media}`")
 
     def list_clips(self) -> Iterator[Clip]:
         from ..probe.env import INSTRUCTIONS
