@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 from pathlib import Path
 from typing import Any
@@ -63,10 +64,22 @@ def data_section(manifest_dir: str | None) -> dict[str, Any]:
     return out
 
 
+def shareable(value: Any) -> Any:
+    """`value` with every absolute local path cut to `<local>/NAME`: a published card names no
+    folder of the machine that trained it (run.json keeps the full paths)."""
+    if isinstance(value, dict):
+        return {k: shareable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(shareable(v) for v in value)
+    if isinstance(value, str) and os.path.isabs(value):
+        return f"<local>/{os.path.basename(value.rstrip(os.sep))}"
+    return value
+
+
 def training_section(config: dict[str, Any], derived: dict[str, Any], export_info: dict[str, Any]) -> str:
-    rows = [[f"`{k}`", f"`{v}`"] for k, v in export_info.items()]
-    rows += [[f"`{k}`", f"`{v}`"] for k, v in config.items() if k not in ("output_dir",)]
-    rows += [[f"`derived.{k}`", f"`{v}`"] for k, v in derived.items()]
+    rows = [[f"`{k}`", f"`{shareable(v)}`"] for k, v in export_info.items()]
+    rows += [[f"`{k}`", f"`{shareable(v)}`"] for k, v in config.items() if k not in ("output_dir",)]
+    rows += [[f"`derived.{k}`", f"`{shareable(v)}`"] for k, v in derived.items()]
     return _table(["argument", "value"], rows)
 
 

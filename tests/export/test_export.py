@@ -99,6 +99,9 @@ def test_model_card(exported):
     assert "| `learning_rate` | `0.001` |" in text and "checkpoint-2 (step 2)" in text
     assert "![training loss](loss.png)" in text and (exported / "loss.png").stat().st_size > 1000
     assert "[B, 256, 8, 8]" in text and "No probe results yet" in text
+    # no folder of the training machine: the base model and run paths are cut to their names
+    assert "/tmp" not in text and str(Path.home()) not in text, [ln for ln in text.splitlines() if "/tmp" in ln]
+    assert "`base_model_files` | `<local>/" in text
 
 
 def test_probe_results_reach_the_card(tmp_path, trained_run):
