@@ -143,13 +143,15 @@ def probe_section(results: Any) -> str:
 def build_card(*, name: str, base_model: str, license: str, run_config: dict[str, Any], derived: dict[str, Any],
                export_info: dict[str, Any], metrics: list[dict[str, Any]], loss_png: str | None,
                probe_results: Any, encoder_doc: dict[str, Any], unet_config: dict[str, Any],
-               template: str | Path = TEMPLATE) -> str:
-    """The rendered README.md text (YAML front matter + body)."""
+               template: str | Path = TEMPLATE, load_path: str | None = None) -> str:
+    """The rendered README.md text (YAML front matter + body). `load_path`: what the usage snippet
+    loads (default: `name`); the export passes its folder's name, so the snippet runs beside it."""
     data = data_section(run_config.get("data"))
     representation, feature_shape = representation_section(encoder_doc, unet_config)
     datasets = "\n".join(f"- {d}" for d in data["datasets"]) or "- unknown"
     values = {
         "base_model": base_model, "license": license, "datasets": datasets, "name": name,
+        "load_path": load_path or name,
         "manifest_name": data["manifest_name"], "manifest_format_version": data["manifest_format_version"],
         "recipe_sha256": data["recipe_sha256"], "data_table": data["data_table"],
         "training_args": training_section(run_config, derived, export_info),

@@ -306,7 +306,7 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
         card = build_card(name=name or out.name, base_model=base_model_id, license=license or DEFAULT_LICENSE,
                           run_config=config, derived=derived, export_info=export_info, metrics=metrics,
                           loss_png=png.name if png else None, probe_results=probe_doc, encoder_doc=encoder_doc, unet_config=unet_config,
-                          template=template)
+                          template=template, load_path=out.name)
         (tmp / "README.md").write_text(card)
         drift = check_reload(ckpt, unet_source, tmp, DTYPES[dtype])
         write_checksums(tmp)

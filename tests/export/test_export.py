@@ -102,6 +102,7 @@ def test_model_card(exported):
     # no folder of the training machine: the base model and run paths are cut to their names
     assert "/tmp" not in text and str(Path.home()) not in text, [ln for ln in text.splitlines() if "/tmp" in ln]
     assert "`base_model_files` | `<local>/" in text
+    assert f'SCREncoder.from_pretrained("{exported.name}"' in text  # the folder, loadable beside it
 
 
 def test_probe_results_reach_the_card(tmp_path, trained_run):
@@ -109,6 +110,7 @@ def test_probe_results_reach_the_card(tmp_path, trained_run):
     probe.write_text(json.dumps({"results": [{"task": "microwave", "success_rate": 0.4}]}))
     export_checkpoint(trained_run, tmp_path / "out", probe_results=probe, name="scr-ft-probe", preset="metaworld")
     text = (tmp_path / "out" / "README.md").read_text()
+    assert "# scr-ft-probe" in text and 'from_pretrained("out"' in text  # title from --name, load path from the folder
     doc = json.loads((tmp_path / "out" / "scr_encoder.json").read_text())
     assert doc["default_preset"] == "metaworld" and doc["config"]["timestep"] == 200
     with pytest.raises(ExportError, match="--preset 'kitchen'"):
