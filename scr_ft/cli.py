@@ -34,16 +34,22 @@ def cmd_build_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bad_usage(message: str) -> None:
+    """Bad input exits 2, like every other input error (SystemExit with a message would exit 1)."""
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
 def _job_slice(args: argparse.Namespace) -> tuple[int | None, int | None]:
     """This job's slice of the shards: the flags, or the SLURM array task under --executor slurm."""
     if args.shard_index is not None or args.num_shards is not None:
         if args.shard_index is None or args.num_shards is None:
-            raise SystemExit("error: --shard-index and --num-shards go together")
+            _bad_usage("--shard-index and --num-shards go together")
         return args.shard_index, args.num_shards
     if args.executor == "slurm":
         env = os.environ
         if "SLURM_ARRAY_TASK_ID" not in env:
-            raise SystemExit("error: --executor slurm needs a SLURM array task (SLURM_ARRAY_TASK_ID) or "
+            _bad_usage("--executor slurm needs a SLURM array task (SLURM_ARRAY_TASK_ID) or "
                              "--shard-index/--num-shards; see jobs/slurm/build_dataset.sbatch")
         first = int(env.get("SLURM_ARRAY_TASK_MIN", "0"))
         return int(env["SLURM_ARRAY_TASK_ID"]) - first, int(env["SLURM_ARRAY_TASK_COUNT"])

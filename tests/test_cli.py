@@ -63,3 +63,11 @@ def test_demo_runs_every_stage_that_exists(tmp_path, capsys):
     assert "SCR features of 2 manifest images: (2, " in out
     assert (tmp_path / "demo" / "export" / "checksums.sha256").is_file()
     assert (tmp_path / "demo" / "run" / "checkpoint-2" / "unet" / "config.json").is_file()
+
+
+def test_bad_slice_flags_exit_2(tmp_path, sample_root):
+    path = write_recipe(tmp_path / "r.yaml", demo_recipe_dict(sample_root))
+    proc = subprocess.run([sys.executable, "-m", "scr_ft.cli", "build-dataset", str(path), "--out",
+                           str(tmp_path / "m"), "--shard-index", "0"], check=False, capture_output=True,
+                          text=True)
+    assert proc.returncode == 2 and "--shard-index and --num-shards go together" in proc.stderr
