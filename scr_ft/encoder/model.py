@@ -141,7 +141,7 @@ class SCREncoder(nn.Module):
         src = str(path_or_hub_id)
         local = Path(src).is_dir()
         if verify:
-            from ..export.checksums import verify_checksums
+            from ..checksums import verify_checksums
 
             folder = Path(src) if local else Path(_snapshot(src))
             problems = verify_checksums(folder)
@@ -375,7 +375,7 @@ def _snapshot(repo_id: str) -> str:
     """Fetch exactly the files a hub export's checksums.sha256 lists (plus that file); their folder."""
     from huggingface_hub import hf_hub_download, snapshot_download
 
-    from ..export.checksums import CHECKSUM_FILE
+    from ..checksums import CHECKSUM_FILE
 
     listing = Path(hf_hub_download(repo_id, CHECKSUM_FILE)).read_text().splitlines()
     names = [line.partition("  ")[2] for line in listing if line.strip()]

@@ -4,7 +4,7 @@
 package's CLI) does not load it.
 """
 
-from .checksums import CHECKSUM_FILE, verify_checksums, write_checksums
+from ..checksums import CHECKSUM_FILE, verify_checksums, write_checksums
 
 __all__ = ["CHECKSUM_FILE", "ExportError", "ExportResult", "export_checkpoint", "resolve_checkpoint",
            "verify_checksums", "write_checksums"]

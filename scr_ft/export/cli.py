@@ -10,7 +10,7 @@ EXIT_FAILED = 1
 
 def cmd_export(args: argparse.Namespace) -> int:
     if args.verify:
-        from .checksums import verify_checksums
+        from ..checksums import verify_checksums
 
         problems = verify_checksums(args.verify)
         for p in problems:

@@ -27,7 +27,7 @@ from typing import Any
 
 import torch
 
-from .checksums import write_checksums
+from ..checksums import write_checksums
 
 log = logging.getLogger(__name__)
 

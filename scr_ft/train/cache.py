@@ -28,6 +28,7 @@ from ..errors import ManifestError
 from ..io import write_json_atomic
 from ..manifest import Manifest
 from .components import Frozen
+from .data import ShardLRU
 from .rows import TRAIN_COLUMNS, decode_image, shard_sizes
 
 log = logging.getLogger(__name__)
@@ -222,3 +223,23 @@ def cache_latents(data: str, pretrained: str, resolution: int = 256, cache_dir: 
     finalize_cache(manifest, out, fingerprint, resolution, float(frozen.vae.config.scaling_factor), pretrained)
     log.info("latent cache %s: %d shard(s) written, %d rows", out, n, manifest.num_rows)
     return out
+
+
+class LatentCacheRows:
+    """(shard, row) -> {"mean", "std", "text"} tensors from the cache's safetensors shards."""
+
+    def __init__(self, cache_dir: str | Path, sizes: list[int], lru_shards: int = 4):
+        from safetensors import safe_open
+
+        self.shard_sizes = sizes
+        self._lru = ShardLRU(lambda i: safe_open(str(cache_shard_path(cache_dir, i)), "pt"), lru_shards)
+
+    def fetch(self, shard: int, rows: list[int]) -> list[dict[str, Any]]:
+        f = self._lru.get(shard)
+        mean, std, cap = f.get_slice("mean"), f.get_slice("std"), f.get_slice("caption_index")
+        text = f.get_slice("text")
+        out = []
+        for r in rows:
+            c = int(cap[r : r + 1][0])
+            out.append({"mean": mean[r : r + 1][0], "std": std[r : r + 1][0], "text": text[c : c + 1][0]})
+        return out

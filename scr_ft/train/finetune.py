@@ -23,7 +23,7 @@ from typing import Any
 import torch
 
 from ..io import write_json_atomic
-from .cache import build_cache, default_cache_dir, finalize_cache, read_cache_info
+from .cache import LatentCacheRows, build_cache, default_cache_dir, finalize_cache, read_cache_info
 from .checkpoint import Checkpointer, resolve_resume
 from .components import frozen_fingerprint, load_frozen, load_noise_scheduler, load_unet
 from .config import TrainConfig, plan_batch, resolve_pretrained
@@ -35,7 +35,6 @@ from .objective import denoising_loss, lr_lambda, step_generator
 from .rows import (
     ImageTransform,
     KeptRows,
-    LatentCacheRows,
     ManifestImageRows,
     cached_transform,
     lru_size,

@@ -133,25 +133,3 @@ class ImageTransform:
 
 def cached_transform(row: dict[str, Any]) -> dict[str, Any]:
     return row  # cache rows are already tensors
-
-
-class LatentCacheRows:
-    """(shard, row) -> {"mean", "std", "text"} tensors from the cache's safetensors shards."""
-
-    def __init__(self, cache_dir: str | Path, sizes: list[int], lru_shards: int = 4):
-        from safetensors import safe_open
-
-        from .cache import cache_shard_path
-
-        self.shard_sizes = sizes
-        self._lru = ShardLRU(lambda i: safe_open(str(cache_shard_path(cache_dir, i)), "pt"), lru_shards)
-
-    def fetch(self, shard: int, rows: list[int]) -> list[dict[str, Any]]:
-        f = self._lru.get(shard)
-        mean, std, cap = f.get_slice("mean"), f.get_slice("std"), f.get_slice("caption_index")
-        text = f.get_slice("text")
-        out = []
-        for r in rows:
-            c = int(cap[r : r + 1][0])
-            out.append({"mean": mean[r : r + 1][0], "std": std[r : r + 1][0], "text": text[c : c + 1][0]})
-        return out

@@ -2,8 +2,8 @@
 
 import re
 
+from scr_ft.checksums import verify_checksums
 from scr_ft.cli import main
-from scr_ft.export.checksums import verify_checksums
 
 
 def test_export_probe_both_suites_put_both_tables_in_the_card(trained_run, mw_demos, tmp_path, monkeypatch):

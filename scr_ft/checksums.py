@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..io import sha256_file
+from .io import sha256_file
 
 CHECKSUM_FILE = "checksums.sha256"
 
