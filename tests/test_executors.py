@@ -79,9 +79,10 @@ def test_output_on_an_fsspec_filesystem(sample_root, tmp_path, reference):
     assert summary_json["num_shards"] == 8
 
 
-def test_bad_slice_flags(sample_root, tmp_path):
+def test_bad_slice_flags(sample_root, tmp_path, capsys):
     recipe = write_recipe(tmp_path / "r.yaml", demo_recipe_dict(sample_root))
     assert main(["build-dataset", str(recipe), "--out", str(tmp_path / "m"), "--shard-index", "3",
                  "--num-shards", "3"]) == 2
-    with pytest.raises(SystemExit, match="SLURM_ARRAY_TASK_ID"):
+    with pytest.raises(SystemExit) as stop:
         main(["build-dataset", str(recipe), "--out", str(tmp_path / "m"), "--executor", "slurm"])
+    assert stop.value.code == 2 and "SLURM_ARRAY_TASK_ID" in capsys.readouterr().err
