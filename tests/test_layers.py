@@ -62,6 +62,7 @@ def test_workflow_modules_may_import_anything(tmp_path):
 
 
 def test_script_exit_status():
-    run = subprocess.run([sys.executable, str(ROOT / "scripts" / "check_imports.py")], capture_output=True, text=True)
+    run = subprocess.run([sys.executable, str(ROOT / "scripts" / "check_imports.py")], check=False, capture_output=True,
+                         text=True)
     assert run.returncode == 0, run.stdout
     assert run.stdout.strip().endswith("imports flow one way: no violation")

@@ -7,12 +7,14 @@
   `scr-ft merge-manifests` writes the summary.
 """
 
-from .local import LocalExecutor, ShardFailure
+from .base import Executor, ShardFailure, ShardWork, Task
+from .local import LocalExecutor
 
 EXECUTORS = ("local", "ray", "slurm")
 
 
-def make_executor(name: str, workers: int = 1, clip_timeout_s: float | None = None, ray_address: str | None = None):
+def make_executor(name: str, workers: int = 1, clip_timeout_s: float | None = None,
+                  ray_address: str | None = None) -> Executor:
     if name in ("local", "slurm"):
         return LocalExecutor(workers=workers, clip_timeout_s=clip_timeout_s)
     if name == "ray":
@@ -22,4 +24,4 @@ def make_executor(name: str, workers: int = 1, clip_timeout_s: float | None = No
     raise ValueError(f"unknown executor {name!r}: one of {', '.join(EXECUTORS)}")
 
 
-__all__ = ["EXECUTORS", "LocalExecutor", "ShardFailure", "make_executor"]
+__all__ = ["EXECUTORS", "Executor", "LocalExecutor", "ShardFailure", "ShardWork", "Task", "make_executor"]

@@ -15,61 +15,46 @@ import queue
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
-from ..config.recipe import DataRecipe, parse_recipe
 from ..lock import die_with_parent
-from ..pipeline.shard import ShardTask, run_shard
+from .base import Executor, ShardFailure, ShardWork, Task, _ignore
 
 _POLL_S = 0.2
 _SHARD_RETRIES = 2  # for errors outside any clip (e.g. a failed write)
 
 
-@dataclass
-class ShardFailure:
-    index: int
-    error: str
-
-
-def _worker(recipe_data: dict, out_dir: str, tasks: mp.Queue, events: mp.Queue, wid: int, parent: int) -> None:
+def _worker(work: ShardWork, tasks: mp.Queue, events: mp.Queue, wid: int, parent: int) -> None:
     die_with_parent(parent)  # a killed build leaves no worker behind, even one killed while we imported
-    # The recipe crosses the process boundary as plain data, re-validated here (paths are absolute).
-    recipe = parse_recipe(recipe_data, "<worker>", base_dir=None, check_paths=False)
-    sources: dict = {}
+    work.prepare()
     events.put(("ready", wid, -1, None))  # the watchdog's clock starts now, not at spawn
     while (task := tasks.get()) is not None:
         try:
-            stats = run_shard(recipe, out_dir, task, lambda pos: events.put(("clip", wid, task.index, pos)), sources)
+            stats = work(task, lambda pos: events.put(("clip", wid, task.index, pos)))
             events.put(("done", wid, task.index, stats))
         except Exception:  # noqa: BLE001 - reported to the parent, which retries the shard
             events.put(("error", wid, task.index, traceback.format_exc()))
 
 
-class LocalExecutor:
-    def __init__(self, workers: int = 1, clip_timeout_s: float | None = None):
-        if workers < 0:
-            raise ValueError(f"workers must be >= 0, got {workers}")
-        self.workers = workers
-        self.clip_timeout_s = clip_timeout_s
-
+class LocalExecutor(Executor):
     def run(
         self,
-        recipe: DataRecipe,
-        out_dir: str,
-        tasks: list[ShardTask],
-        on_clip_done: Callable[[int], None] = lambda n: None,
-        on_shard_done: Callable[[dict[str, Any]], None] = lambda s: None,
+        work: ShardWork,
+        tasks: list[Task],
+        on_clip_done: Callable[[int], None] = _ignore,
+        on_shard_done: Callable[[dict[str, Any]], None] = _ignore,
     ) -> list[ShardFailure]:
         if self.workers == 0 or not tasks:
-            return self._run_inline(recipe, out_dir, tasks, on_clip_done, on_shard_done)
-        return _Pool(self, recipe, out_dir, on_clip_done, on_shard_done).run(tasks)
+            return self._run_inline(work, tasks, on_clip_done, on_shard_done)
+        return _Pool(self, work, on_clip_done, on_shard_done).run(tasks)
 
-    def _run_inline(self, recipe, out_dir, tasks, on_clip_done, on_shard_done) -> list[ShardFailure]:
-        failures, sources = [], {}
+    def _run_inline(self, work, tasks, on_clip_done, on_shard_done) -> list[ShardFailure]:
+        failures = []
+        if tasks:
+            work.prepare()
         for task in tasks:
             try:
-                stats = run_shard(recipe, out_dir, task, lambda pos: on_clip_done(1) if pos else None, sources)
+                stats = work(task, lambda pos: on_clip_done(1) if pos else None)
                 on_clip_done(1)
                 on_shard_done(stats)
             except Exception:  # noqa: BLE001
@@ -80,15 +65,15 @@ class LocalExecutor:
 class _Pool:
     """Book-keeping of the parent: which worker holds which shard, and when it last spoke."""
 
-    def __init__(self, ex: LocalExecutor, recipe: DataRecipe, out_dir: str, on_clip_done, on_shard_done):
+    def __init__(self, ex: LocalExecutor, work: ShardWork, on_clip_done, on_shard_done):
         self.ctx = mp.get_context("spawn")  # no fork: decoders' threads and locks do not survive it
-        self.timeout = ex.clip_timeout_s or recipe.clip_timeout_s
-        self.recipe_data, self.out_dir = recipe.to_dict(), out_dir
+        self.timeout = ex.timeout_for(work)
+        self.work = work
         self.n = ex.workers
         self.on_clip_done, self.on_shard_done = on_clip_done, on_shard_done
         self.events: mp.Queue = self.ctx.Queue()
         self.procs: dict[int, tuple[mp.Process, mp.Queue]] = {}
-        self.busy: dict[int, tuple[ShardTask, int, float]] = {}  # wid -> (task, clip pos, last heard)
+        self.busy: dict[int, tuple[Task, int, float]] = {}  # wid -> (task, clip pos, last heard)
         self.ready: set[int] = set()  # workers that finished starting: only they get shards
         self.heard: set[int] = set()  # workers that reached a clip: a death before that is not a clip's fault
         self.progress: dict[int, int] = {}  # shard -> clips counted by the progress bar
@@ -98,7 +83,7 @@ class _Pool:
     def _spawn(self) -> int:
         wid, self.next_wid = self.next_wid, self.next_wid + 1
         q = self.ctx.Queue()
-        p = self.ctx.Process(target=_worker, args=(self.recipe_data, self.out_dir, q, self.events, wid, os.getpid()),
+        p = self.ctx.Process(target=_worker, args=(self.work, q, self.events, wid, os.getpid()),
                              daemon=True)
         p.start()
         self.procs[wid] = (p, q)
@@ -119,7 +104,7 @@ class _Pool:
             self.on_clip_done(done_upto - seen)
             self.progress[index] = done_upto
 
-    def run(self, tasks: list[ShardTask]) -> list[ShardFailure]:
+    def run(self, tasks: list[Task]) -> list[ShardFailure]:
         pending = list(tasks)
         retries: dict[int, int] = {}
         failures: list[ShardFailure] = []
@@ -163,14 +148,14 @@ class _Pool:
         return failures
 
     @staticmethod
-    def _retry(task: ShardTask, error: str, pending, retries: dict[int, int], failures) -> None:
+    def _retry(task: Task, error: str, pending, retries: dict[int, int], failures) -> None:
         retries[task.index] = retries.get(task.index, 0) + 1
         if retries[task.index] > _SHARD_RETRIES:
             failures.append(ShardFailure(task.index, error))
         else:
             pending.insert(0, task)
 
-    def _watch(self, pending: list[ShardTask], retries: dict[int, int], failures: list[ShardFailure]) -> None:
+    def _watch(self, pending: list[Task], retries: dict[int, int], failures: list[ShardFailure]) -> None:
         """Replace hung or dead workers; their shard is redone with the culprit clip marked failed."""
         now = time.monotonic()
         for wid in [w for w, (p, _) in self.procs.items() if w not in self.busy and not p.is_alive()]:

@@ -11,9 +11,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from ..config.recipe import DataRecipe, parse_recipe
-from ..pipeline.shard import ShardTask
-from .local import LocalExecutor, ShardFailure
+from .base import Executor, ShardFailure, ShardWork, Task, _ignore
+from .local import LocalExecutor
 
 _RETRIES = 2
 
@@ -26,29 +25,25 @@ def _require_ray():
     return ray
 
 
-def _run_one(recipe_data: dict, out_dir: str, task: ShardTask, clip_timeout_s: float) -> dict[str, Any]:
-    recipe = parse_recipe(recipe_data, "<ray task>", base_dir=None, check_paths=False)
+def _run_one(work: ShardWork, task: Task, clip_timeout_s: float) -> dict[str, Any]:
     done: list[dict[str, Any]] = []
-    failures = LocalExecutor(workers=1, clip_timeout_s=clip_timeout_s).run(
-        recipe, out_dir, [task], on_shard_done=done.append)
+    failures = LocalExecutor(workers=1, clip_timeout_s=clip_timeout_s).run(work, [task], on_shard_done=done.append)
     if failures:
         raise RuntimeError(failures[0].error)
     return done[0]
 
 
-class RayExecutor:
+class RayExecutor(Executor):
     def __init__(self, workers: int = 1, clip_timeout_s: float | None = None, address: str | None = None):
-        self.workers = max(1, workers)
-        self.clip_timeout_s = clip_timeout_s
+        super().__init__(max(1, workers), clip_timeout_s)
         self.address = address
 
     def run(
         self,
-        recipe: DataRecipe,
-        out_dir: str,
-        tasks: list[ShardTask],
-        on_clip_done: Callable[[int], None] = lambda n: None,
-        on_shard_done: Callable[[dict[str, Any]], None] = lambda s: None,
+        work: ShardWork,
+        tasks: list[Task],
+        on_clip_done: Callable[[int], None] = _ignore,
+        on_shard_done: Callable[[dict[str, Any]], None] = _ignore,
     ) -> list[ShardFailure]:
         if not tasks:
             return []
@@ -59,9 +54,8 @@ class RayExecutor:
             ray.init(address=self.address, num_cpus=None if self.address else self.workers,
                      include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
         remote = ray.remote(num_cpus=1, max_retries=_RETRIES, retry_exceptions=True)(_run_one)
-        timeout = self.clip_timeout_s or recipe.clip_timeout_s
-        data = recipe.to_dict()
-        refs = {remote.remote(data, out_dir, task, timeout): task for task in tasks}
+        timeout = self.timeout_for(work)
+        refs = {remote.remote(work, task, timeout): task for task in tasks}
         failures: list[ShardFailure] = []
         try:
             while refs:

@@ -10,6 +10,7 @@ import json
 import logging
 import os
 import re
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -118,18 +119,16 @@ def representation_section(encoder_doc: dict[str, Any], unet_config: dict[str, A
                           "post-compression dim"], rows), shape
 
 
-def probe_section(results: Any) -> str:
-    """A JSON object of metric -> value, or a list of row objects, as a table."""
+def probe_section(results: Any, render: Callable[[Any], str | None] | None = None) -> str:
+    """A JSON object of metric -> value, or a list of row objects, as a table. `render` turns a
+    document it knows (the probe's results.json: `scr_ft.probe.card_markdown`) into markdown and
+    gives None for any other."""
     if results is None:
         return ("No probe results yet: `scr-ft export ... --probe metaworld,franka-kitchen` runs the probes, or "
                 "re-export with `--probe-results RESULTS.json`.")
-    from ..probe.report import ProbeResult, results_markdown  # light: no simulator import
-
-    if ProbeResult.is_results_doc(results):  # a probe results.json
-        return results_markdown(ProbeResult.from_dict(results))
-    if isinstance(results, dict) and isinstance(results.get("probes"), list) \
-            and all(ProbeResult.is_results_doc(d) for d in results["probes"]):  # several suites
-        return "\n".join(results_markdown(ProbeResult.from_dict(d)) for d in results["probes"])
+    text = render(results) if render is not None else None
+    if text is not None:
+        return text
     if isinstance(results, dict) and all(not isinstance(v, (dict, list)) for v in results.values()):
         return _table(["metric", "value"], [[k, v] for k, v in results.items()])
     if isinstance(results, dict) and isinstance(results.get("results"), list):
@@ -143,9 +142,11 @@ def probe_section(results: Any) -> str:
 def build_card(*, name: str, base_model: str, license: str, run_config: dict[str, Any], derived: dict[str, Any],
                export_info: dict[str, Any], metrics: list[dict[str, Any]], loss_png: str | None,
                probe_results: Any, encoder_doc: dict[str, Any], unet_config: dict[str, Any],
-               template: str | Path = TEMPLATE, load_path: str | None = None) -> str:
+               template: str | Path = TEMPLATE, load_path: str | None = None,
+               probe_markdown: Callable[[Any], str | None] | None = None) -> str:
     """The rendered README.md text (YAML front matter + body). `load_path`: what the usage snippet
-    loads (default: `name`); the export passes its folder's name, so the snippet runs beside it."""
+    loads (default: `name`); the export passes its folder's name, so the snippet runs beside it.
+    `probe_markdown`: see `probe_section`."""
     data = data_section(run_config.get("data"))
     representation, feature_shape = representation_section(encoder_doc, unet_config)
     datasets = "\n".join(f"- {d}" for d in data["datasets"]) or "- unknown"
@@ -155,7 +156,7 @@ def build_card(*, name: str, base_model: str, license: str, run_config: dict[str
         "manifest_name": data["manifest_name"], "manifest_format_version": data["manifest_format_version"],
         "recipe_sha256": data["recipe_sha256"], "data_table": data["data_table"],
         "training_args": training_section(run_config, derived, export_info),
-        "loss_curve": loss_section(metrics, loss_png), "probe_results": probe_section(probe_results),
+        "loss_curve": loss_section(metrics, loss_png), "probe_results": probe_section(probe_results, probe_markdown),
         "representation": representation, "feature_shape": feature_shape,
     }
     return render(Path(template).read_text(), values)

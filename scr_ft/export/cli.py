@@ -22,6 +22,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         print("error: scr-ft export RUN --out DIR (or scr-ft export --verify DIR)", file=sys.stderr)
         return 2
     from ..lock import LockHeld
+    from ..probe import card_markdown
     from .export import ExportError, export_checkpoint
 
     try:
@@ -29,7 +30,7 @@ def cmd_export(args: argparse.Namespace) -> int:
                                 base=args.base, preset=args.preset, name=args.name,
                                 base_model_id=args.base_model_id, license=args.license,
                                 probe_results=args.probe_results, overwrite=args.overwrite,
-                                template=args.card_template)
+                                template=args.card_template, probe_markdown=card_markdown)
     except ExportError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_FAILED
@@ -48,7 +49,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def _probe_into_card(args: argparse.Namespace, out_dir) -> int:
     """Probe the fresh export, then export again with the results so the card (and checksums) hold them."""
-    from ..probe import probes_for_export
+    from ..probe import card_markdown, probes_for_export
     from .export import ExportError, export_checkpoint
 
     try:
@@ -60,7 +61,8 @@ def _probe_into_card(args: argparse.Namespace, out_dir) -> int:
     try:
         export_checkpoint(args.run, args.out, checkpoint=args.checkpoint, ema=args.ema, dtype=args.dtype,
                           base=args.base, preset=args.preset, name=args.name, base_model_id=args.base_model_id,
-                          license=args.license, probe_results=results, overwrite=True, template=args.card_template)
+                          license=args.license, probe_results=results, overwrite=True, template=args.card_template,
+                          probe_markdown=card_markdown)
     except ExportError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_FAILED

@@ -21,6 +21,7 @@ import logging
 import os
 import re
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -220,7 +221,8 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
                       dtype: str = "fp32", base: str | None = None, preset: str | None = None,
                       name: str | None = None, base_model_id: str | None = None, license: str | None = None,
                       probe_results: str | Path | None = None, overwrite: bool = False,
-                      template: str | Path | None = None) -> ExportResult:
+                      template: str | Path | None = None,
+                      probe_markdown: Callable[[Any], str | None] | None = None) -> ExportResult:
     """Write the export folder; see the module docstring for its layout.
 
     Args:
@@ -238,6 +240,8 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
         probe_results: a JSON file of probe results (default: RUN/probe_results.json when present).
         overwrite: replace an existing OUT (only after the new export passed its checks).
         template: the model card template (default: the repo's MODEL_CARD.md).
+        probe_markdown: renders the probe results document for the card (`scr_ft.probe.card_markdown`,
+            which `scr-ft export` passes); None for any other. Without it: a generic table.
 
     Raises:
         ExportError: a bad argument, a missing part, or a failed reload check.
@@ -306,7 +310,7 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
         card = build_card(name=name or out.name, base_model=base_model_id, license=license or DEFAULT_LICENSE,
                           run_config=config, derived=derived, export_info=export_info, metrics=metrics,
                           loss_png=png.name if png else None, probe_results=probe_doc, encoder_doc=encoder_doc, unet_config=unet_config,
-                          template=template, load_path=out.name)
+                          template=template, load_path=out.name, probe_markdown=probe_markdown)
         (tmp / "README.md").write_text(card)
         drift = check_reload(ckpt, unet_source, tmp, DTYPES[dtype])
         write_checksums(tmp)

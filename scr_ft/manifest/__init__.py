@@ -3,4 +3,4 @@
 from .reader import Manifest
 from .schema import ERROR_SCHEMA, FORMAT_VERSION, ROW_SCHEMA
 
-__all__ = ["Manifest", "ROW_SCHEMA", "ERROR_SCHEMA", "FORMAT_VERSION"]
+__all__ = ["ERROR_SCHEMA", "FORMAT_VERSION", "ROW_SCHEMA", "Manifest"]

@@ -22,13 +22,14 @@ from tqdm import tqdm
 
 from ..config.recipe import DataRecipe, parse_recipe
 from ..errors import ManifestError
+from ..executors import make_executor
 from ..io import Folder
 from ..lock import LOCK_FILE, FolderLock, leftover_owner, remove_leftovers
 from ..manifest import schema
 from ..manifest.writer import BUILD_FILE, PENDING_FILE, PostPass, finalize, read_shard_stats
 from ..sources import build_source
 from ..types import Clip
-from .shard import ShardTask
+from .shard import ShardTask, ShardWork
 
 
 class BuildError(RuntimeError):
@@ -201,10 +202,8 @@ def _build_locked(recipe, out, workers, resume, overwrite, retry_failed, log, ex
     if pending:
         out.delete(schema.SUMMARY_FILE)  # no longer describes the folder
     bar = tqdm(total=sum(len(t.clips) for t in pending), unit="clip", disable=not progress, desc=recipe.name)
-    from ..executors import make_executor  # executors import this package's shard runner
-
     runner = make_executor(executor, workers=workers, clip_timeout_s=recipe.clip_timeout_s, ray_address=ray_address)
-    failures = runner.run(recipe, out.location, pending, on_clip_done=bar.update)
+    failures = runner.run(ShardWork(recipe, out.location), pending, on_clip_done=bar.update)
     bar.close()
     if failures:
         details = "\n".join(f"  shard {f.index}: {f.error.strip().splitlines()[-1]}" for f in failures)

@@ -7,7 +7,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..config.recipe import DataRecipe, SourceConfig
+from ..config.recipe import DataRecipe, SourceConfig, parse_recipe
 from ..errors import ClipError, ClipSkipped
 from ..manifest.schema import PROVENANCE_COLUMNS
 from ..manifest.writer import write_shard
@@ -134,3 +134,31 @@ def run_shard(
             errors.append(error_row(clip, "failed", "unexpected_error", f"{clip.media_path}: {type(e).__name__}: {e}"))
     return write_shard(out_dir, task.index, rows, errors, rejected=rejected.thumbs, filter_counts=rejected.counts,
                        attempt=task.attempt)
+
+
+class ShardWork:
+    """`run_shard` for one recipe and output folder, in the form executors take (executors/base.py).
+
+    Pickled into worker processes and Ray tasks as plain data: the recipe as a dict, re-validated
+    on the other side (its paths are absolute already). Each process keeps its own sources open
+    between shards.
+    """
+
+    def __init__(self, recipe: DataRecipe, out_dir: str):
+        self.recipe_data, self.out_dir, self.clip_timeout_s = recipe.to_dict(), out_dir, recipe.clip_timeout_s
+        self._recipe: DataRecipe | None = recipe
+        self._sources: dict[int, Source] = {}
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"recipe_data": self.recipe_data, "out_dir": self.out_dir, "clip_timeout_s": self.clip_timeout_s}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state, _recipe=None, _sources={})
+
+    def prepare(self) -> None:
+        if self._recipe is None:
+            self._recipe = parse_recipe(self.recipe_data, "<worker>", base_dir=None, check_paths=False)
+
+    def __call__(self, task: ShardTask, on_clip: Callable[[int], None] | None = None) -> dict[str, Any]:
+        self.prepare()
+        return run_shard(self._recipe, self.out_dir, task, on_clip, self._sources)

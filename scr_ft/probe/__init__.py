@@ -7,7 +7,14 @@ simulator import happens inside functions, so importing this package is cheap an
 
 from .config import ProbeConfig
 from .features import KINDS, EncoderSpec, FeatureEncoder
-from .hooks import ensure_proxy_demos, offline_action_error, probe_for_export, probes_for_export
+from .hooks import (
+    card_markdown,
+    ensure_proxy_demos,
+    offline_action_error,
+    probe_for_export,
+    probes_for_export,
+    train_hooks,
+)
 from .report import ProbeResult, results_markdown
 from .run import run_probe
 from .suites import SUITES, Suite, get_suite
@@ -20,6 +27,7 @@ __all__ = [
     "ProbeConfig",
     "ProbeResult",
     "Suite",
+    "card_markdown",
     "ensure_proxy_demos",
     "get_suite",
     "offline_action_error",
@@ -27,4 +35,5 @@ __all__ = [
     "probes_for_export",
     "results_markdown",
     "run_probe",
+    "train_hooks",
 ]

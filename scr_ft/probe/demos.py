@@ -15,7 +15,6 @@ the same JPEG round trip (`jpeg_roundtrip`), so a policy never sees a different 
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import asdict, dataclass, field
@@ -26,13 +25,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import __version__
+from ..demo_format import EPISODE_PATTERN, FORMAT_VERSION, SUMMARY_FILE, read_summary
 from ..io import write_json_atomic, write_parquet_atomic
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
-SUMMARY_FILE = "demos.json"
-EPISODE_PATTERN = "episode_{index:05d}.parquet"
 JPEG_QUALITY = 95
 DEMO_SEED_BASE = 0  # demo episode seeds: base + k; evaluation uses EVAL_SEED_BASE + k (never overlapping)
 EVAL_SEED_BASE = 1_000_000
@@ -178,19 +175,6 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict
 
 def _seed_of(path: Path) -> int:
     return int(pq.read_table(path, columns=["seed"]).column(0)[0].as_py())
-
-
-def read_summary(root: str | Path, missing_ok: bool = False) -> dict | None:
-    """Raises: FileNotFoundError / ValueError for a missing or unreadable demos folder."""
-    path = Path(root) / SUMMARY_FILE
-    if not path.is_file():
-        if missing_ok:
-            return None
-        raise FileNotFoundError(f"{root}: no {SUMMARY_FILE}; write demos with `scr-ft probe-demos --out {root}`")
-    doc = json.loads(path.read_text())
-    if doc.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: demo format {doc.get('format_version')!r}, this scr-ft reads {FORMAT_VERSION}")
-    return doc
 
 
 @dataclass

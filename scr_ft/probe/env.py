@@ -35,6 +35,8 @@ from typing import Any, Self
 
 import numpy as np
 
+from ..demo_format import INSTRUCTIONS  # noqa: F401 - each task's instruction, re-exported
+
 EXTRA_HINT = "pip install 'scr-ft[probe]' (gymnasium, gymnasium-robotics, mujoco<3.12) or bash scripts/setup_probe.sh"
 
 TASKS: dict[str, str] = {
@@ -43,15 +45,6 @@ TASKS: dict[str, str] = {
     "slide_open": "slide cabinet",
     "hinge_open": "hinge cabinet",
     "micro_open": "microwave",
-}
-
-# each task's instruction: the caption text of its demo frames in a fine-tuning manifest
-INSTRUCTIONS: dict[str, str] = {
-    "knob_on": "turn on the bottom burner",
-    "light_on": "turn on the light switch",
-    "slide_open": "slide the cabinet door open",
-    "hinge_open": "open the hinged cabinet door",
-    "micro_open": "open the microwave door",
 }
 
 # lookat (x, y, z), distance, azimuth, elevation: three fixed views of the whole workspace

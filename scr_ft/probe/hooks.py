@@ -3,21 +3,37 @@
 - `scr-ft export --probe metaworld,franka-kitchen[,quick]`: `probes_for_export(export_dir, spec)` runs
   each suite's probe on the fresh export and returns their markdown tables for the model card
   (`probe_for_export` for one suite).
-- `scr-ft train --probe-every N`: `offline_action_error(...)` is a cheap proxy that needs no
-  simulator at all: features of a few demo episodes from the checkpoint's U-Net, a short BC fit,
-  and the action-prediction error on held-out episodes (lower is better).
+- `scr-ft train --probe-every N`: `train_hooks(cfg)` gives the trainer its checkpoint hook,
+  `offline_action_error(...)`, a cheap proxy that needs no simulator at all: features of a few
+  demo episodes from the checkpoint's U-Net, a short BC fit, and the action-prediction error on
+  held-out episodes (lower is better).
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from .config import ProbeConfig
 from .features import EncoderSpec, FeatureEncoder, TaskFeatures, demo_features
 from .report import ProbeResult, results_markdown
+
+log = logging.getLogger("scr_ft.probe")
+
+
+def card_markdown(doc: Any) -> str | None:
+    """The model card's probe section for a results.json, or for {"probes": [results, ...]}; None
+    for any other document (export then renders it as a generic table)."""
+    if ProbeResult.is_results_doc(doc):
+        return results_markdown(ProbeResult.from_dict(doc))
+    if isinstance(doc, dict) and isinstance(doc.get("probes"), list) \
+            and all(ProbeResult.is_results_doc(d) for d in doc["probes"]):  # several suites
+        return "\n".join(results_markdown(ProbeResult.from_dict(d)) for d in doc["probes"])
+    return None
 
 
 def probe_for_export(export_dir: str | Path, spec: str = "franka-kitchen", out: str | Path | None = None,
@@ -149,3 +165,31 @@ def offline_action_error(model: str | Path, demos: str | Path, *, unet: str | Pa
             per_task[task] = float(torch.mean((pred - target) ** 2))
     return {"action_mse": float(np.mean(list(per_task.values()))), "per_task": per_task, "frames_encoded": frames,
             "camera": camera, "seconds": round(time.perf_counter() - t0, 2)}
+
+
+class ProbeProxy:
+    """The trainer's checkpoint hook (train/hooks.py) for `--probe-every N`: the offline proxy on
+    every N-th checkpoint. Reads the TrainConfig when called: the trainer resolves its paths."""
+
+    def __init__(self, cfg) -> None:
+        self.cfg = cfg
+
+    def prepare(self) -> None:
+        from .demos import read_summary
+
+        if read_summary(self.cfg.probe_demos, missing_ok=True) is None:
+            ensure_proxy_demos(self.cfg.probe_demos)
+
+    def __call__(self, step: int, unet_dir: Path) -> dict[str, float]:
+        if step % self.cfg.probe_every:
+            return {}
+        m = offline_action_error(self.cfg.pretrained, self.cfg.probe_demos, unet=unet_dir, episodes=5, held_out=1,
+                                 epochs=50, seed=self.cfg.seed)
+        log.info("step %d: probe proxy held-out action MSE %.4f (%s, %.0f s)", step, m["action_mse"],
+                 m["camera"], m["seconds"])
+        return {"probe_action_mse": m["action_mse"], **{f"probe_action_mse/{t}": v for t, v in m["per_task"].items()}}
+
+
+def train_hooks(cfg) -> list[ProbeProxy]:
+    """The checkpoint hooks a TrainConfig asks for: the proxy when `probe_every` is set."""
+    return [ProbeProxy(cfg)] if cfg.probe_every else []

@@ -1,7 +1,7 @@
 """scr-ft's own probe demos (`scr-ft probe-demos`): <demos>/<task>/episode_*.parquet, one JPEG per camera per row.
 
 A clip is one episode seen from one camera (`cameras`, default the demos' first); its caption text
-is the task's instruction (`scr_ft.probe.env.INSTRUCTIONS`, e.g. "turn on the light switch"), so
+is the task's instruction (`scr_ft.demo_format.INSTRUCTIONS`, e.g. "turn on the light switch"), so
 with the default embodiment a caption reads "Robot hand turn on the light switch". Only the
 chosen rows' JPEGs are decoded. The folder's demos.json names its tasks and cameras; this source
 needs pyarrow only, not the simulator.
@@ -14,24 +14,21 @@ from collections.abc import Iterator
 
 import pyarrow.parquet as pq
 
+from ..demo_format import DEMO_FPS, EPISODE_PREFIX, EPISODE_SUFFIX, INSTRUCTIONS, SUMMARY_FILE, image_column
 from ..errors import ClipError
 from ..media.image import decode_image
 from ..types import Clip, Frame
 from .base import ChoosePositions, Source, SourceError, read_json
-
-DEMO_FPS = 12.5  # the kitchen's control step is 0.08 s
 
 
 class ProbeDemosSource(Source):
     kind = "probe_demos"
 
     def _summary(self) -> dict:
-        return read_json(os.path.join(self.cfg.media, "demos.json"),
+        return read_json(os.path.join(self.cfg.media, SUMMARY_FILE),
                          f"write demos with `scr-ft probe-demos --out {self.cfg.media}`")
 
     def list_clips(self) -> Iterator[Clip]:
-        from ..probe.env import INSTRUCTIONS
-
         doc = self._summary()
         have = list(doc.get("config", {}).get("cameras", []))
         cameras = list(self.cfg.cameras or have[:1])
@@ -43,17 +40,17 @@ class ProbeDemosSource(Source):
             if task not in INSTRUCTIONS:
                 raise SourceError(f"{self.cfg.media}: task {task!r} has no instruction (known: {', '.join(INSTRUCTIONS)})")
             folder = os.path.join(self.cfg.media, task)
-            names = sorted(n for n in os.listdir(folder) if n.startswith("episode_") and n.endswith(".parquet")) \
+            names = sorted(n for n in os.listdir(folder) if n.startswith(EPISODE_PREFIX) and n.endswith(EPISODE_SUFFIX)) \
                 if os.path.isdir(folder) else []
             for name in names:
                 for cam in cameras:
                     rel = f"{task}/{name}"
-                    yield Clip(self.kind, f"{task}/{name[:-len('.parquet')]}/{cam}", rel, INSTRUCTIONS[task],
+                    yield Clip(self.kind, f"{task}/{name[:-len(EPISODE_SUFFIX)]}/{cam}", rel, INSTRUCTIONS[task],
                                {"camera": cam, "task": task})
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
         path = os.path.join(self.cfg.media, clip.media_path)
-        column = f"image_{clip.meta['camera']}"
+        column = image_column(clip.meta["camera"])
         try:
             table = pq.read_table(path, columns=["frame_index", column])
         except FileNotFoundError as e:

@@ -63,11 +63,13 @@ def _setup_console_logging() -> None:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from ..lock import LockHeld
+    from ..probe import train_hooks
     from .launch import run_train
 
     _setup_console_logging()
     try:
-        return run_train(config_from_args(args))
+        cfg = config_from_args(args)
+        return run_train(cfg, train_hooks(cfg))
     except TrainingDiverged as e:
         print(f"scr-ft train: stopped: {e}", file=sys.stderr)
         return EXIT_DIVERGED

@@ -30,6 +30,7 @@ from .config import TrainConfig, plan_batch, resolve_pretrained
 from .data import TrainStream, make_loader
 from .ema import EMA
 from .errors import LaunchError, TrainingDiverged
+from .hooks import CheckpointHook
 from .metrics import MetricsLog, plot_loss
 from .objective import denoising_loss, lr_lambda, step_generator
 from .rows import (
@@ -82,8 +83,12 @@ def _resolve_precision(cfg: TrainConfig) -> str:
 
 
 class FinetuneRecipe:
-    def __init__(self, cfg: TrainConfig):
+    def __init__(self, cfg: TrainConfig, on_checkpoint: list[CheckpointHook] | None = None):
         cfg.validate()
+        if cfg.probe_every and not on_checkpoint:
+            raise ValueError("probe_every is set but no checkpoint hook runs the probe: pass "
+                             "on_checkpoint=scr_ft.probe.train_hooks(cfg) (`scr-ft train` does)")
+        self.on_checkpoint = list(on_checkpoint or [])
         cfg.pretrained = resolve_pretrained(cfg.pretrained)  # run.json must name it from any folder
         self.cfg = cfg
         self.run_dir = Path(cfg.output_dir)
@@ -127,14 +132,11 @@ class FinetuneRecipe:
         self.unet, self.optimizer = self.acc.prepare(self.unet, self.optimizer)
         # 7. logging: run.json, metrics.jsonl, TensorBoard
         self._setup_tracking()
-        # 8. the probe proxy's demos, written once by rank 0 while the others wait
-        if cfg.probe_every:
+        # 8. what the checkpoint hooks need (e.g. the probe proxy's demos), made once by rank 0
+        if self.on_checkpoint:
             if self.acc.is_main_process:
-                from ..probe.demos import read_summary
-                from ..probe.hooks import ensure_proxy_demos
-
-                if read_summary(cfg.probe_demos, missing_ok=True) is None:
-                    ensure_proxy_demos(cfg.probe_demos)
+                for hook in self.on_checkpoint:
+                    hook.prepare()
             self.acc.wait_for_everyone()
 
     def _setup_accelerator(self):
@@ -391,24 +393,19 @@ class FinetuneRecipe:
         }
         path = self.checkpointer.save(step, self.unet, self.optimizer, self.lr_scheduler, self.ema, state)
         log.info("saved %s", path)
-        if self.cfg.probe_every and step % self.cfg.probe_every == 0:
-            self._probe_proxy(step, path)
+        if self.on_checkpoint:
+            self._run_hooks(step, path)
         return path
 
-    def _probe_proxy(self, step: int, checkpoint: Path) -> None:
-        """Offline Franka-Kitchen proxy on the saved U-Net (rank 0; the others wait at the barrier)."""
+    def _run_hooks(self, step: int, checkpoint: Path) -> None:
+        """The checkpoint hooks on the saved U-Net (rank 0; the others wait at the barrier)."""
         if self.acc.is_main_process:
-            from ..probe.hooks import offline_action_error
-
             unet = checkpoint / ("unet_ema" if self.ema is not None else "unet")
-            m = offline_action_error(self.cfg.pretrained, self.cfg.probe_demos, unet=unet, episodes=5, held_out=1,
-                                     epochs=50, seed=self.cfg.seed)
-            record = {"step": step, "probe_action_mse": m["action_mse"],
-                      **{f"probe_action_mse/{t}": v for t, v in m["per_task"].items()}}
-            self.metrics.write(record)
-            self.acc.log({k: v for k, v in record.items() if k != "step"}, step=step)
-            log.info("step %d: probe proxy held-out action MSE %.4f (%s, %.0f s)", step, m["action_mse"],
-                     m["camera"], m["seconds"])
+            for hook in self.on_checkpoint:
+                values = hook(step, unet)
+                if values:
+                    self.metrics.write({"step": step, **values})
+                    self.acc.log(values, step=step)
         self.acc.wait_for_everyone()
 
     def cleanup(self) -> None:

@@ -19,6 +19,7 @@ import torch
 from .components import check_pretrained
 from .config import TrainConfig, resolve_pretrained
 from .errors import LaunchError
+from .hooks import CheckpointHook
 from .rows import open_training_manifest
 
 log = logging.getLogger("scr_ft.train")
@@ -81,11 +82,11 @@ def check_tracker(cfg: TrainConfig) -> None:
                           "(or pass --report-to none)")
 
 
-def run_worker(cfg: TrainConfig) -> dict:
+def run_worker(cfg: TrainConfig, on_checkpoint: list[CheckpointHook] | None = None) -> dict:
     """Train in this process (one rank of the group, or the only one)."""
     from .finetune import FinetuneRecipe
 
-    recipe = FinetuneRecipe(cfg)
+    recipe = FinetuneRecipe(cfg, on_checkpoint)
     recipe.setup()
     try:
         return recipe.train()
@@ -120,8 +121,12 @@ def _run_lock(cfg: TrainConfig):
     return FolderLock(cfg.output_dir, "train")
 
 
-def run_train(cfg: TrainConfig) -> int:
-    """Entry point of `scr-ft train`: validate, then train here or start the processes."""
+def run_train(cfg: TrainConfig, on_checkpoint: list[CheckpointHook] | None = None) -> int:
+    """Entry point of `scr-ft train`: validate, then train here or start the processes.
+
+    `on_checkpoint`: hooks run after each checkpoint in this process. The processes this one
+    starts are `python -m scr_ft.train`, which make their own from the config.
+    """
     cfg.validate()
     cfg.pretrained = resolve_pretrained(cfg.pretrained)  # the ranks and run.json get the absolute path
     # cheap checks first, in the parent: nothing is spawned for a bad path or manifest
@@ -136,18 +141,18 @@ def run_train(cfg: TrainConfig) -> int:
     with _run_lock(cfg):
         if not cfg.cache_latents:  # the latent cache verifies each shard as it encodes it
             verify_shards(manifest)
-        return _start(cfg)
+        return _start(cfg, on_checkpoint)
 
 
-def _start(cfg: TrainConfig) -> int:
+def _start(cfg: TrainConfig, on_checkpoint: list[CheckpointHook] | None) -> int:
     if launched_externally():
         if cfg.cpu:  # accelerate then joins the launcher's group on gloo instead of one CPU process
             os.environ.setdefault("ACCELERATE_USE_CPU", "1")
-        run_worker(cfg)
+        run_worker(cfg, on_checkpoint)
         return 0
     cfg.gpus = resolve_processes(cfg)
     if cfg.gpus == 1:
-        run_worker(cfg)
+        run_worker(cfg, on_checkpoint)
         return 0
     path = Path(cfg.output_dir) / LAUNCH_CONFIG
     path.parent.mkdir(parents=True, exist_ok=True)

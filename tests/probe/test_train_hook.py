@@ -12,6 +12,7 @@ from scr_ft.train.config import TrainConfig
 def test_probe_every_logs_the_proxy_at_checkpoints(tiny_model, light_demos, tmp_path):
     from accelerate.state import AcceleratorState, GradientState, PartialState
 
+    from scr_ft.probe import train_hooks
     from scr_ft.train.launch import run_train
     from scr_ft.train.synthetic import write_synthetic_manifest
 
@@ -20,7 +21,7 @@ def test_probe_every_logs_the_proxy_at_checkpoints(tiny_model, light_demos, tmp_
                       gpus=1, batch_size=4, resolution=64, num_workers=0, checkpoint_every=1, log_every=1,
                       report_to="none", max_steps=2, probe_every=2, probe_demos=str(light_demos))
     try:
-        assert run_train(cfg) == 0
+        assert run_train(cfg, train_hooks(cfg)) == 0
     finally:
         AcceleratorState._reset_state(reset_partial_state=True)
         GradientState._reset_state()
@@ -37,3 +38,14 @@ def test_probe_every_must_follow_checkpoints():
     cfg = TrainConfig(data="m", output_dir="r", checkpoint_every=500, probe_every=750)
     with pytest.raises(RecipeError, match="probe_every: 750 must be a multiple of checkpoint_every"):
         cfg.validate()
+
+
+def test_probe_every_needs_its_checkpoint_hook():
+    from scr_ft.train.finetune import FinetuneRecipe
+
+    cfg = TrainConfig(data="m", output_dir="r", checkpoint_every=2, probe_every=2)
+    with pytest.raises(ValueError, match=r"on_checkpoint=scr_ft\.probe\.train_hooks\(cfg\)"):
+        FinetuneRecipe(cfg)
+    hooks = __import__("scr_ft.probe", fromlist=["train_hooks"]).train_hooks(cfg)
+    assert [type(h).__name__ for h in hooks] == ["ProbeProxy"]
+    assert hooks[0](1, None) == {}  # not a multiple of probe_every: nothing runs, nothing is logged

@@ -1,0 +1,71 @@
+"""What every executor shares: the task and work protocols, the failure record, the timeout rule.
+
+An executor knows nothing of recipes or manifests. It is handed a `ShardWork` (a picklable
+callable that builds one shard; the pipeline defines it) and a list of tasks, and reports which
+tasks failed. So the pipeline imports executors, never the other way round.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sized
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+
+class Task(Protocol):
+    """One shard to build; `forced` is how the watchdog marks the clip that hung or crashed a worker."""
+
+    index: int
+    clips: Sized  # one progress unit per clip
+    forced: dict[int, tuple[str, str]]  # clip position -> (reason, detail)
+
+
+class ShardWork(Protocol):
+    """Builds one task's shard. Crosses process boundaries by pickling, so it holds plain data only."""
+
+    clip_timeout_s: float  # the default watchdog limit (the recipe's)
+
+    def prepare(self) -> None:
+        """Per-process setup (e.g. parse the recipe), done once before the first task."""
+
+    def __call__(self, task: Task, on_clip: Callable[[int], None] | None = None) -> dict[str, Any]:
+        """Build the shard and return its stats; `on_clip(position)` is called before each clip."""
+
+
+@dataclass
+class ShardFailure:
+    index: int
+    error: str
+
+
+def _ignore(_: Any) -> None:
+    return None
+
+
+class Executor(ABC):
+    """Runs `work` over `tasks` with `workers` processes; a clip silent for `clip_timeout_s`
+    (default: the work's own limit) is recorded as failed and its shard redone."""
+
+    def __init__(self, workers: int = 1, clip_timeout_s: float | None = None):
+        if workers < 0:
+            raise ValueError(f"workers must be >= 0, got {workers}")
+        self.workers = workers
+        self.clip_timeout_s = clip_timeout_s
+
+    def timeout_for(self, work: ShardWork) -> float:
+        return self.clip_timeout_s or work.clip_timeout_s
+
+    @abstractmethod
+    def run(
+        self,
+        work: ShardWork,
+        tasks: list[Task],
+        on_clip_done: Callable[[int], None] = _ignore,
+        on_shard_done: Callable[[dict[str, Any]], None] = _ignore,
+    ) -> list[ShardFailure]:
+        """Build every task; return the ones that still failed after retries.
+
+        `on_clip_done(n)` counts n more clips done (for a progress bar); `on_shard_done(stats)` is
+        called with each finished shard's stats.
+        """
