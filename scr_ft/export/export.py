@@ -29,6 +29,7 @@ from typing import Any
 import torch
 
 from ..checksums import write_checksums
+from ..train.run_layout import COMPLETE_FILE, LOSS_PNG, METRICS_FILE, RUN_FILE, STATE_FILE, unet_dir
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +65,7 @@ def resolve_checkpoint(run: str | Path, checkpoint: int | None = None) -> tuple[
     Raises:
         ExportError: no complete checkpoint, or the asked step is not there.
     """
-    from ..train.checkpoint import COMPLETE_FILE, STATE_FILE, checkpoint_problems, list_checkpoints
+    from ..train.checkpoint import checkpoint_problems, list_checkpoints
 
     run = Path(run)
     if not run.is_dir():
@@ -89,9 +90,7 @@ def resolve_checkpoint(run: str | Path, checkpoint: int | None = None) -> tuple[
 
 def _run_info(run_dir: Path, ckpt: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     """(resolved train config, derived quantities): run.json, else the checkpoint's own copy."""
-    from ..train.checkpoint import STATE_FILE
-
-    run_json = run_dir / "run.json"
+    run_json = run_dir / RUN_FILE
     if run_json.is_file():
         doc = json.loads(run_json.read_text())
         return doc.get("config", {}), doc.get("derived", {})
@@ -249,7 +248,7 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
     from ..encoder.config import DEFAULT_PRESET, PRESETS, write_encoder_file
     from ..plots import draw_loss_png
     from ..train.config import PAPER_BASE_MODEL
-    from ..train.metrics import METRICS_FILE, read_metrics
+    from ..train.metrics import read_metrics
     from .card import DEFAULT_LICENSE, TEMPLATE, build_card
 
     if dtype not in DTYPES:
@@ -266,7 +265,7 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
     run_dir, ckpt, step = resolve_checkpoint(run, checkpoint)
     from ..train.checkpoint import checkpoint_problems
 
-    unet_source = "unet_ema" if ema else "unet"
+    unet_source = unet_dir(ema)
     if not (ckpt / unet_source / "config.json").is_file():
         hint = " (the run was trained without --ema)" if ema else ""
         raise ExportError(f"{ckpt}: no {unet_source}/ folder{hint}")
@@ -304,7 +303,7 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
         del unet
         encoder_doc = json.loads(write_encoder_file(tmp, preset or DEFAULT_PRESET).read_text())
         metrics = read_metrics(run_dir / METRICS_FILE)
-        png = draw_loss_png(metrics, tmp / "loss.png", title=f"({run_dir.name})")
+        png = draw_loss_png(metrics, tmp / LOSS_PNG, title=f"({run_dir.name})")
         export_info = {"checkpoint": f"{ckpt.name} (step {step})", "exported_unet": unet_source,
                        "exported_dtype": dtype, "base_model_files": str(base)}
         card = build_card(name=name or out.name, base_model=base_model_id, license=license or DEFAULT_LICENSE,

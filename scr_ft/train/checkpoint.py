@@ -28,7 +28,6 @@ import hashlib
 import json
 import logging
 import random
-import re
 import shutil
 from pathlib import Path
 from typing import Any
@@ -37,13 +36,24 @@ import torch
 
 from ..io import sha256_file, write_json_atomic
 from .errors import ReplicaMismatch
+from .run_layout import (
+    CKPT_PREFIX,
+    CKPT_RE,
+    COMPLETE_FILE,
+    EMA_UNET_DIR,
+    GRAD_SCALER_FILE,
+    OPTIMIZER_FILE,
+    RNG_DIR,
+    SCHEDULER_FILE,
+    STATE_FILE,
+    UNET_DIR,
+    rng_files,
+)
 
 log = logging.getLogger(__name__)
 
-CKPT_PREFIX = "checkpoint-"
-STATE_FILE = "trainer_state.json"
-COMPLETE_FILE = "COMPLETE.json"
-_CKPT_RE = re.compile(r"^checkpoint-(\d+)$")
+__all__ = ["CKPT_PREFIX", "COMPLETE_FILE", "STATE_FILE", "Checkpointer", "checkpoint_problems", "list_checkpoints",
+           "resolve_resume", "write_complete_marker"]
 
 
 def write_complete_marker(ckpt: Path) -> None:
@@ -84,7 +94,7 @@ def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
         return []
     found = []
     for p in run_dir.iterdir():
-        m = _CKPT_RE.match(p.name)
+        m = CKPT_RE.match(p.name)
         if m and p.is_dir():
             if checkpoint_problems(p):
                 log.info("not a complete checkpoint, ignored: %s (%s)", p, "; ".join(checkpoint_problems(p)[:3]))
@@ -156,7 +166,7 @@ class Checkpointer:
         final = self.run_dir / f"{CKPT_PREFIX}{step}"
         if acc.is_main_process:
             shutil.rmtree(tmp, ignore_errors=True)
-            (tmp / "rng").mkdir(parents=True)
+            (tmp / RNG_DIR).mkdir(parents=True)
         acc.wait_for_everyone()
         tensors, extra = _rng_state()
         rank, world = acc.process_index, acc.num_processes
@@ -164,19 +174,20 @@ class Checkpointer:
         # every rank records what it holds, so a replica that drifted (a broken all-reduce, two
         # groups that never met) is caught here rather than in a later evaluation
         extra.update(rank=rank, world_size=world, unet_sha256=state_dict_digest(model.state_dict()))
-        save_file(tensors, str(tmp / "rng" / f"rank_{rank:05d}.safetensors"))
-        write_json_atomic(tmp / "rng" / f"rank_{rank:05d}.json", extra)
+        rng_tensors, rng_json = rng_files(rank)
+        save_file(tensors, str(tmp / rng_tensors))
+        write_json_atomic(tmp / rng_json, extra)
         if acc.is_main_process:
-            model.save_pretrained(str(tmp / "unet"), safe_serialization=True)
+            model.save_pretrained(str(tmp / UNET_DIR), safe_serialization=True)
             if ema is not None:
-                ema.save_pretrained(model, tmp / "unet_ema")
-            torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
-            write_json_atomic(tmp / "scheduler.json", lr_scheduler.state_dict())
+                ema.save_pretrained(model, tmp / EMA_UNET_DIR)
+            torch.save(optimizer.state_dict(), tmp / OPTIMIZER_FILE)
+            write_json_atomic(tmp / SCHEDULER_FILE, lr_scheduler.state_dict())
             if acc.scaler is not None:  # fp16 loss scale: part of the exact state
-                write_json_atomic(tmp / "grad_scaler.json", acc.scaler.state_dict())
+                write_json_atomic(tmp / GRAD_SCALER_FILE, acc.scaler.state_dict())
         acc.wait_for_everyone()
         # every rank reads every digest, so all ranks stop together instead of hanging in a barrier
-        digests = [json.loads((tmp / "rng" / f"rank_{r:05d}.json").read_text())["unet_sha256"]
+        digests = [json.loads((tmp / rng_files(r)[1]).read_text())["unet_sha256"]
                    for r in range(world)]
         if len(set(digests)) != 1:
             raise ReplicaMismatch(
@@ -220,7 +231,7 @@ class Checkpointer:
             log.warning("removed the incomplete checkpoint %s", p)
         for p in self.run_dir.glob(f"{CKPT_PREFIX}*"):
             # legacy checkpoints (no marker, from before COMPLETE.json) keep their trainer_state.json
-            if _CKPT_RE.match(p.name) and p.is_dir() and not (p / COMPLETE_FILE).is_file() \
+            if CKPT_RE.match(p.name) and p.is_dir() and not (p / COMPLETE_FILE).is_file() \
                     and not (p / STATE_FILE).is_file():
                 shutil.rmtree(p, ignore_errors=True)
                 log.warning("removed %s: its removal (pruning) was interrupted", p)
@@ -245,7 +256,7 @@ class Checkpointer:
         """
         rank, world = self.acc.process_index, self.acc.num_processes
         saved_world = int(state.get("world_size", world))
-        rng_t, rng_j = path / "rng" / f"rank_{rank:05d}.safetensors", path / "rng" / f"rank_{rank:05d}.json"
+        rng_t, rng_j = (path / name for name in rng_files(rank))
         if saved_world == world and rng_t.is_file() and rng_j.is_file():
             from safetensors.torch import load_file
 
@@ -274,7 +285,7 @@ class Checkpointer:
     def load_unet_weights(path: str | Path, unet) -> None:
         from safetensors.torch import load_file
 
-        unet.load_state_dict(load_file(str(Path(path) / "unet" / "diffusion_pytorch_model.safetensors")), strict=True)
+        unet.load_state_dict(load_file(str(Path(path) / UNET_DIR / "diffusion_pytorch_model.safetensors")), strict=True)
 
     def load(self, path: str | Path, optimizer, lr_scheduler, ema, seed: int) -> dict[str, Any]:
         """Restore optimizer, scheduler, EMA and this rank's RNG; returns trainer_state.json.
@@ -284,13 +295,13 @@ class Checkpointer:
 
         path = Path(path)
         state = self.read_state(path)
-        optimizer.load_state_dict(torch.load(path / "optimizer.pt", map_location="cpu", weights_only=True))
-        lr_scheduler.load_state_dict(json.loads((path / "scheduler.json").read_text()))
-        if self.acc.scaler is not None and (path / "grad_scaler.json").is_file():
-            self.acc.scaler.load_state_dict(json.loads((path / "grad_scaler.json").read_text()))
+        optimizer.load_state_dict(torch.load(path / OPTIMIZER_FILE, map_location="cpu", weights_only=True))
+        lr_scheduler.load_state_dict(json.loads((path / SCHEDULER_FILE).read_text()))
+        if self.acc.scaler is not None and (path / GRAD_SCALER_FILE).is_file():
+            self.acc.scaler.load_state_dict(json.loads((path / GRAD_SCALER_FILE).read_text()))
         if ema is not None:
-            if (path / "unet_ema").is_dir():
-                ema.load_pretrained(path / "unet_ema", self.acc.device)
+            if (path / EMA_UNET_DIR).is_dir():
+                ema.load_pretrained(path / EMA_UNET_DIR, self.acc.device)
             else:
                 log.warning("%s has no unet_ema/: the EMA restarts from the current weights", path)
         self._restore_rng(path, state, seed)

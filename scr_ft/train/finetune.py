@@ -43,6 +43,7 @@ from .rows import (
     rows_without_duplicates,
     shard_sizes,
 )
+from .run_layout import RUN_FILE, TENSORBOARD_DIR, log_file, unet_dir
 
 log = logging.getLogger("scr_ft.train")
 
@@ -149,7 +150,7 @@ class FinetuneRecipe:
             cpu=cfg.cpu,
             log_with="tensorboard" if cfg.report_to == "tensorboard" else None,
             project_config=ProjectConfiguration(project_dir=cfg.output_dir,
-                                                logging_dir=str(Path(cfg.output_dir) / "tensorboard")),
+                                                logging_dir=str(Path(cfg.output_dir) / TENSORBOARD_DIR)),
             # caching or a slow shared filesystem can keep ranks apart for long: don't time out
             kwargs_handlers=[InitProcessGroupKwargs(timeout=timedelta(hours=2))],
         )
@@ -160,9 +161,9 @@ class FinetuneRecipe:
         return acc
 
     def _setup_logging(self) -> None:
-        log_dir = self.run_dir / "logs"
-        log_dir.mkdir(parents=True, exist_ok=True)
-        handler = logging.FileHandler(log_dir / f"rank_{self.rank:05d}.log")
+        log_path = self.run_dir / log_file(self.rank)
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        handler = logging.FileHandler(log_path)
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
         root = logging.getLogger("scr_ft")
         root.addHandler(handler)
@@ -292,7 +293,7 @@ class FinetuneRecipe:
         }
         if self.acc.is_main_process:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(self.run_dir / "run.json", {"config": cfg.to_dict(), "derived": self.derived})
+            write_json_atomic(self.run_dir / RUN_FILE, {"config": cfg.to_dict(), "derived": self.derived})
             self.metrics = MetricsLog(self.run_dir, self.start_step)
             log.info("run %s: %s", self.run_dir, self.derived)
         if cfg.report_to == "tensorboard":
@@ -400,7 +401,7 @@ class FinetuneRecipe:
     def _run_hooks(self, step: int, checkpoint: Path) -> None:
         """The checkpoint hooks on the saved U-Net (rank 0; the others wait at the barrier)."""
         if self.acc.is_main_process:
-            unet = checkpoint / ("unet_ema" if self.ema is not None else "unet")
+            unet = checkpoint / unet_dir(ema=self.ema is not None)
             for hook in self.on_checkpoint:
                 values = hook(step, unet)
                 if values:

@@ -21,10 +21,10 @@ from .config import TrainConfig, resolve_pretrained
 from .errors import LaunchError
 from .hooks import CheckpointHook
 from .rows import open_training_manifest
+from .run_layout import LAUNCH_CONFIG
 
 log = logging.getLogger("scr_ft.train")
 
-LAUNCH_CONFIG = ".launch/train.json"
 # set for the ranks `scr-ft train --gpus N` starts: their parent already holds the run's lock
 LOCK_HELD_ENV = "SCR_FT_RUN_LOCK_HELD"
 # torchrun, started so that it (and through its own parent-death setting, each rank) ends with us;

@@ -9,8 +9,9 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-METRICS_FILE = "metrics.jsonl"
-LOSS_PNG = "loss.png"
+from .run_layout import LOSS_PNG, METRICS_FILE
+
+__all__ = ["LOSS_PNG", "METRICS_FILE", "MetricsLog", "plot_loss", "read_metrics"]
 
 
 class MetricsLog:
