@@ -397,12 +397,12 @@ def test_an_unknown_ros2_type_with_an_empty_definition_names_the_cause():
     from mcap.records import Channel, Schema
 
     from scr_ft.errors import ClipError
-    from scr_ft.sources.mcap_source import _Decoders
+    from scr_ft.sources.mcap.schemas import Decoders
 
     schema = Schema(id=1, name="acme_msgs/msg/Frame", encoding="ros2msg", data=b"")
     channel = Channel(id=1, topic="/cam", message_encoding="cdr", schema_id=1, metadata={})
     with pytest.raises(ClipError, match="acme_msgs/msg/Frame' has an empty definition"):
-        _Decoders().decode(schema, channel, b"\x00\x01\x00\x00")
+        Decoders().decode(schema, channel, b"\x00\x01\x00\x00")
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads /proc to find the processes")

@@ -5,7 +5,7 @@ from .base import Source, SourceError
 from .bridge import BridgeSource
 from .epic_kitchens import EpicKitchensSource
 from .lerobot import LeRobotSource
-from .mcap_source import McapSource
+from .mcap import McapSource
 from .probe_demos import ProbeDemosSource
 from .ssv2 import SSv2Source
 

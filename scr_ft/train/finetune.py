@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import random
 import time
 from contextlib import nullcontext
@@ -29,8 +28,9 @@ from .components import frozen_fingerprint, load_frozen, load_noise_scheduler, l
 from .config import TrainConfig, plan_batch, resolve_pretrained
 from .data import TrainStream, make_loader
 from .ema import EMA
-from .errors import LaunchError, TrainingDiverged
+from .errors import TrainingDiverged
 from .hooks import CheckpointHook
+from .launch import check_process_group, resolve_precision
 from .metrics import MetricsLog, plot_loss
 from .objective import denoising_loss, lr_lambda, step_generator
 from .rows import (
@@ -46,41 +46,6 @@ from .rows import (
 from .run_layout import RUN_FILE, TENSORBOARD_DIR, log_file, unet_dir
 
 log = logging.getLogger("scr_ft.train")
-
-
-def check_world_size(asked: int | None, env_world: int, joined: int) -> None:
-    """Stop when the process group is not what was asked for (never two rank-0 writers).
-
-    Raises:
-        LaunchError: naming the likely launcher trap.
-    """
-    asked = env_world if asked is None else asked
-    if joined != asked or joined != env_world:
-        raise LaunchError(
-            f"asked for {asked} processes (--gpus x --nodes), the launcher set WORLD_SIZE={env_world}, "
-            f"but this process joined a group of {joined}. Typical causes: `accelerate launch --multi_gpu` "
-            "without CUDA (start CPU runs with `scr-ft train --cpu --gpus N`), or `accelerate launch --cpu` "
-            "(it runs one process)."
-        )
-
-
-def _resolve_precision(cfg: TrainConfig) -> str:
-    """--mixed-precision, else the launcher's (accelerate config), else bf16 on CUDA; they must agree.
-
-    Raises:
-        LaunchError: the launcher config and --mixed-precision disagree.
-    """
-    launcher = os.environ.get("ACCELERATE_MIXED_PRECISION")
-    if cfg.mixed_precision is not None:
-        if launcher and launcher != cfg.mixed_precision:
-            raise LaunchError(f"--mixed-precision {cfg.mixed_precision} but the accelerate launch config "
-                              f"says {launcher}: make them agree")
-        return cfg.mixed_precision
-    if launcher:
-        return launcher
-    if not cfg.cpu and torch.cuda.is_available() and torch.cuda.is_bf16_supported():
-        return "bf16"
-    return "no"
 
 
 class FinetuneRecipe:
@@ -146,7 +111,7 @@ class FinetuneRecipe:
 
         cfg = self.cfg
         acc = Accelerator(
-            mixed_precision=_resolve_precision(cfg),
+            mixed_precision=resolve_precision(cfg),
             cpu=cfg.cpu,
             log_with="tensorboard" if cfg.report_to == "tensorboard" else None,
             project_config=ProjectConfiguration(project_dir=cfg.output_dir,
@@ -154,10 +119,7 @@ class FinetuneRecipe:
             # caching or a slow shared filesystem can keep ranks apart for long: don't time out
             kwargs_handlers=[InitProcessGroupKwargs(timeout=timedelta(hours=2))],
         )
-        check_world_size(cfg.world_size() if cfg.gpus else None, int(os.environ.get("WORLD_SIZE", "1")),
-                         acc.num_processes)
-        if not cfg.cpu and acc.device.type != "cuda":
-            raise LaunchError("no CUDA device is visible to this process; pass --cpu to train on CPU")
+        check_process_group(cfg, acc.num_processes, acc.device.type)
         return acc
 
     def _setup_logging(self) -> None:

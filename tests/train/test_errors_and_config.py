@@ -13,8 +13,7 @@ from scr_ft.manifest.writer import finalize
 from scr_ft.train import cli as train_cli
 from scr_ft.train.config import TrainConfig, plan_batch
 from scr_ft.train.errors import LaunchError
-from scr_ft.train.finetune import check_world_size
-from scr_ft.train.launch import resolve_processes
+from scr_ft.train.launch import check_world_size, resolve_processes
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -1,0 +1,83 @@
+"""`McapSource` (kind `mcap`): lists a folder's recordings as clips and reads their frames."""
+
+from __future__ import annotations
+
+import bisect
+import os
+from collections.abc import Iterator
+
+from ...errors import ClipError, ClipSkipped
+from ...types import Clip, Frame
+from ..base import ChoosePositions, Source
+from .clips import KIND, clips_of
+from .decode import TopicIndex, decode_ranks, topic_index
+from .schemas import require_mcap
+
+
+class McapSource(Source):
+    kind = KIND
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        require_mcap()
+        self._index: TopicIndex | None = None  # pass 1 of the last file, for its next clip
+
+    # ---- listing ------------------------------------------------------------------------------
+
+    def _files(self) -> list[str]:
+        root = self.cfg.media
+        if os.path.isfile(root):
+            return [root]
+        found = []
+        for dirpath, dirnames, filenames in os.walk(root):
+            dirnames.sort()
+            found.extend(os.path.join(dirpath, f) for f in sorted(filenames) if f.endswith(".mcap"))
+        return found
+
+    def _rel(self, path: str) -> str:
+        root = self.cfg.media
+        return os.path.basename(path) if os.path.isfile(root) else os.path.relpath(path, root)
+
+    def _root(self) -> str:
+        root = self.cfg.media
+        return os.path.dirname(root) if os.path.isfile(root) else root
+
+    def list_clips(self) -> Iterator[Clip]:
+        for path in self._files():
+            rel = self._rel(path)
+            try:
+                yield from clips_of(self.cfg, path, rel)
+            except ClipError as e:  # the recording cannot even be cut into clips: one entry that says why
+                status = "skipped" if isinstance(e, ClipSkipped) else "failed"
+                yield Clip(self.kind, rel, rel, "", {"start_ns": None, "stop_ns": None},
+                           reject=(status, e.reason, e.detail))
+
+    # ---- reading ------------------------------------------------------------------------------
+
+    def _topic_index(self, path: str) -> TopicIndex:
+        if self._index is None or self._index.path != path:
+            self._index = None
+            self._index = topic_index(path, self.cfg.image_topic, self.cfg.allow_truncated)
+        return self._index
+
+    def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
+        path = os.path.join(self._root(), clip.media_path)
+        if not os.path.isfile(path):
+            raise ClipError("missing_media", f"{path}: no such file")
+        index = self._topic_index(path)
+        times = index.times
+        start, stop = clip.meta.get("start_ns"), clip.meta.get("stop_ns")
+        lo = 0 if start is None else bisect.bisect_left(times, start)
+        hi = len(times) if stop is None else bisect.bisect_left(times, stop)
+        if hi <= lo:
+            raise ClipSkipped("no_frames", f"{clip.clip_id}: no {index.topic} messages in [{start}, {stop})")
+        clip.meta["num_frames"] = hi - lo
+        positions = choose(hi - lo)
+        images = decode_ranks(index, [lo + p for p in positions], self.cfg.allow_truncated)
+        clip.meta["provenance"] = {"stream": index.topic, "media_truncated": bool(index.truncated)}
+        clip.meta["frame_provenance"] = {p: {"log_time_ns": times[lo + p]} for p in positions}
+        return [
+            Frame(position=p, frame_index=p, timestamp_s=(times[lo + p] - times[lo]) / 1e9, media_frame=lo + p,
+                  image_bgr=images[lo + p])
+            for p in positions
+        ]
