@@ -82,7 +82,7 @@ def check_imports() -> dict[str, str]:
     from scr_ft.train.launch import run_train  # noqa: F401
     from scr_ft.train.metrics import read_metrics  # noqa: F401
     from scr_ft.train.objective import denoising_loss  # noqa: F401
-    from scr_ft.train.synthetic import write_synthetic_manifest  # noqa: F401
+    from tests.synthetic import write_synthetic_manifest  # noqa: F401
 
     find_bpe_file()  # the tokenizer's vocabulary (open_clip_torch wheel)
     return {m.__name__: getattr(m, "__version__", "?")
@@ -183,7 +183,7 @@ def part_b(args, device, work: Path, peak, bare: dict, results) -> None:
     from scr_ft.train.config import TrainConfig
     from scr_ft.train.launch import run_train
     from scr_ft.train.metrics import read_metrics
-    from scr_ft.train.synthetic import write_synthetic_manifest
+    from tests.synthetic import write_synthetic_manifest
 
     cuda = device.type == "cuda"
     model = work / ("sd15_random" if cuda else "tiny")

@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def make_manifest(root: Path, rows: int, size: int) -> Path:
-    from scr_ft.train.synthetic import write_synthetic_manifest as write_manifest
+    from tests.synthetic import write_synthetic_manifest as write_manifest
 
     per_shard = 64
     return write_manifest(root, [min(per_shard, rows - i) for i in range(0, rows, per_shard)], image_size=size)

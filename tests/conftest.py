@@ -64,7 +64,7 @@ def trained_run(tmp_path_factory, tiny_model) -> Path:
 
     from scr_ft.train.config import TrainConfig
     from scr_ft.train.launch import run_train
-    from scr_ft.train.synthetic import write_synthetic_manifest
+    from tests.synthetic import write_synthetic_manifest
 
     root = tmp_path_factory.mktemp("run")
     manifest = write_synthetic_manifest(root / "manifest", [8, 8])

@@ -114,3 +114,12 @@ def test_source_json_errors_name_the_file_and_what_it_means(tmp_path):
         read_json(str(tmp_path / "info.json"), "not a LeRobot dataset root")
     (tmp_path / "ok.json").write_text('{"a": 1}')
     assert read_json(str(tmp_path / "ok.json"), "") == {"a": 1}
+
+
+def test_one_list_of_source_kinds():
+    from scr_ft.config.recipe import SOURCE_CONFIGS
+    from scr_ft.sources import SOURCES
+
+    assert list(SOURCES) == list(SOURCE_CONFIGS) == ["epic_kitchens_100", "ssv2", "bridge_v2", "lerobot", "mcap",
+                                                      "probe_demos"]
+    assert all(cls.kind == kind for kind, cls in SOURCES.items())

@@ -32,8 +32,6 @@ REJECTED_DIR = "rejected"
 SHARD_PATTERN = "shard-{index:05d}.parquet"
 STATS_PATTERN = "shard-{index:05d}.json"
 
-SOURCES = ("epic_kitchens_100", "ssv2", "bridge_v2", "lerobot", "mcap")
-
 # Where a robot-log frame came from, beyond media_path/media_frame. Null for the sources that have
 # no such notion (EPIC-KITCHENS, SS-v2, Bridge raw); sources fill them through Clip.meta (see shard.py).
 PROVENANCE_COLUMNS = ("stream", "episode_index", "log_time_ns", "media_truncated")

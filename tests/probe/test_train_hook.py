@@ -14,7 +14,7 @@ def test_probe_every_logs_the_proxy_at_checkpoints(tiny_model, light_demos, tmp_
 
     from scr_ft.probe import train_hooks
     from scr_ft.train.launch import run_train
-    from scr_ft.train.synthetic import write_synthetic_manifest
+    from tests.synthetic import write_synthetic_manifest
 
     manifest = write_synthetic_manifest(tmp_path / "manifest", [8])
     cfg = TrainConfig(data=str(manifest), pretrained=str(tiny_model), output_dir=str(tmp_path / "run"), cpu=True,

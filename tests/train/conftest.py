@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from scr_ft.train.synthetic import write_synthetic_manifest as write_manifest
+from tests.synthetic import write_synthetic_manifest as write_manifest
 
 
 @pytest.fixture(scope="session")

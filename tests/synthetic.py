@@ -1,4 +1,4 @@
-"""Synthetic manifests for tests, benchmarks and the CPU demo: smooth colour patterns, one per caption.
+"""Synthetic manifests for tests and benchmarks: smooth colour patterns, one per caption.
 
 The images are a learnable function of their caption, so a few dozen rows show a falling loss.
 Written with the real manifest writer, so they are complete manifests in every respect.
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..manifest.writer import finalize, write_shard
+from scr_ft.manifest.writer import finalize, write_shard
 
 CAPTIONS = ["Human hand opens a drawer", "Robot hand picks up the red cup", "Human hand cuts an onion",
             "Robot hand pushes the blue block"]
@@ -53,7 +53,7 @@ def write_synthetic_manifest(root: str | Path, rows_per_shard: list[int], image_
     return root
 
 
-if __name__ == "__main__":  # python -m scr_ft.train.synthetic OUT [ROWS] [SIZE]: a demo manifest
+if __name__ == "__main__":  # python -m tests.synthetic OUT [ROWS] [SIZE]: a demo manifest
     import sys
 
     out, rows, size = sys.argv[1], int(sys.argv[2]) if len(sys.argv) > 2 else 256, int(sys.argv[3]) if len(sys.argv) > 3 else 256
