@@ -7,9 +7,11 @@ inside functions, absolute and relative. Importing `scr_ft.a.b` also runs `scr_f
 so it counts as an import of `scr_ft.a` too (except from inside `scr_ft.a`, already loaded).
 
 Each module belongs to the unit of the most specific entry of `LAYERS` that matches it (an exact
-module name, then a glob such as `scr_ft.*.cli`, then the longest package prefix). Two rules:
+module name, then a glob such as `scr_ft.*.cli`, then the longest package prefix). The rules:
 - no upward import: a unit imports only units of its own layer or below;
-- no cycle between units (peers of one layer may import each other, but not both ways round).
+- no cycle between units (peers of one layer may import each other, but not both ways round);
+- every module is in a layer, and every named entry still names a module.
+`ALLOWED` lists the exceptions, each with its reason.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from pathlib import Path
 LAYERS: list[tuple[str, list[str]]] = [
     ("foundation", ["scr_ft", "scr_ft.io", "scr_ft.errors", "scr_ft.types", "scr_ft.lock", "scr_ft.checksums",
                     "scr_ft.config.parse", "scr_ft.plots"]),
-    ("formats", ["scr_ft.media", "scr_ft.manifest", "scr_ft.models", "scr_ft.runfolder", "scr_ft.demo_format"]),
+    ("formats", ["scr_ft.media", "scr_ft.manifest", "scr_ft.models", "scr_ft.demo_format"]),
     ("data", ["scr_ft.sources", "scr_ft.sampling", "scr_ft.config"]),
     ("executors", ["scr_ft.executors"]),
     ("pipeline", ["scr_ft.pipeline", "scr_ft.inspect"]),
@@ -170,6 +172,11 @@ def check(package_dir: Path = ROOT / "scr_ft", layers: list[tuple[str, list[str]
         if src != dst:
             graph.setdefault(src, set()).add(dst)
             witness.setdefault((src, dst), e)
+    modules = {module_name(f, package_dir) for f in package_dir.rglob("*.py")}
+    for name, entries in layers:
+        for entry in entries:  # a glob is a rule for modules to come; a name must name one
+            if not any(c in entry for c in "*?[") and not any(m == entry or m.startswith(entry + ".") for m in modules):
+                problems.append(f"stale: LAYERS entry {entry} ({name}) matches no module")
     for comp in _cycles(graph):
         members = set(comp)
         via = [witness[(a, b)] for a in comp for b in sorted(graph[a] & members)]

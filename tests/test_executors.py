@@ -86,3 +86,60 @@ def test_bad_slice_flags(sample_root, tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
         main(["build-dataset", str(recipe), "--out", str(tmp_path / "m"), "--executor", "slurm"])
     assert stop.value.code == 2 and "SLURM_ARRAY_TASK_ID" in capsys.readouterr().err
+
+
+class _CountingWork:
+    """Work that needs no recipe: executors know only the ShardWork protocol (executors/base.py)."""
+
+    clip_timeout_s = 7.0
+
+    def __init__(self):
+        self.prepared, self.done = 0, []
+
+    def prepare(self):
+        self.prepared += 1
+
+    def __call__(self, task, on_clip=None):
+        if task.index == 1:
+            raise RuntimeError("bad shard")
+        for pos in range(len(task.clips)):
+            on_clip(pos)
+        self.done.append(task.index)
+        return {"shard": task.index}
+
+
+def test_local_executor_runs_any_shard_work():
+    from dataclasses import dataclass, field
+
+    from scr_ft.executors import LocalExecutor, make_executor
+
+    @dataclass
+    class Task:
+        index: int
+        clips: list
+        forced: dict = field(default_factory=dict)
+
+    work, clips, shards = _CountingWork(), [], []
+    failures = LocalExecutor(workers=0).run(work, [Task(0, ["a", "b"]), Task(1, ["c"]), Task(2, ["d"])],
+                                            on_clip_done=clips.append, on_shard_done=shards.append)
+    assert work.prepared == 1 and work.done == [0, 2]
+    assert [f.index for f in failures] == [1] and "RuntimeError: bad shard" in failures[0].error
+    assert shards == [{"shard": 0}, {"shard": 2}] and sum(clips) == 3  # the failed shard counts no clip
+    assert LocalExecutor(workers=2).run(work, []) == [] and work.prepared == 1  # nothing to do: no worker starts
+    assert make_executor("local").timeout_for(work) == 7.0  # the work's (the recipe's) limit by default
+    assert make_executor("ray", clip_timeout_s=2.0).timeout_for(work) == 2.0
+    with pytest.raises(ValueError, match="workers must be >= 0"):
+        LocalExecutor(workers=-1)
+
+
+def test_shard_work_crosses_processes_as_plain_data(sample_root, tmp_path):
+    import pickle
+
+    from scr_ft.pipeline.shard import ShardWork
+
+    recipe = _recipe(sample_root, tmp_path)
+    copy = pickle.loads(pickle.dumps(ShardWork(recipe, str(tmp_path / "m"))))
+    assert copy._recipe is None and copy._sources == {}  # re-validated on the other side, sources opened there
+    assert copy.recipe_data == recipe.to_dict() and copy.clip_timeout_s == recipe.clip_timeout_s
+    copy.prepare()
+    assert copy._recipe.to_dict() == recipe.to_dict()

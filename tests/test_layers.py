@@ -49,6 +49,8 @@ def test_cycle_between_peers_and_allowed_edges(tmp_path):
     assert check_imports.check(pkg, layers, {}) == [
         "cycle: pkg.a <-> pkg.b (pkg/a.py:1 imports pkg.b; pkg/b.py:1 imports pkg.a)"]
     assert check_imports.check(pkg, layers, {("pkg.b", "pkg.a"): "why"}) == []
+    assert check_imports.check(pkg, [*layers, ("gone", ["pkg.c"])], {("pkg.b", "pkg.a"): "why"}) == [
+        "stale: LAYERS entry pkg.c (gone) matches no module"]
 
 
 def test_workflow_modules_may_import_anything(tmp_path):

@@ -56,7 +56,6 @@ class Executor(ABC):
     def timeout_for(self, work: ShardWork) -> float:
         return self.clip_timeout_s or work.clip_timeout_s
 
-    @abstractmethod
     def run(
         self,
         work: ShardWork,
@@ -69,3 +68,8 @@ class Executor(ABC):
         `on_clip_done(n)` counts n more clips done (for a progress bar); `on_shard_done(stats)` is
         called with each finished shard's stats.
         """
+        return self._run(work, tasks, on_clip_done, on_shard_done) if tasks else []
+
+    @abstractmethod
+    def _run(self, work: ShardWork, tasks: list[Task], on_clip_done, on_shard_done) -> list[ShardFailure]:
+        """`run` for a non-empty task list."""

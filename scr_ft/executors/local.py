@@ -14,11 +14,9 @@ import os
 import queue
 import time
 import traceback
-from collections.abc import Callable
-from typing import Any
 
 from ..lock import die_with_parent
-from .base import Executor, ShardFailure, ShardWork, Task, _ignore
+from .base import Executor, ShardFailure, ShardWork, Task
 
 _POLL_S = 0.2
 _SHARD_RETRIES = 2  # for errors outside any clip (e.g. a failed write)
@@ -37,21 +35,14 @@ def _worker(work: ShardWork, tasks: mp.Queue, events: mp.Queue, wid: int, parent
 
 
 class LocalExecutor(Executor):
-    def run(
-        self,
-        work: ShardWork,
-        tasks: list[Task],
-        on_clip_done: Callable[[int], None] = _ignore,
-        on_shard_done: Callable[[dict[str, Any]], None] = _ignore,
-    ) -> list[ShardFailure]:
-        if self.workers == 0 or not tasks:
+    def _run(self, work: ShardWork, tasks: list[Task], on_clip_done, on_shard_done) -> list[ShardFailure]:
+        if self.workers == 0:
             return self._run_inline(work, tasks, on_clip_done, on_shard_done)
         return _Pool(self, work, on_clip_done, on_shard_done).run(tasks)
 
     def _run_inline(self, work, tasks, on_clip_done, on_shard_done) -> list[ShardFailure]:
         failures = []
-        if tasks:
-            work.prepare()
+        work.prepare()
         for task in tasks:
             try:
                 stats = work(task, lambda pos: on_clip_done(1) if pos else None)

@@ -8,10 +8,9 @@ failing is reported, and a rerun with --resume retries it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
-from .base import Executor, ShardFailure, ShardWork, Task, _ignore
+from .base import Executor, ShardFailure, ShardWork, Task
 from .local import LocalExecutor
 
 _RETRIES = 2
@@ -38,15 +37,7 @@ class RayExecutor(Executor):
         super().__init__(max(1, workers), clip_timeout_s)
         self.address = address
 
-    def run(
-        self,
-        work: ShardWork,
-        tasks: list[Task],
-        on_clip_done: Callable[[int], None] = _ignore,
-        on_shard_done: Callable[[dict[str, Any]], None] = _ignore,
-    ) -> list[ShardFailure]:
-        if not tasks:
-            return []
+    def _run(self, work: ShardWork, tasks: list[Task], on_clip_done, on_shard_done) -> list[ShardFailure]:
         ray = _require_ray()
         started_here = not ray.is_initialized()
         if started_here:
