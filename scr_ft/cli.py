@@ -134,7 +134,7 @@ def _demo_model_stages(out: Path, steps: int) -> int:
         return 1
     print(f"[6/6] export -> {out / 'export'}, then SCREncoder on manifest images")
     result = export_checkpoint(out / "run", out / "export", overwrite=True)
-    print(f"exported checkpoint-{result.step} ({result.dtype}) to {result.out_dir}; the base's frozen parts "
+    print(f"exported {result.checkpoint.name} ({result.dtype}) to {result.out_dir}; the base's frozen parts "
           f"copied unchanged: {len(result.copied)} files")
     encoder = SCREncoder.from_pretrained(str(out / "export"), verify=True)
     rows = Manifest(out / "manifest").read_shard(0, ["image"]).to_pylist()[:2]
