@@ -21,6 +21,7 @@ import logging
 import os
 import re
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,7 @@ from typing import Any
 import torch
 
 from ..checksums import write_checksums
+from ..train.run_layout import COMPLETE_FILE, LOSS_PNG, METRICS_FILE, RUN_FILE, STATE_FILE, unet_dir
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +65,7 @@ def resolve_checkpoint(run: str | Path, checkpoint: int | None = None) -> tuple[
     Raises:
         ExportError: no complete checkpoint, or the asked step is not there.
     """
-    from ..train.checkpoint import COMPLETE_FILE, STATE_FILE, checkpoint_problems, list_checkpoints
+    from ..train.checkpoint import checkpoint_problems, list_checkpoints
 
     run = Path(run)
     if not run.is_dir():
@@ -88,9 +90,7 @@ def resolve_checkpoint(run: str | Path, checkpoint: int | None = None) -> tuple[
 
 def _run_info(run_dir: Path, ckpt: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     """(resolved train config, derived quantities): run.json, else the checkpoint's own copy."""
-    from ..train.checkpoint import STATE_FILE
-
-    run_json = run_dir / "run.json"
+    run_json = run_dir / RUN_FILE
     if run_json.is_file():
         doc = json.loads(run_json.read_text())
         return doc.get("config", {}), doc.get("derived", {})
@@ -220,7 +220,8 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
                       dtype: str = "fp32", base: str | None = None, preset: str | None = None,
                       name: str | None = None, base_model_id: str | None = None, license: str | None = None,
                       probe_results: str | Path | None = None, overwrite: bool = False,
-                      template: str | Path | None = None) -> ExportResult:
+                      template: str | Path | None = None,
+                      probe_markdown: Callable[[Any], str | None] | None = None) -> ExportResult:
     """Write the export folder; see the module docstring for its layout.
 
     Args:
@@ -238,6 +239,8 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
         probe_results: a JSON file of probe results (default: RUN/probe_results.json when present).
         overwrite: replace an existing OUT (only after the new export passed its checks).
         template: the model card template (default: the repo's MODEL_CARD.md).
+        probe_markdown: renders the probe results document for the card (`scr_ft.probe.card_markdown`,
+            which `scr-ft export` passes); None for any other. Without it: a generic table.
 
     Raises:
         ExportError: a bad argument, a missing part, or a failed reload check.
@@ -245,7 +248,7 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
     from ..encoder.config import DEFAULT_PRESET, PRESETS, write_encoder_file
     from ..plots import draw_loss_png
     from ..train.config import PAPER_BASE_MODEL
-    from ..train.metrics import METRICS_FILE, read_metrics
+    from ..train.metrics import read_metrics
     from .card import DEFAULT_LICENSE, TEMPLATE, build_card
 
     if dtype not in DTYPES:
@@ -262,7 +265,7 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
     run_dir, ckpt, step = resolve_checkpoint(run, checkpoint)
     from ..train.checkpoint import checkpoint_problems
 
-    unet_source = "unet_ema" if ema else "unet"
+    unet_source = unet_dir(ema)
     if not (ckpt / unet_source / "config.json").is_file():
         hint = " (the run was trained without --ema)" if ema else ""
         raise ExportError(f"{ckpt}: no {unet_source}/ folder{hint}")
@@ -300,13 +303,13 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
         del unet
         encoder_doc = json.loads(write_encoder_file(tmp, preset or DEFAULT_PRESET).read_text())
         metrics = read_metrics(run_dir / METRICS_FILE)
-        png = draw_loss_png(metrics, tmp / "loss.png", title=f"({run_dir.name})")
+        png = draw_loss_png(metrics, tmp / LOSS_PNG, title=f"({run_dir.name})")
         export_info = {"checkpoint": f"{ckpt.name} (step {step})", "exported_unet": unet_source,
                        "exported_dtype": dtype, "base_model_files": str(base)}
         card = build_card(name=name or out.name, base_model=base_model_id, license=license or DEFAULT_LICENSE,
                           run_config=config, derived=derived, export_info=export_info, metrics=metrics,
                           loss_png=png.name if png else None, probe_results=probe_doc, encoder_doc=encoder_doc, unet_config=unet_config,
-                          template=template, load_path=out.name)
+                          template=template, load_path=out.name, probe_markdown=probe_markdown)
         (tmp / "README.md").write_text(card)
         drift = check_reload(ckpt, unet_source, tmp, DTYPES[dtype])
         write_checksums(tmp)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import random
 import time
 from contextlib import nullcontext
@@ -29,7 +28,9 @@ from .components import frozen_fingerprint, load_frozen, load_noise_scheduler, l
 from .config import TrainConfig, plan_batch, resolve_pretrained
 from .data import TrainStream, make_loader
 from .ema import EMA
-from .errors import LaunchError, TrainingDiverged
+from .errors import TrainingDiverged
+from .hooks import CheckpointHook
+from .launch import check_process_group, resolve_precision
 from .metrics import MetricsLog, plot_loss
 from .objective import denoising_loss, lr_lambda, step_generator
 from .rows import (
@@ -42,48 +43,18 @@ from .rows import (
     rows_without_duplicates,
     shard_sizes,
 )
+from .run_layout import RUN_FILE, TENSORBOARD_DIR, log_file, unet_dir
 
 log = logging.getLogger("scr_ft.train")
 
 
-def check_world_size(asked: int | None, env_world: int, joined: int) -> None:
-    """Stop when the process group is not what was asked for (never two rank-0 writers).
-
-    Raises:
-        LaunchError: naming the likely launcher trap.
-    """
-    asked = env_world if asked is None else asked
-    if joined != asked or joined != env_world:
-        raise LaunchError(
-            f"asked for {asked} processes (--gpus x --nodes), the launcher set WORLD_SIZE={env_world}, "
-            f"but this process joined a group of {joined}. Typical causes: `accelerate launch --multi_gpu` "
-            "without CUDA (start CPU runs with `scr-ft train --cpu --gpus N`), or `accelerate launch --cpu` "
-            "(it runs one process)."
-        )
-
-
-def _resolve_precision(cfg: TrainConfig) -> str:
-    """--mixed-precision, else the launcher's (accelerate config), else bf16 on CUDA; they must agree.
-
-    Raises:
-        LaunchError: the launcher config and --mixed-precision disagree.
-    """
-    launcher = os.environ.get("ACCELERATE_MIXED_PRECISION")
-    if cfg.mixed_precision is not None:
-        if launcher and launcher != cfg.mixed_precision:
-            raise LaunchError(f"--mixed-precision {cfg.mixed_precision} but the accelerate launch config "
-                              f"says {launcher}: make them agree")
-        return cfg.mixed_precision
-    if launcher:
-        return launcher
-    if not cfg.cpu and torch.cuda.is_available() and torch.cuda.is_bf16_supported():
-        return "bf16"
-    return "no"
-
-
 class FinetuneRecipe:
-    def __init__(self, cfg: TrainConfig):
+    def __init__(self, cfg: TrainConfig, on_checkpoint: list[CheckpointHook] | None = None):
         cfg.validate()
+        if cfg.probe_every and not on_checkpoint:
+            raise ValueError("probe_every is set but no checkpoint hook runs the probe: pass "
+                             "on_checkpoint=scr_ft.probe.train_hooks(cfg) (`scr-ft train` does)")
+        self.on_checkpoint = list(on_checkpoint or [])
         cfg.pretrained = resolve_pretrained(cfg.pretrained)  # run.json must name it from any folder
         self.cfg = cfg
         self.run_dir = Path(cfg.output_dir)
@@ -127,14 +98,11 @@ class FinetuneRecipe:
         self.unet, self.optimizer = self.acc.prepare(self.unet, self.optimizer)
         # 7. logging: run.json, metrics.jsonl, TensorBoard
         self._setup_tracking()
-        # 8. the probe proxy's demos, written once by rank 0 while the others wait
-        if cfg.probe_every:
+        # 8. what the checkpoint hooks need (e.g. the probe proxy's demos), made once by rank 0
+        if self.on_checkpoint:
             if self.acc.is_main_process:
-                from ..probe.demos import read_summary
-                from ..probe.hooks import ensure_proxy_demos
-
-                if read_summary(cfg.probe_demos, missing_ok=True) is None:
-                    ensure_proxy_demos(cfg.probe_demos)
+                for hook in self.on_checkpoint:
+                    hook.prepare()
             self.acc.wait_for_everyone()
 
     def _setup_accelerator(self):
@@ -143,24 +111,21 @@ class FinetuneRecipe:
 
         cfg = self.cfg
         acc = Accelerator(
-            mixed_precision=_resolve_precision(cfg),
+            mixed_precision=resolve_precision(cfg),
             cpu=cfg.cpu,
             log_with="tensorboard" if cfg.report_to == "tensorboard" else None,
             project_config=ProjectConfiguration(project_dir=cfg.output_dir,
-                                                logging_dir=str(Path(cfg.output_dir) / "tensorboard")),
+                                                logging_dir=str(Path(cfg.output_dir) / TENSORBOARD_DIR)),
             # caching or a slow shared filesystem can keep ranks apart for long: don't time out
             kwargs_handlers=[InitProcessGroupKwargs(timeout=timedelta(hours=2))],
         )
-        check_world_size(cfg.world_size() if cfg.gpus else None, int(os.environ.get("WORLD_SIZE", "1")),
-                         acc.num_processes)
-        if not cfg.cpu and acc.device.type != "cuda":
-            raise LaunchError("no CUDA device is visible to this process; pass --cpu to train on CPU")
+        check_process_group(cfg, acc.num_processes, acc.device.type)
         return acc
 
     def _setup_logging(self) -> None:
-        log_dir = self.run_dir / "logs"
-        log_dir.mkdir(parents=True, exist_ok=True)
-        handler = logging.FileHandler(log_dir / f"rank_{self.rank:05d}.log")
+        log_path = self.run_dir / log_file(self.rank)
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        handler = logging.FileHandler(log_path)
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
         root = logging.getLogger("scr_ft")
         root.addHandler(handler)
@@ -290,7 +255,7 @@ class FinetuneRecipe:
         }
         if self.acc.is_main_process:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(self.run_dir / "run.json", {"config": cfg.to_dict(), "derived": self.derived})
+            write_json_atomic(self.run_dir / RUN_FILE, {"config": cfg.to_dict(), "derived": self.derived})
             self.metrics = MetricsLog(self.run_dir, self.start_step)
             log.info("run %s: %s", self.run_dir, self.derived)
         if cfg.report_to == "tensorboard":
@@ -391,24 +356,19 @@ class FinetuneRecipe:
         }
         path = self.checkpointer.save(step, self.unet, self.optimizer, self.lr_scheduler, self.ema, state)
         log.info("saved %s", path)
-        if self.cfg.probe_every and step % self.cfg.probe_every == 0:
-            self._probe_proxy(step, path)
+        if self.on_checkpoint:
+            self._run_hooks(step, path)
         return path
 
-    def _probe_proxy(self, step: int, checkpoint: Path) -> None:
-        """Offline Franka-Kitchen proxy on the saved U-Net (rank 0; the others wait at the barrier)."""
+    def _run_hooks(self, step: int, checkpoint: Path) -> None:
+        """The checkpoint hooks on the saved U-Net (rank 0; the others wait at the barrier)."""
         if self.acc.is_main_process:
-            from ..probe.hooks import offline_action_error
-
-            unet = checkpoint / ("unet_ema" if self.ema is not None else "unet")
-            m = offline_action_error(self.cfg.pretrained, self.cfg.probe_demos, unet=unet, episodes=5, held_out=1,
-                                     epochs=50, seed=self.cfg.seed)
-            record = {"step": step, "probe_action_mse": m["action_mse"],
-                      **{f"probe_action_mse/{t}": v for t, v in m["per_task"].items()}}
-            self.metrics.write(record)
-            self.acc.log({k: v for k, v in record.items() if k != "step"}, step=step)
-            log.info("step %d: probe proxy held-out action MSE %.4f (%s, %.0f s)", step, m["action_mse"],
-                     m["camera"], m["seconds"])
+            unet = checkpoint / unet_dir(ema=self.ema is not None)
+            for hook in self.on_checkpoint:
+                values = hook(step, unet)
+                if values:
+                    self.metrics.write({"step": step, **values})
+                    self.acc.log(values, step=step)
         self.acc.wait_for_everyone()
 
     def cleanup(self) -> None:

@@ -19,11 +19,12 @@ import torch
 from .components import check_pretrained
 from .config import TrainConfig, resolve_pretrained
 from .errors import LaunchError
+from .hooks import CheckpointHook
 from .rows import open_training_manifest
+from .run_layout import LAUNCH_CONFIG
 
 log = logging.getLogger("scr_ft.train")
 
-LAUNCH_CONFIG = ".launch/train.json"
 # set for the ranks `scr-ft train --gpus N` starts: their parent already holds the run's lock
 LOCK_HELD_ENV = "SCR_FT_RUN_LOCK_HELD"
 # torchrun, started so that it (and through its own parent-death setting, each rank) ends with us;
@@ -81,11 +82,57 @@ def check_tracker(cfg: TrainConfig) -> None:
                           "(or pass --report-to none)")
 
 
-def run_worker(cfg: TrainConfig) -> dict:
+def check_world_size(asked: int | None, env_world: int, joined: int) -> None:
+    """Stop when the process group is not what was asked for (never two rank-0 writers).
+
+    Raises:
+        LaunchError: naming the likely launcher trap.
+    """
+    asked = env_world if asked is None else asked
+    if joined != asked or joined != env_world:
+        raise LaunchError(
+            f"asked for {asked} processes (--gpus x --nodes), the launcher set WORLD_SIZE={env_world}, "
+            f"but this process joined a group of {joined}. Typical causes: `accelerate launch --multi_gpu` "
+            "without CUDA (start CPU runs with `scr-ft train --cpu --gpus N`), or `accelerate launch --cpu` "
+            "(it runs one process)."
+        )
+
+
+def resolve_precision(cfg: TrainConfig) -> str:
+    """--mixed-precision, else the launcher's (accelerate config), else bf16 on CUDA; they must agree.
+
+    Raises:
+        LaunchError: the launcher config and --mixed-precision disagree.
+    """
+    launcher = os.environ.get("ACCELERATE_MIXED_PRECISION")
+    if cfg.mixed_precision is not None:
+        if launcher and launcher != cfg.mixed_precision:
+            raise LaunchError(f"--mixed-precision {cfg.mixed_precision} but the accelerate launch config "
+                              f"says {launcher}: make them agree")
+        return cfg.mixed_precision
+    if launcher:
+        return launcher
+    if not cfg.cpu and torch.cuda.is_available() and torch.cuda.is_bf16_supported():
+        return "bf16"
+    return "no"
+
+
+def check_process_group(cfg: TrainConfig, joined: int, device_type: str) -> None:
+    """What the recipe checks once its Accelerator is up: the group's size and the device.
+
+    Raises:
+        LaunchError: a group of the wrong size (see check_world_size), or no CUDA device without --cpu.
+    """
+    check_world_size(cfg.world_size() if cfg.gpus else None, int(os.environ.get("WORLD_SIZE", "1")), joined)
+    if not cfg.cpu and device_type != "cuda":
+        raise LaunchError("no CUDA device is visible to this process; pass --cpu to train on CPU")
+
+
+def run_worker(cfg: TrainConfig, on_checkpoint: list[CheckpointHook] | None = None) -> dict:
     """Train in this process (one rank of the group, or the only one)."""
     from .finetune import FinetuneRecipe
 
-    recipe = FinetuneRecipe(cfg)
+    recipe = FinetuneRecipe(cfg, on_checkpoint)
     recipe.setup()
     try:
         return recipe.train()
@@ -120,8 +167,12 @@ def _run_lock(cfg: TrainConfig):
     return FolderLock(cfg.output_dir, "train")
 
 
-def run_train(cfg: TrainConfig) -> int:
-    """Entry point of `scr-ft train`: validate, then train here or start the processes."""
+def run_train(cfg: TrainConfig, on_checkpoint: list[CheckpointHook] | None = None) -> int:
+    """Entry point of `scr-ft train`: validate, then train here or start the processes.
+
+    `on_checkpoint`: hooks run after each checkpoint in this process. The processes this one
+    starts are `python -m scr_ft.train`, which make their own from the config.
+    """
     cfg.validate()
     cfg.pretrained = resolve_pretrained(cfg.pretrained)  # the ranks and run.json get the absolute path
     # cheap checks first, in the parent: nothing is spawned for a bad path or manifest
@@ -136,18 +187,18 @@ def run_train(cfg: TrainConfig) -> int:
     with _run_lock(cfg):
         if not cfg.cache_latents:  # the latent cache verifies each shard as it encodes it
             verify_shards(manifest)
-        return _start(cfg)
+        return _start(cfg, on_checkpoint)
 
 
-def _start(cfg: TrainConfig) -> int:
+def _start(cfg: TrainConfig, on_checkpoint: list[CheckpointHook] | None) -> int:
     if launched_externally():
         if cfg.cpu:  # accelerate then joins the launcher's group on gloo instead of one CPU process
             os.environ.setdefault("ACCELERATE_USE_CPU", "1")
-        run_worker(cfg)
+        run_worker(cfg, on_checkpoint)
         return 0
     cfg.gpus = resolve_processes(cfg)
     if cfg.gpus == 1:
-        run_worker(cfg)
+        run_worker(cfg, on_checkpoint)
         return 0
     path = Path(cfg.output_dir) / LAUNCH_CONFIG
     path.parent.mkdir(parents=True, exist_ok=True)
