@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -24,6 +25,41 @@ def sample_copy(sample_root, tmp_path) -> Path:
     dst = tmp_path / "data"
     shutil.copytree(sample_root, dst)
     return dst
+
+
+def cli(argv: list) -> int:
+    """`scr-ft ARGV` run in this process through the console script's entry point; returns the exit code.
+
+    argparse's own exits (bad flags: 2, --help: 0) come back as return codes too, so a test asserts the
+    code a user's shell would see.
+    """
+    from scr_ft.cli import main
+
+    try:
+        return main([str(a) for a in argv])
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+
+
+def reset_accelerate_state() -> None:
+    """Forget accelerate's process-global state (accelerator, process and gradient state).
+
+    accelerate has no public reset function (its `_reset_state` methods are private); its own test suite
+    resets through the public `AccelerateTestCase.tearDown`, so we call that: whatever else a later
+    accelerate needs reset arrives with it.
+    """
+    if "accelerate.state" not in sys.modules:
+        return  # never imported: there is no state
+    from accelerate.test_utils.testing import AccelerateTestCase
+
+    AccelerateTestCase().tearDown()
+
+
+@pytest.fixture(autouse=True)
+def fresh_accelerate_state():
+    """Each test that trains in-process leaves accelerate as it found it."""
+    yield
+    reset_accelerate_state()
 
 
 def demo_recipe_dict(root: Path, **top) -> dict:
@@ -60,8 +96,6 @@ def tiny_model(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def trained_run(tmp_path_factory, tiny_model) -> Path:
     """2 optimizer steps of the tiny model on 16 synthetic rows, a checkpoint after each, EMA on."""
-    from accelerate.state import AcceleratorState, GradientState, PartialState
-
     from scr_ft.train.config import TrainConfig
     from scr_ft.train.launch import run_train
     from scr_ft.train.synthetic import write_synthetic_manifest
@@ -73,8 +107,6 @@ def trained_run(tmp_path_factory, tiny_model) -> Path:
                       report_to="none", max_steps=2, ema=True, ema_decay=0.5, learning_rate=1e-3)
     try:
         assert run_train(cfg) == 0
-    finally:  # accelerate keeps process-global state
-        AcceleratorState._reset_state(reset_partial_state=True)
-        GradientState._reset_state()
-        PartialState._reset_state()
+    finally:  # a session fixture: the test that asked for it must not inherit its state
+        reset_accelerate_state()
     return root / "run"

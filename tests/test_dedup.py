@@ -4,12 +4,11 @@ import random
 
 import pytest
 
-from scr_ft.cli import main
 from scr_ft.config import load_recipe
 from scr_ft.manifest import Manifest
 from scr_ft.pipeline import build_dataset, merge_manifests
 from scr_ft.pipeline.dedup import find_near_duplicates
-from tests.conftest import demo_recipe_dict, write_recipe
+from tests.conftest import cli, demo_recipe_dict, write_recipe
 
 BITS = 6  # on the sample clips: some frames of different clips are this close, none of different content
 
@@ -98,10 +97,10 @@ def test_slurm_slices_then_merge_give_the_same_marks(sample_root, tmp_path, refe
         monkeypatch.setenv("SLURM_ARRAY_TASK_ID", str(task_id))
         monkeypatch.setenv("SLURM_ARRAY_TASK_MIN", "0")
         monkeypatch.setenv("SLURM_ARRAY_TASK_COUNT", "3")
-        assert main(["build-dataset", str(recipe), "--out", str(out), "--executor", "slurm", "--quiet"]) == 0
+        assert cli(["build-dataset", str(recipe), "--out", str(out), "--executor", "slurm", "--quiet"]) == 0
     # before the merge no slice knows the others: nothing is marked yet
     assert all(m is None for _, m in _marks_of_shards(out))
-    assert main(["merge-manifests", str(out)]) == 0
+    assert cli(["merge-manifests", str(out)]) == 0
     assert _marks(out) == marks
     assert [s["sha256"] for s in Manifest(out).summary["shards"]] == [s["sha256"] for s in summary["shards"]]
     again = merge_manifests(out)  # idempotent: a second merge rewrites nothing
@@ -117,7 +116,7 @@ def _marks_of_shards(out):
 
 def test_inspect_draws_duplicates_beside_their_originals(reference, tmp_path, capsys):
     _, _, path = reference
-    assert main(["inspect", str(path), "--rejected", "--out", str(tmp_path)]) == 0
+    assert cli(["inspect", str(path), "--rejected", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "near-duplicate rows" in out and (tmp_path / "rejected.png").is_file()
 

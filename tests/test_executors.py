@@ -4,12 +4,11 @@ import json
 
 import pytest
 
-from scr_ft.cli import main
 from scr_ft.config import load_recipe
 from scr_ft.errors import ManifestError
 from scr_ft.manifest import Manifest
 from scr_ft.pipeline import build_dataset, merge_manifests
-from tests.conftest import demo_recipe_dict, write_recipe
+from tests.conftest import cli, demo_recipe_dict, write_recipe
 
 
 def _recipe(root, tmp):
@@ -40,15 +39,15 @@ def test_slurm_array_slices_then_merge_give_the_local_shards(sample_root, tmp_pa
         monkeypatch.setenv("SLURM_ARRAY_TASK_ID", str(task_id))
         monkeypatch.setenv("SLURM_ARRAY_TASK_MIN", "10")
         monkeypatch.setenv("SLURM_ARRAY_TASK_COUNT", "3")
-        assert main(["build-dataset", str(recipe), "--out", str(out), "--executor", "slurm", "--quiet"]) == 0
+        assert cli(["build-dataset", str(recipe), "--out", str(out), "--executor", "slurm", "--quiet"]) == 0
     assert not (out / "manifest.json").exists()
     built = sorted(p.name for p in (out / "stats").iterdir())
     assert built == [f"shard-{i:05d}.json" for i in range(8) if i % 3 in (0, 1)]
     with pytest.raises(ManifestError, match=r"2 of 8 shards not complete: \[2, 5\]"):
         merge_manifests(out)
-    assert main(["build-dataset", str(recipe), "--out", str(out), "--shard-index", "2", "--num-shards", "3",
+    assert cli(["build-dataset", str(recipe), "--out", str(out), "--shard-index", "2", "--num-shards", "3",
                  "--quiet"]) == 0
-    assert main(["merge-manifests", str(out)]) == 0
+    assert cli(["merge-manifests", str(out)]) == 0
     assert _shards(Manifest(out).summary) == reference
     # a shard changed after its job finished is caught by the merge
     (out / "manifest.json").unlink()
@@ -81,8 +80,7 @@ def test_output_on_an_fsspec_filesystem(sample_root, tmp_path, reference):
 
 def test_bad_slice_flags(sample_root, tmp_path, capsys):
     recipe = write_recipe(tmp_path / "r.yaml", demo_recipe_dict(sample_root))
-    assert main(["build-dataset", str(recipe), "--out", str(tmp_path / "m"), "--shard-index", "3",
+    assert cli(["build-dataset", str(recipe), "--out", str(tmp_path / "m"), "--shard-index", "3",
                  "--num-shards", "3"]) == 2
-    with pytest.raises(SystemExit) as stop:
-        main(["build-dataset", str(recipe), "--out", str(tmp_path / "m"), "--executor", "slurm"])
-    assert stop.value.code == 2 and "SLURM_ARRAY_TASK_ID" in capsys.readouterr().err
+    assert cli(["build-dataset", str(recipe), "--out", str(tmp_path / "m"), "--executor", "slurm"]) == 2
+    assert "SLURM_ARRAY_TASK_ID" in capsys.readouterr().err

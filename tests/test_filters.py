@@ -5,7 +5,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scr_ft.cli import main
 from scr_ft.config import load_recipe
 from scr_ft.errors import RecipeError
 from scr_ft.manifest import Manifest
@@ -13,7 +12,7 @@ from scr_ft.media.quality import frame_quality, hamming
 from scr_ft.pipeline import build_dataset
 from scr_ft.sample_data import EPIC_SAMPLE
 from scr_ft.sampling import clip_rng, replacement_order, sample_positions, window_bounds
-from tests.conftest import demo_recipe_dict, write_recipe
+from tests.conftest import cli, demo_recipe_dict, write_recipe
 
 # On the sample clips: EPIC frames score 550-1270 (variance of the Laplacian), SS-v2 and Bridge 150-450.
 EPIC_BLUR = 800
@@ -134,7 +133,7 @@ def test_clip_without_a_passing_frame_is_skipped_with_the_filters_reason(sample_
     rejected = Manifest(tmp_path / "m").rejected()
     assert rejected.num_rows > 0 and set(rejected.column("reason").to_pylist()) == {"blur"}
     # inspect shows the counts and draws the rejected frames without decoding any video
-    assert main(["inspect", str(tmp_path / "m"), "--rejected", "--out", str(tmp_path / "insp")]) == 0
+    assert cli(["inspect", str(tmp_path / "m"), "--rejected", "--out", str(tmp_path / "insp")]) == 0
     out = capsys.readouterr().out
     assert "filters: rejected frames blur=" in out and "rejected frames (" in out
     import cv2

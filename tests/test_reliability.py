@@ -14,14 +14,13 @@ from pathlib import Path
 
 import pytest
 
-from scr_ft.cli import main as cli_main
 from scr_ft.config import load_recipe
 from scr_ft.lock import HOST, FolderLock, LockHeld, die_with_parent, remove_leftovers
 from scr_ft.manifest import Manifest
 from scr_ft.pipeline import BuildError, build_dataset
 from scr_ft.sample_data import EPIC_SAMPLE, epic_row, write_bridge_traj, write_epic_csv
 from scr_ft.sources import SourceError
-from tests.conftest import demo_recipe_dict, write_recipe
+from tests.conftest import cli, demo_recipe_dict, write_recipe
 
 REPO = Path(__file__).resolve().parents[1]
 TRAJS = ("toykitchen1", "2023-05-01_10-00-00", "raw", "traj_group0")
@@ -57,7 +56,7 @@ def _wait_for(predicate, timeout: float = 120.0) -> bool:
     return False
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess:
+def _cli_subprocess(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "scr_ft.cli", *args], capture_output=True, text=True, cwd=REPO,
                           check=False, timeout=180)
 
@@ -74,7 +73,7 @@ def test_second_build_into_a_busy_folder_exits_2_naming_the_holder(sample_copy, 
         assert _wait_for(lambda: (out / "build.json").is_file())
         other = _bridge_recipe(sample_copy, tmp_path, "other.yaml", seed=7)
         for extra in ([], ["--resume"], ["--overwrite"]):
-            second = _cli("build-dataset", str(other), "--out", str(out), "--quiet", *extra)
+            second = _cli_subprocess("build-dataset", str(other), "--out", str(out), "--quiet", *extra)
             assert second.returncode == 2, second.stderr
             assert f"pid {first.pid} on {HOST}" in second.stderr and "Traceback" not in second.stderr
         assert json.loads((out / "build.json").read_text())["seed"] == 0  # the first build's folder, untouched
@@ -281,7 +280,7 @@ def test_header_only_epic_csv_fails_the_build(sample_copy, tmp_path):
     write_epic_csv(sample_copy / "EPIC_100_train.csv", [])
     with pytest.raises(SourceError, match="EPIC_100_train.csv: the CSV has a header and no annotation rows"):
         build_dataset(load_recipe(_epic_recipe(sample_copy, tmp_path)), tmp_path / "m", workers=0, progress=False)
-    assert cli_main(["build-dataset", str(_epic_recipe(sample_copy, tmp_path)), "--out", str(tmp_path / "m"),
+    assert cli(["build-dataset", str(_epic_recipe(sample_copy, tmp_path)), "--out", str(tmp_path / "m"),
                      "--quiet"]) == 2
 
 
@@ -323,7 +322,7 @@ def test_a_build_whose_every_clip_fails_exits_nonzero(sample_copy, tmp_path):
     with pytest.raises(BuildError, match=r"all \d+ clips failed or were skipped"):
         build_dataset(load_recipe(recipe), tmp_path / "m", workers=0, progress=False)
     assert Manifest(tmp_path / "m").errors().num_rows > 0  # the reasons are kept for inspect
-    assert cli_main(["build-dataset", str(recipe), "--out", str(tmp_path / "m2"), "--quiet"]) == 2
+    assert cli(["build-dataset", str(recipe), "--out", str(tmp_path / "m2"), "--quiet"]) == 2
 
 
 # --- 8. clean errors ------------------------------------------------------------------------------
@@ -339,7 +338,7 @@ def test_inspect_of_a_shard_with_another_schema_is_a_clean_error(sample_root, tm
     # rewritten by another tool (polars writes large_string): concatenating the shards fails in pyarrow
     pq.write_table(table.set_column(table.schema.get_field_index("caption"), "caption",
                                     table.column("caption").cast(pa.large_string())), last)
-    assert cli_main(["inspect", str(out)]) == 2
+    assert cli(["inspect", str(out)]) == 2
     err = capsys.readouterr().err
     assert last.name in err and "schema differs" in err and "caption: large_string" in err
 

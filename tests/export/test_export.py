@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import shutil
@@ -15,18 +14,11 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from scr_ft.export import CHECKSUM_FILE, ExportError, export_checkpoint, verify_checksums
-from scr_ft.export import cli as export_cli
+from tests.conftest import cli
 
 
 def sha(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="scr-ft")
-    export_cli.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
 
 
 def unet_weights(folder: Path) -> dict[str, torch.Tensor]:

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import pytest
 
 from scr_ft.probe.demos import DemoConfig, DemoSet, read_summary, write_demos
 from scr_ft.probe.env import PROPRIO_DIM, TASKS, KitchenEnv
 from scr_ft.probe.expert import run_expert
+from tests.conftest import cli
 
 
 @pytest.mark.parametrize("task", list(TASKS))
@@ -56,12 +55,7 @@ def test_writer_resumes_and_refuses_other_cameras(tmp_path):
 
 
 def test_probe_demos_cli(tmp_path, capsys):
-    from scr_ft.probe.cli import register
-
-    parser = argparse.ArgumentParser()
-    register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["probe-demos", "--out", str(tmp_path), "--per-task", "1", "--tasks", "knob_on",
-                              "--cameras", "", "--quiet"])
-    assert args.func(args) == 0
+    assert cli(["probe-demos", "--out", tmp_path, "--per-task", "1", "--tasks", "knob_on", "--cameras", "",
+                "--quiet"]) == 0
     assert "knob_on" in capsys.readouterr().out
     assert DemoSet(tmp_path).tasks == ("knob_on",)

@@ -3,7 +3,7 @@
 import re
 
 from scr_ft.checksums import verify_checksums
-from scr_ft.cli import main
+from tests.conftest import cli
 
 
 def test_export_probe_both_suites_put_both_tables_in_the_card(trained_run, mw_demos, tmp_path, monkeypatch):
@@ -17,7 +17,7 @@ def test_export_probe_both_suites_put_both_tables_in_the_card(trained_run, mw_de
                 DemoConfig(tasks=("light_on",), cameras=("left",), per_task=4, image_size=128), progress=False)
     shutil.copytree(mw_demos, tmp_path / "probes" / "both" / "metaworld" / "demos")
     out = tmp_path / "exports" / "both"
-    assert main(["export", str(trained_run), "--out", str(out), "--probe", "metaworld,franka-kitchen,quick"]) == 0
+    assert cli(["export", str(trained_run), "--out", str(out), "--probe", "metaworld,franka-kitchen,quick"]) == 0
     card = (out / "README.md").read_text()
     assert "Meta-World probe (scr-ft, metaworld" in card and "Franka-Kitchen probe (scr-ft" in card
     assert card.index("Meta-World probe") < card.index("Franka-Kitchen probe")
@@ -31,5 +31,5 @@ def test_export_probe_both_suites_put_both_tables_in_the_card(trained_run, mw_de
 
 
 def test_export_probe_bad_suite_exits_2(trained_run, tmp_path, capsys):
-    assert main(["export", str(trained_run), "--out", str(tmp_path / "x"), "--probe", "atari"]) == 2
+    assert cli(["export", str(trained_run), "--out", str(tmp_path / "x"), "--probe", "atari"]) == 2
     assert "--probe atari" in capsys.readouterr().err

@@ -49,14 +49,9 @@ def test_markdown_mean_and_standard_error():
 
 
 def test_cli_reports_a_bad_option_without_traceback(tmp_path, capsys):
-    import argparse
+    from tests.conftest import cli
 
-    from scr_ft.probe.cli import register
-
-    parser = argparse.ArgumentParser()
-    register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["probe", "--encoder", "state", "--quick", "--tasks", "fly", "--out", str(tmp_path)])
-    assert args.func(args) == 2
+    assert cli(["probe", "--encoder", "state", "--quick", "--tasks", "fly", "--out", tmp_path]) == 2
     assert "tasks: 'fly' unknown" in capsys.readouterr().err
 
 

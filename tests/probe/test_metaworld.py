@@ -3,7 +3,6 @@ wrapper, demos, the history window, a --quick run, and state BC against a random
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
@@ -102,14 +101,11 @@ def test_history_window_is_built_from_indices():
 def test_quick_probe_writes_its_files(tiny_model, mw_demos, tmp_path, capsys):
     import av
 
-    from scr_ft.probe.cli import register
+    from tests.conftest import cli
 
     out = tmp_path / "probe"
-    parser = argparse.ArgumentParser()
-    register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["probe", str(tiny_model), "--suite", "metaworld", "--quick", "--out", str(out),
-                              "--demos-dir", str(mw_demos), "--cpu-threads", "1"])
-    assert args.func(args) == 0
+    assert cli(["probe", tiny_model, "--suite", "metaworld", "--quick", "--out", out, "--demos-dir", mw_demos,
+                "--cpu-threads", "1"]) == 0
     assert "Meta-World probe" in capsys.readouterr().out
     doc = json.loads((out / "results.json").read_text())
     cfg = doc["config"]

@@ -10,8 +10,6 @@ from scr_ft.train.config import TrainConfig
 
 
 def test_probe_every_logs_the_proxy_at_checkpoints(tiny_model, light_demos, tmp_path):
-    from accelerate.state import AcceleratorState, GradientState, PartialState
-
     from scr_ft.train.launch import run_train
     from scr_ft.train.synthetic import write_synthetic_manifest
 
@@ -19,12 +17,7 @@ def test_probe_every_logs_the_proxy_at_checkpoints(tiny_model, light_demos, tmp_
     cfg = TrainConfig(data=str(manifest), pretrained=str(tiny_model), output_dir=str(tmp_path / "run"), cpu=True,
                       gpus=1, batch_size=4, resolution=64, num_workers=0, checkpoint_every=1, log_every=1,
                       report_to="none", max_steps=2, probe_every=2, probe_demos=str(light_demos))
-    try:
-        assert run_train(cfg) == 0
-    finally:
-        AcceleratorState._reset_state(reset_partial_state=True)
-        GradientState._reset_state()
-        PartialState._reset_state()
+    assert run_train(cfg) == 0
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     probes = [r for r in rows if "probe_action_mse" in r]
     assert [r["step"] for r in probes] == [2]  # only at multiples of probe_every

@@ -36,14 +36,3 @@ def run_recipe():
 def manifest(tmp_path_factory) -> Path:
     """40 rows in 3 uneven shards, 64 px."""
     return write_manifest(tmp_path_factory.mktemp("data") / "manifest", [16, 16, 8])
-
-
-@pytest.fixture(autouse=True)
-def _fresh_accelerate_state():
-    """accelerate keeps process-global state; each in-process run must start from scratch."""
-    yield
-    from accelerate.state import AcceleratorState, GradientState, PartialState
-
-    AcceleratorState._reset_state(reset_partial_state=True)
-    GradientState._reset_state()
-    PartialState._reset_state()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import pytest
@@ -11,23 +10,16 @@ from safetensors.torch import load_file
 
 from scr_ft.errors import ManifestError
 from scr_ft.manifest import Manifest
-from scr_ft.train import cli as train_cli
 from scr_ft.train import finetune
 from scr_ft.train.cache import CACHE_FILE, read_cache_info
 from scr_ft.train.config import TrainConfig
-
-
-def _cli(argv):
-    parser = argparse.ArgumentParser(prog="scr-ft")
-    train_cli.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
+from tests.conftest import cli, reset_accelerate_state
 
 
 @pytest.fixture(scope="module")
 def cached(tmp_path_factory, tiny_model, make_manifest):
     data = make_manifest(tmp_path_factory.mktemp("c") / "m", [12, 8])
-    assert _cli(["cache-latents", "--data", str(data), "--pretrained", str(tiny_model), "--resolution", "64",
+    assert cli(["cache-latents", "--data", str(data), "--pretrained", str(tiny_model), "--resolution", "64",
                  "--cpu", "--batch", "5"]) == 0
     (cache_dir,) = (data / "latent_cache").iterdir()
     return data, cache_dir
@@ -70,11 +62,9 @@ def _one_step(run_recipe, data, model, out, cache: bool):
 
 
 def test_training_on_cache_matches_images(cached, tiny_model, tmp_path, monkeypatch, run_recipe):
-    from accelerate.state import AcceleratorState
-
     data, _ = cached
     _, plain_losses = _one_step(run_recipe, data, tiny_model, tmp_path / "plain", cache=False)
-    AcceleratorState._reset_state(reset_partial_state=True)
+    reset_accelerate_state()  # a second run in the same test
     calls = []
     monkeypatch.setattr(finetune, "build_cache", lambda *a, **k: calls.append(1))  # must not re-encode
     fast, fast_losses = _one_step(run_recipe, data, tiny_model, tmp_path / "fast", cache=True)

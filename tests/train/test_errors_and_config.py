@@ -15,6 +15,7 @@ from scr_ft.train.config import TrainConfig, plan_batch
 from scr_ft.train.errors import LaunchError
 from scr_ft.train.finetune import check_world_size
 from scr_ft.train.launch import resolve_processes
+from tests.conftest import cli
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -24,9 +25,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _train(tmp_path, data, model, *extra) -> int:
-    args = _parser().parse_args(["train", "--data", str(data), "--pretrained", str(model), "--output-dir",
-                                 str(tmp_path / "run"), "--cpu", "--report-to", "none", *extra])
-    return args.func(args)
+    return cli(["train", "--data", data, "--pretrained", model, "--output-dir", tmp_path / "run", "--cpu",
+                "--report-to", "none", *extra])
 
 
 def test_missing_data_folder(tmp_path, tiny_model, capsys):
@@ -135,8 +135,7 @@ def test_cli_flags_yaml_and_help(tmp_path, capsys):
     assert cfg.batch_size == 512 and cfg.cache_latents
     opt_out = _parser().parse_args(["train", "--no-cache-latents", "--data", "d", "--output-dir", "o"])
     assert train_cli.config_from_args(opt_out).cache_latents is False
-    with pytest.raises(SystemExit):
-        _parser().parse_args(["train", "--help"])
+    assert cli(["train", "--help"]) == 0
     out = capsys.readouterr().out
     assert "GLOBAL batch" in out and "(default: 512)" in out and "--no-cache-latents" in out
 

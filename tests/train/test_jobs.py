@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import subprocess
 from pathlib import Path
@@ -44,25 +45,31 @@ def test_accelerate_configs(path):
 
 
 @pytest.mark.parametrize(("name", "nodes", "per_node"), [("1node_2gpu", 1, 2), ("2node_8gpu", 2, 8)])
-def test_accelerate_configs_reach_torchrun(name, nodes, per_node):
-    """Resolve the file through accelerate's own launcher code into torchrun's launch config."""
-    import torch.distributed.run as distrib_run
-    from accelerate.commands.launch import _filter_args, _validate_launch_command, launch_command_parser
-    from accelerate.utils.launch import prepare_multi_gpu_env
+def test_accelerate_configs_reach_torchrun(name, nodes, per_node, monkeypatch):
+    """`accelerate launch --config_file ...` resolves the file into torchrun's launch config.
 
+    accelerate's own launch command runs, up to the call of torchrun's `run`, which records what it was given.
+    """
+    import torch.distributed.run as distrib_run
+    from accelerate.commands.launch import launch_command, launch_command_parser
+
+    seen = {}
+
+    def record(torchrun_args):
+        seen["launch"] = distrib_run.config_from_args(torchrun_args)
+        seen["env"] = dict(os.environ)  # accelerate's settings for the workers
+
+    monkeypatch.setattr(distrib_run, "run", record)
+    monkeypatch.setenv("OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1"))  # torchrun would set it here
     argv = ["--config_file", str(JOBS / "accelerate" / f"{name}.yaml"), "--machine_rank", str(nodes - 1),
             "--main_process_ip", "node001", "-m", "scr_ft.train", "--gpus", str(per_node), "--nodes", str(nodes)]
-    args = _validate_launch_command(launch_command_parser().parse_args(argv))[0]
-    assert args.multi_gpu and args.num_processes == nodes * per_node
-    env = prepare_multi_gpu_env(args)
-    assert env["ACCELERATE_MIXED_PRECISION"] == "bf16"
-    targs = _filter_args(args, distrib_run.get_args_parser(),
-                         ["--training_script", args.training_script, "--training_script_args", args.training_script_args])
-    cfg, _, cmd_args = distrib_run.config_from_args(targs)
+    launch_command(launch_command_parser().parse_args(argv))
+    cfg, _, cmd_args = seen["launch"]
     assert (cfg.min_nodes, cfg.max_nodes, cfg.nproc_per_node) == (nodes, nodes, per_node)
+    assert seen["env"]["ACCELERATE_MIXED_PRECISION"] == "bf16"
     if nodes > 1:  # every node meets at the head, with the rank it was given
         assert cfg.rdzv_endpoint == "node001:29500" and cfg.rdzv_configs["rank"] == nodes - 1
-    assert cmd_args[:3] == ["-u", "-m", "scr_ft.train"]
+    assert cmd_args == ["-u", "-m", "scr_ft.train", "--gpus", str(per_node), "--nodes", str(nodes)]
 
 
 @pytest.mark.parametrize("name", ["torchrun.sh", "slurm/train.sbatch"])

@@ -16,6 +16,7 @@ from scr_ft.errors import ManifestError, RecipeError
 from scr_ft.lock import HOST, FolderLock, LockHeld
 from scr_ft.train.checkpoint import Checkpointer, checkpoint_problems, list_checkpoints, resolve_resume
 from scr_ft.train.config import TrainConfig
+from tests.conftest import cli
 
 
 class _Acc:
@@ -155,17 +156,15 @@ def test_a_checkpoint_without_its_marker_or_weights_is_not_listed(tmp_path, tiny
 # --- 8. export: clean errors, resolved --pretrained ---------------------------------------------
 
 def test_export_of_a_checkpoint_missing_its_unet_weights_is_a_clean_error(tmp_path, trained_run, capsys):
-    from scr_ft.cli import main
-
     run = tmp_path / "run"
     shutil.copytree(trained_run, run)
     (run / "checkpoint-2" / "unet" / "diffusion_pytorch_model.safetensors").unlink()
-    assert main(["export", str(run / "checkpoint-2"), "--out", str(tmp_path / "out")]) == 1
+    assert cli(["export", run / "checkpoint-2", "--out", tmp_path / "out"]) == 1
     err = capsys.readouterr().err
     assert "not a complete checkpoint" in err and "diffusion_pytorch_model.safetensors" in err
     assert not (tmp_path / "out").exists()
     # the run folder: export falls back to the newest complete checkpoint
-    assert main(["export", str(run), "--out", str(tmp_path / "out")]) == 0
+    assert cli(["export", run, "--out", tmp_path / "out"]) == 0
     assert "checkpoint-1 (step 1)" in (tmp_path / "out" / "README.md").read_text()
 
 
@@ -197,11 +196,9 @@ def test_export_leftovers_are_removed_and_a_set_aside_export_restored(tmp_path, 
 
 
 def test_second_export_to_the_same_folder_exits_2(tmp_path, trained_run, capsys):
-    from scr_ft.cli import main
-
     out = tmp_path / "model"
     with FolderLock(tmp_path, "export", name=".model.export.lock"):
-        assert main(["export", str(trained_run), "--out", str(out)]) == 2
+        assert cli(["export", trained_run, "--out", out]) == 2
     assert f"pid {os.getpid()} on {HOST}" in capsys.readouterr().err and not out.exists()
 
 
@@ -236,18 +233,11 @@ def test_train_yaml_values_are_typed_with_the_recipe_mechanism(tmp_path):
 # --- 1. one writer per run folder -----------------------------------------------------------------
 
 def test_second_train_into_a_busy_run_folder_exits_2(tmp_path, tiny_model, manifest, capsys):
-    import argparse
-
-    from scr_ft.train import cli as train_cli
-
     run = tmp_path / "run"
     with FolderLock(run, "train"):
-        parser = argparse.ArgumentParser()
-        train_cli.register(parser.add_subparsers(dest="command"))
-        args = parser.parse_args(["train", "--data", str(manifest), "--pretrained", str(tiny_model), "--output-dir",
-                                  str(run), "--cpu", "--gpus", "1", "--max-steps", "1", "--batch-size", "2",
-                                  "--resolution", "64", "--report-to", "none"])
-        assert args.func(args) == 2
+        assert cli(["train", "--data", manifest, "--pretrained", tiny_model, "--output-dir", run, "--cpu",
+                    "--gpus", "1", "--max-steps", "1", "--batch-size", "2", "--resolution", "64",
+                    "--report-to", "none"]) == 2
     err = capsys.readouterr().err
     assert f"pid {os.getpid()} on {HOST}" in err and not (run / "run.json").exists()
     with pytest.raises(LockHeld), FolderLock(run, "first"):

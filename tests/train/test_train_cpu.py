@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from pathlib import Path
@@ -17,6 +16,7 @@ from scr_ft.train.checkpoint import list_checkpoints
 from scr_ft.train.config import TrainConfig
 from scr_ft.train.errors import TrainingDiverged
 from scr_ft.train.launch import run_train
+from tests.conftest import cli
 
 
 def tiny_cfg(manifest: Path, model: Path, out: Path, **kw) -> TrainConfig:
@@ -114,16 +114,9 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, tiny_model, man
     assert all(torch.isfinite(v).all() for v in weights.values())
 
 
-def _cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="scr-ft")
-    train_cli.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
-
-
 def test_nan_guard_exit_code(tmp_path, tiny_model, manifest, monkeypatch, capsys):
     monkeypatch.setattr(finetune, "denoising_loss", lambda *a, **k: torch.tensor(float("inf"), requires_grad=True))
-    rc = _cli(["train", "--data", str(manifest), "--pretrained", str(tiny_model), "--output-dir",
+    rc = cli(["train", "--data", str(manifest), "--pretrained", str(tiny_model), "--output-dir",
                str(tmp_path / "run"), "--cpu", "--max-steps", "2", "--batch-size", "4", "--resolution", "64",
                "--num-workers", "0", "--report-to", "none"])
     assert rc == train_cli.EXIT_DIVERGED
