@@ -80,6 +80,7 @@ def test_dataset_scope_marks_the_earliest_close_row(sample_root, tmp_path, refer
     assert 0 < src["total_duplicate_rows"] < duplicates
 
 
+@pytest.mark.slow
 def test_ray_gives_the_same_marks(sample_root, tmp_path, reference):
     pytest.importorskip("ray", reason="the Ray executor needs the ray extra: pip install 'scr-ft[ray]'")
     summary, marks, _ = reference

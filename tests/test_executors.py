@@ -25,6 +25,7 @@ def reference(sample_root, tmp_path_factory):
     return _shards(build_dataset(_recipe(sample_root, tmp), tmp / "m", workers=2, progress=False))
 
 
+@pytest.mark.slow
 def test_ray_executor_gives_the_local_shards(sample_root, tmp_path, reference):
     pytest.importorskip("ray", reason="the Ray executor needs the ray extra: pip install 'scr-ft[ray]'")
     summary = build_dataset(_recipe(sample_root, tmp_path), tmp_path / "m", workers=2, executor="ray",

@@ -15,6 +15,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 import gpu_check
 
 
+@pytest.mark.slow
 def test_dry_run_runs_every_part_on_cpu(tmp_path):
     env = {**os.environ, "PYTHON": sys.executable, "SCR_FT_WHEELS": "none", "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(["bash", str(ROOT / "bench" / "gpu_check.sh"), "--dry-run", "--workdir", str(tmp_path),

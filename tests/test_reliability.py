@@ -129,6 +129,7 @@ def test_build_killed_while_writing_build_json_is_resumable(sample_root, tmp_pat
 
 # --- 4. transient failures are retried by --resume ----------------------------------------------
 
+@pytest.mark.slow
 def test_resume_retries_a_timed_out_clip_a_bounded_number_of_times(sample_copy, tmp_path):
     traj = _hanging_traj(sample_copy)
     recipe = load_recipe(_bridge_recipe(sample_copy, tmp_path, clip_timeout_s=2.0))

@@ -6,11 +6,13 @@ One 256 px image: the paper's shapes must come out of the stock diffusers blocks
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from scr_ft.encoder import EncoderConfig, SCREncoder
 
 
+@pytest.mark.slow
 def test_sd15_shapes_at_256px():
     from diffusers import DDPMScheduler
 

@@ -81,6 +81,7 @@ def test_encoder_as_a_plain_module_in_a_policy(exported, frames):
         enc.unet.requires_grad_(False)
 
 
+@pytest.mark.slow
 def test_torch_compile(exported, frames):
     from scr_ft.encoder import SCREncoder
 

@@ -2,10 +2,13 @@
 
 import re
 
+import pytest
+
 from scr_ft.checksums import verify_checksums
 from tests.conftest import cli
 
 
+@pytest.mark.slow
 def test_export_probe_both_suites_put_both_tables_in_the_card(trained_run, mw_demos, tmp_path, monkeypatch):
     import shutil
 

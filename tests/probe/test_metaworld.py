@@ -98,6 +98,7 @@ def test_history_window_is_built_from_indices():
     assert sum(isinstance(m, torch.nn.ReLU) for m in policy.mlp) == 3
 
 
+@pytest.mark.slow
 def test_quick_probe_writes_its_files(tiny_model, mw_demos, tmp_path, capsys):
     import av
 

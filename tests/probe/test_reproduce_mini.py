@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from scr_ft.probe.reproduce import LABELS, MiniConfig, reproduce_mini
 
 
+@pytest.mark.slow
 def test_reproduce_mini_writes_table_chart_and_loss_curve(tmp_path):
     out = tmp_path / "mini"
     cfg = MiniConfig(train_demos_per_task=1, steps=4, batch_size=4, seeds=2,

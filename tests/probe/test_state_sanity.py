@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from scr_ft.probe.bc import rollout, train_bc
 from scr_ft.probe.demos import EVAL_SEED_BASE, DemoConfig, DemoSet, write_demos
@@ -10,6 +11,7 @@ from scr_ft.probe.env import KitchenEnv
 from scr_ft.probe.features import EncoderSpec, FeatureEncoder, demo_features
 
 
+@pytest.mark.slow
 def test_state_policy_beats_random(tmp_path):
     write_demos(tmp_path, DemoConfig(tasks=("light_on",), cameras=(), per_task=10), progress=False)
     enc = FeatureEncoder(EncoderSpec(kind="state"))

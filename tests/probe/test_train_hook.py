@@ -9,6 +9,7 @@ from scr_ft.errors import RecipeError
 from scr_ft.train.config import TrainConfig
 
 
+@pytest.mark.slow
 def test_probe_every_logs_the_proxy_at_checkpoints(tiny_model, light_demos, tmp_path):
     from scr_ft.train.launch import run_train
     from scr_ft.train.synthetic import write_synthetic_manifest

@@ -47,6 +47,7 @@ def runs(tmp_path_factory, tiny_model, make_manifest):
     return root, resumed
 
 
+@pytest.mark.slow
 def test_two_real_ddp_processes(runs):
     root, _ = runs
     derived = json.loads((root / "full" / "run.json").read_text())["derived"]
@@ -60,6 +61,7 @@ def test_two_real_ddp_processes(runs):
     assert state["world_size"] == 2 and state["samples_per_rank"] == 6 * 4
 
 
+@pytest.mark.slow
 def test_resume_is_bit_identical(runs):
     root, _ = runs
     full, split = _unet(root / "full" / "checkpoint-6"), _unet(root / "split" / "checkpoint-6")
@@ -78,6 +80,7 @@ def test_resume_is_bit_identical(runs):
     assert all(torch.equal(ema_full[k], ema_split[k]) for k in ema_full)  # the EMA resumes exactly too
 
 
+@pytest.mark.slow
 def test_checkpoint_unet_loads_with_diffusers(runs):
     from diffusers import UNet2DConditionModel
 
@@ -86,6 +89,7 @@ def test_checkpoint_unet_loads_with_diffusers(runs):
     assert unet.config.down_block_types[-1] == "DownBlock2D"
 
 
+@pytest.mark.slow
 def test_ddp_builds_the_cache_on_every_rank(runs):
     root, _ = runs
     (cache,) = (root / "m" / "latent_cache").iterdir()

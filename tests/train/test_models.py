@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 
 from scr_ft.models import SD15_UNET_CONFIG, sd15_unet_config
@@ -42,6 +43,7 @@ def test_tiny_pipeline_structure(tiny_model):
     assert unet(latent, torch.tensor([10]), encoder_hidden_states=states).sample.shape == latent.shape
 
 
+@pytest.mark.slow
 def test_real_sd15_unet_one_step_256px():
     """Full-size path: SD-1.5's U-Net config, random init, one optimizer step at 256 px, batch 1."""
     from diffusers import DDPMScheduler, UNet2DConditionModel

@@ -81,6 +81,7 @@ def runs(tmp_path_factory, tiny_model, make_manifest):
     return out, back, two_rank
 
 
+@pytest.mark.slow
 def test_two_nodes_form_one_ddp_job(runs):
     out, _, derived = runs
     assert derived["world_size"] == 2 and derived["grad_accum"] == 1  # 4 = 2 ranks x micro 2 x 1
@@ -95,6 +96,7 @@ def test_two_nodes_form_one_ddp_job(runs):
     assert _digest(ckpt) != _digest(out / "checkpoint-1")
 
 
+@pytest.mark.slow
 def test_resume_one_to_two_ranks(runs):
     out, _, derived = runs
     assert derived["resumed_from"]["world_size"] == 1 and derived["resumed_from"]["step"] == 1
@@ -111,6 +113,7 @@ def test_resume_one_to_two_ranks(runs):
     assert "re-seeded from (seed 0, rank 1, step 1)" in rank1
 
 
+@pytest.mark.slow
 def test_resume_two_to_one_rank(runs):
     _, back, _ = runs
     assert [s for s, _ in list_checkpoints(back)] == [1, 2, 3]

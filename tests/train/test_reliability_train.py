@@ -109,6 +109,7 @@ def _sweep(tmp_path, tiny_model, kill_at, prepare, act, check):
 
 # --- 2. checkpoint replace and prune are atomic ------------------------------------------------
 
+@pytest.mark.slow
 def test_kill_at_every_step_of_replacing_a_checkpoint_keeps_a_complete_one(tmp_path, tiny_model, kill_at):
     # a run resumed from checkpoint-6 saves step 9 again while the old checkpoint-9 exists
     def prepare(run):
@@ -128,6 +129,7 @@ def test_kill_at_every_step_of_replacing_a_checkpoint_keeps_a_complete_one(tmp_p
     assert kills >= 5  # every write, rename and delete of the save was a kill point
 
 
+@pytest.mark.slow
 def test_kill_at_every_step_of_pruning_never_counts_a_partial_checkpoint(tmp_path, tiny_model, kill_at):
     def prepare(run):
         _save(run, tiny_model, 3, seed=3, limit=2)
