@@ -7,6 +7,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -26,15 +27,21 @@ def unet_weights(folder: Path) -> dict[str, torch.Tensor]:
 
 
 def test_round_trip_pipeline_loads_and_denoises(exported, trained_run, tiny_model):
-    from diffusers import StableDiffusionPipeline
+    from diffusers import StableDiffusionPipeline, UNet2DConditionModel
 
     for part in ("model_index.json", "unet/config.json", "unet/diffusion_pytorch_model.safetensors", "vae",
                  "text_encoder", "tokenizer", "scheduler", "scr_encoder.json", "README.md", CHECKSUM_FILE):
         assert (exported / part).exists(), part
-    pipe = StableDiffusionPipeline.from_pretrained(exported)  # unchanged: no arguments needed
-    out = pipe("Robot hand open the microwave", num_inference_steps=1, height=64, width=64,
-               output_type="np", generator=torch.Generator().manual_seed(0))
-    assert out.images.shape == (1, 64, 64, 3) and torch.isfinite(torch.from_numpy(out.images)).all()
+    def generate(pipe) -> np.ndarray:
+        return pipe("Robot hand open the microwave", num_inference_steps=1, height=64, width=64,
+                    output_type="np", generator=torch.Generator().manual_seed(0)).images
+
+    image = generate(StableDiffusionPipeline.from_pretrained(exported))  # unchanged: no arguments needed
+    assert image.shape == (1, 64, 64, 3)
+    # the same image as the base pipeline with the checkpoint's U-Net put in by hand; not the base's image
+    trained = UNet2DConditionModel.from_pretrained(trained_run / "checkpoint-2", subfolder="unet")
+    np.testing.assert_array_equal(image, generate(StableDiffusionPipeline.from_pretrained(tiny_model, unet=trained)))
+    assert np.abs(image - generate(StableDiffusionPipeline.from_pretrained(tiny_model))).max() > 1e-3
     # the U-Net is the newest checkpoint's raw U-Net (not the EMA, not the base)
     got = unet_weights(exported / "unet")
     ckpt = unet_weights(trained_run / "checkpoint-2" / "unet")
@@ -54,7 +61,9 @@ def test_frozen_parts_are_byte_copies(exported, tiny_model):
 def test_dtype_flag_casts_only_the_unet(tmp_path, trained_run, tiny_model):
     out = tmp_path / "fp16"
     res = export_checkpoint(trained_run, out, dtype="fp16", ema=True, checkpoint=1)
-    assert res.step == 1 and res.unet_source == "unet_ema" and res.max_abs_diff_vs_fp32 > 0
+    assert res.step == 1 and res.unet_source == "unet_ema"
+    # the reload check's output drift: fp16 rounding (2^-11 relative) of outputs of order 1, not 0 and not more
+    assert 1e-5 < res.max_abs_diff_vs_fp32 < 1e-2, res.max_abs_diff_vs_fp32
     with safe_open(str(out / "unet" / "diffusion_pytorch_model.safetensors"), "pt") as f:
         assert {f.get_slice(k).get_dtype() for k in f.keys()} == {"F16"}  # noqa: SIM118
     ema = unet_weights(trained_run / "checkpoint-1" / "unet_ema")

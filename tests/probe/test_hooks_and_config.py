@@ -7,6 +7,7 @@ import math
 import pytest
 
 from scr_ft.probe import ProbeConfig, offline_action_error
+from scr_ft.probe.demos import DemoSet
 from scr_ft.probe.report import ProbeResult, RunRow, results_markdown
 
 
@@ -15,7 +16,9 @@ def test_offline_action_error_on_tiny_checkpoint(tiny_model, light_demos):
                                encoder_overrides={"resolution": 128})
     assert set(out["per_task"]) == {"light_on"} and out["camera"] == "left"
     assert math.isfinite(out["action_mse"]) and out["action_mse"] > 0
-    assert out["frames_encoded"] > 0
+    assert out["action_mse"] == out["per_task"]["light_on"]  # one task: its mean is itself
+    # every frame of the 2 episodes used is encoded once (the hook keeps no feature cache)
+    assert out["frames_encoded"] == sum(len(e.action) for e in DemoSet(light_demos).episodes("light_on", limit=2))
 
 
 def test_config_spec_and_validation():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from scr_ft.probe.reproduce import LABELS, MiniConfig, reproduce_mini
@@ -17,9 +18,17 @@ def test_reproduce_mini_writes_table_chart_and_loss_curve(tmp_path):
                                       "eval_episodes": 1, "parallel_envs": 1, "horizon": 3, "video_episodes": 0})
     doc = reproduce_mini(out, cfg, progress=False)
     assert list(doc["summary"]) == list(LABELS)
-    for v in doc["summary"].values():
-        assert 0.0 <= v["mean"] <= 1.0 and v["se"] >= 0.0
+    # the summary is the mean +- standard error over seeds of the probe's runs (one task, one camera here)
+    runs = json.loads((out / "probe" / "results.json").read_text())["runs"]
+    for label, v in doc["summary"].items():
+        per_seed = np.array([r["best_success"] for r in runs if r["encoder"] == label])
+        assert len(per_seed) == 2
+        assert v["mean"] == pytest.approx(per_seed.mean()) and v["se"] == pytest.approx(per_seed.std(ddof=1) / 2 ** 0.5)
     assert {"state-pixels", "trained-untrained", "pixels-blind"} <= set(doc["gaps"])
+    for name, gap in doc["gaps"].items():
+        a, b = (doc["summary"][k] for k in name.split("-"))
+        assert gap["diff"] == pytest.approx(a["mean"] - b["mean"]) and gap["se"] == pytest.approx(
+            (a["se"] ** 2 + b["se"] ** 2) ** 0.5)
     assert doc["loss"]["curve"] and doc["wall_seconds"] > 0
     saved = json.loads((out / "results.json").read_text())
     assert saved["summary"] == doc["summary"]

@@ -23,7 +23,7 @@ def test_probe_every_logs_the_proxy_at_checkpoints(tiny_model, light_demos, tmp_
     probes = [r for r in rows if "probe_action_mse" in r]
     assert [r["step"] for r in probes] == [2]  # only at multiples of probe_every
     assert math.isfinite(probes[0]["probe_action_mse"]) and probes[0]["probe_action_mse"] > 0
-    assert "probe_action_mse/light_on" in probes[0]
+    assert probes[0]["probe_action_mse"] == probes[0]["probe_action_mse/light_on"]  # one task: the mean is its value
     assert [r["step"] for r in rows if "loss" in r] == [1, 2]
 
 

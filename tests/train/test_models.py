@@ -63,6 +63,14 @@ def test_real_sd15_unet_one_step_256px():
     probe = unet.conv_in.weight.detach().clone()
     loss = denoising_loss(unet, sched, latents, text, torch.Generator().manual_seed(0))
     loss.backward()
-    assert torch.isfinite(loss) and unet.mid_block.attentions[0].proj_in.weight.grad is not None
+    assert torch.isfinite(loss)
+    # the gradient reaches every block (none detached or frozen) ...
+    for name in ("conv_in", "down_blocks.0", "down_blocks.3", "mid_block.attentions.0", "up_blocks.0", "up_blocks.3",
+                 "conv_out"):
+        grads = [p.grad for n, p in unet.named_parameters() if n.startswith(name + ".")]
+        assert grads and all(g is not None for g in grads) and any(g.abs().sum() > 0 for g in grads), name
+    grad = unet.conv_in.weight.grad.clone()
     opt.step()
+    # ... and the step is SGD's p - lr * grad
+    torch.testing.assert_close(unet.conv_in.weight.detach(), probe - 1e-4 * grad, rtol=0, atol=1e-7)
     assert not torch.equal(probe, unet.conv_in.weight)

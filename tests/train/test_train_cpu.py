@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 from pathlib import Path
@@ -123,9 +124,18 @@ def test_nan_guard_exit_code(tmp_path, tiny_model, manifest, monkeypatch, capsys
     assert "loss is inf at step 1" in capsys.readouterr().err
 
 
-def test_options_ema_min_snr_offset_bf16_checkpointing(tmp_path, tiny_model, manifest, run_recipe):
+def test_options_ema_min_snr_offset_bf16_checkpointing(tmp_path, tiny_model, manifest, run_recipe, monkeypatch):
     from diffusers import UNet2DConditionModel
 
+    seen = []
+    real = finetune.denoising_loss
+
+    def spy(*args, **kwargs):
+        given = inspect.signature(real).bind(*args, **kwargs).arguments
+        seen.append((given.get("snr_gamma"), given.get("noise_offset")))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(finetune, "denoising_loss", spy)
     cfg = tiny_cfg(manifest, tiny_model, tmp_path / "run", max_steps=2, ema=True, ema_decay=0.5,
                    snr_gamma=5.0, noise_offset=0.05, lr_scheduler="cosine", lr_warmup_steps=1,
                    mixed_precision="bf16", gradient_checkpointing=True, attention="eager",
@@ -134,7 +144,8 @@ def test_options_ema_min_snr_offset_bf16_checkpointing(tmp_path, tiny_model, man
     assert recipe.acc.mixed_precision == "bf16" and recipe.frozen.vae.dtype == torch.bfloat16
     assert all(p.dtype == torch.float32 for p in recipe.acc.unwrap_model(recipe.unet).parameters())  # fp32 master
     losses = [json.loads(line)["loss"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert all(map(math.isfinite, losses))
+    assert len(losses) == 2 and all(map(math.isfinite, losses))
+    assert seen == [(5.0, 0.05)] * 2  # the options reach the loss (whose values tests/train/test_objective.py checks)
     assert [s for s, _ in list_checkpoints(tmp_path / "run")] == [2]  # --checkpoints-total-limit 1
     ckpt = tmp_path / "run" / "checkpoint-2"
     ema = UNet2DConditionModel.from_pretrained(ckpt, subfolder="unet_ema")
