@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -54,8 +55,15 @@ def test_filters_that_pass_everything_change_nothing(sample_root, tmp_path):
     filtered = build_dataset(_recipe(sample_root, tmp_path, lax), tmp_path / "b", workers=0, progress=False)
     assert [s["sha256"] for s in plain["shards"]] == [s["sha256"] for s in filtered["shards"]]
     rows = _rows(tmp_path / "a")
-    assert all(r["phash"] is not None and r["laplacian_var"] > 0 and 0 < r["mean_luma"] < 255 for r in rows)
     assert all(r["duplicate_of"] is None for r in rows)
+    # the stored measures are those of the frame before JPEG: the decoded JPEG measures nearly the same
+    # (measured on the sample: luma within 0.06, Laplacian variance within 2.3 %, phash within 4 bits)
+    images = [r["image"] for r in Manifest(tmp_path / "a").rows(["image"])]
+    for row, jpeg in zip(rows, images, strict=True):
+        again = frame_quality(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR))
+        assert abs(again.mean_luma - row["mean_luma"]) < 0.5, row["sample_id"]
+        assert again.laplacian_var == pytest.approx(row["laplacian_var"], rel=0.1), row["sample_id"]
+        assert hamming(again.phash, row["phash"]) <= 6, row["sample_id"]
 
 
 def test_stored_scores_are_the_scores_of_the_stored_frame(sample_root, tmp_path):

@@ -32,6 +32,9 @@ def _bridge_recipe(root: Path, tmp: Path, name: str = "r.yaml", **top) -> Path:
     return write_recipe(tmp / name, data)
 
 
+BRIDGE_ROWS = 12  # the sample's Bridge trajectories, as the demo manifest holds them (tests/test_sources.py)
+
+
 def _dead_pid() -> int:
     proc = subprocess.Popen([sys.executable, "-c", "pass"])
     proc.wait()
@@ -88,7 +91,7 @@ def test_a_lock_left_by_a_killed_build_is_taken_over(sample_root, tmp_path):
     dead = _dead_pid()
     (out / ".scr-ft.lock").write_text(json.dumps({"pid": dead, "host": HOST, "command": "scr-ft build-dataset"}))
     summary = build_dataset(load_recipe(_bridge_recipe(sample_root, tmp_path)), out, workers=0, progress=False)
-    assert summary["total_rows"] > 0
+    assert summary["total_rows"] == BRIDGE_ROWS
     assert json.loads((out / ".scr-ft.lock").read_text())["pid"] == os.getpid()
 
 
@@ -124,7 +127,7 @@ def test_build_killed_while_writing_build_json_is_resumable(sample_root, tmp_pat
     torn.write_text('{"name": "bridge", "reci')  # what a kill -9 inside write_json_atomic leaves
     summary = build_dataset(load_recipe(_bridge_recipe(sample_root, tmp_path)), out, workers=0, resume=resume,
                             progress=False)
-    assert summary["total_rows"] > 0 and not torn.exists()
+    assert summary["total_rows"] == BRIDGE_ROWS and not torn.exists()
 
 
 # --- 4. transient failures are retried by --resume ----------------------------------------------
@@ -293,7 +296,8 @@ def test_epic_csv_with_a_utf8_bom_is_read(sample_copy, tmp_path):
     csv_path.write_bytes(b"\xef\xbb\xbf" + csv_path.read_bytes())  # as Excel saves it
     bom = build_dataset(load_recipe(_epic_recipe(sample_copy, tmp_path)), tmp_path / "bom", workers=0,
                         progress=False)
-    assert bom["total_rows"] == plain["total_rows"] > 0
+    assert bom["total_rows"] == plain["total_rows"] > 0  # the same rows, byte for byte
+    assert [s["sha256"] for s in bom["shards"]] == [s["sha256"] for s in plain["shards"]]
     assert [s["sha256"] for s in bom["shards"]] == [s["sha256"] for s in plain["shards"]]
 
 

@@ -34,8 +34,10 @@ def test_every_layout_yields_its_claimed_frames(demo_manifest):
         img = cv2.imdecode(np.frombuffer(row["image"], np.uint8), cv2.IMREAD_COLOR)
         assert img.shape == (256, 256, 3)
     assert {s: len(r) for s, r in by_source.items()} == {"epic_kitchens_100": 32, "ssv2": 16, "bridge_v2": 12}
+    fps = {"ssv2": 12.0, "bridge_v2": 5.0}  # the sample webm's rate; Bridge's raw release is 5 Hz
     for row in by_source["ssv2"] + by_source["bridge_v2"]:  # 0-based clip positions
-        assert row["frame_index"] == row["media_frame"] and row["timestamp_s"] > 0
+        assert row["frame_index"] == row["media_frame"] and row["frame_index"] > 0
+        assert row["timestamp_s"] == pytest.approx(row["frame_index"] / fps[row["source"]], abs=1e-6)
     tar_rows = [r for r in by_source["epic_kitchens_100"] if r["media_path"].endswith(".tar")]
     assert tar_rows and all(r["frame_index"] == r["media_frame"] for r in tar_rows)
     assert {r["media_path"] for r in by_source["epic_kitchens_100"]} == {

@@ -63,7 +63,7 @@ def test_dtype_flag_casts_only_the_unet(tmp_path, trained_run, tiny_model):
     res = export_checkpoint(trained_run, out, dtype="fp16", ema=True, checkpoint=1)
     assert res.step == 1 and res.unet_source == "unet_ema"
     # the reload check's output drift: fp16 rounding (2^-11 relative) of outputs of order 1, not 0 and not more
-    assert 1e-5 < res.max_abs_diff_vs_fp32 < 1e-2, res.max_abs_diff_vs_fp32
+    assert 1e-5 < res.max_abs_diff_vs_fp32 < 4e-3, res.max_abs_diff_vs_fp32  # measured 1.1e-3; bf16 gives 5.7e-3
     with safe_open(str(out / "unet" / "diffusion_pytorch_model.safetensors"), "pt") as f:
         assert {f.get_slice(k).get_dtype() for k in f.keys()} == {"F16"}  # noqa: SIM118
     ema = unet_weights(trained_run / "checkpoint-1" / "unet_ema")
