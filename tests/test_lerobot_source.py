@@ -149,6 +149,7 @@ def test_v30_without_lerobot_names_the_extra(tmp_path):
         _build(tmp_path, tmp_path / "ds")
 
 
+@pytest.mark.slow  # a build in lerobot's own environment, in a subprocess
 @pytest.mark.skipif(not LEROBOT_PYTHON.exists(),
                     reason=f"no lerobot environment at {LEROBOT_PYTHON}: bash scripts/setup_lerobot_env.sh (CI builds it)")
 def test_datasets_written_by_lerobot_build_in_its_environment(tmp_path):

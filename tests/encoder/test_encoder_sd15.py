@@ -25,18 +25,23 @@ def test_sd15_shapes_at_256px():
                      DDPMScheduler.from_config(pipe.scheduler.config), EncoderConfig())
     ran_up = []
     h = pipe.unet.up_blocks[0].register_forward_hook(lambda *a: ran_up.append(1))
-    seen = {}
     blocks = {"down_1": pipe.unet.down_blocks[1], "down_2": pipe.unet.down_blocks[2],
               "down_3": pipe.unet.down_blocks[3], "mid": pipe.unet.mid_block}
-    hooks = [b.register_forward_hook(lambda m, a, o, n=n: seen.__setitem__(
-        n, tuple((o[0] if isinstance(o, tuple) else o).shape[1:]))) for n, b in blocks.items()]
+    maps = {}
+    hooks = [b.register_forward_hook(lambda m, a, o, n=n: maps.__setitem__(n, o[0] if isinstance(o, tuple) else o))
+             for n, b in blocks.items()]
     frame = np.random.default_rng(0).integers(0, 256, (1, 240, 320, 3), dtype=np.uint8)
     try:
         out = enc(frame)
     finally:
         for x in [h, *hooks]:
             x.remove()
-    assert out.shape == (1, 4480, 8, 8) and torch.isfinite(out).all()
+    seen = {n: tuple(m.shape[1:]) for n, m in maps.items()}
+    assert out.shape == (1, 4480, 8, 8)
+    # the output is those maps, concatenated in U-Net order, the 4x4 ones resized bilinearly to 8x8
+    up = [torch.nn.functional.interpolate(maps[n].float(), size=(8, 8), mode="bilinear", align_corners=False)
+          for n in ("down_2", "down_3", "mid")]
+    torch.testing.assert_close(out, torch.cat([maps["down_1"].float(), *up], dim=1))
     assert enc.layer_channels == {"down_1": 640, "down_2": 1280, "down_3": 1280, "mid": 1280}
     # the paper's intermediate maps: 8x8x640, 4x4x1280, 4x4x1280, 4x4x1280 (102,400 numbers)
     assert seen == {"down_1": (640, 8, 8), "down_2": (1280, 4, 4), "down_3": (1280, 4, 4), "mid": (1280, 4, 4)}
