@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -64,4 +65,7 @@ def test_probe_for_export_returns_the_card_table(tiny_model, light_demos, tmp_pa
     result, table = probe_for_export(tiny_model, "franka-kitchen,quick", out=tmp_path / "p", demos_dir=str(light_demos),
                                      epochs=1, eval_every=1, eval_episodes=1, horizon=3, video_episodes=0)
     assert "| this model |" in table and "light_on" in table
-    assert (tmp_path / "p" / "results.json").is_file() and result.features_computed > 0
+    saved = json.loads((tmp_path / "p" / "results.json").read_text())
+    assert saved["features_computed"] == result.features_computed
+    # a fresh out folder: every frame of the quick protocol's demos (4 light_on episodes, one camera) encoded once
+    assert result.features_computed == sum(len(e.action) for e in DemoSet(light_demos).episodes("light_on"))

@@ -29,7 +29,10 @@ def test_reproduce_mini_writes_table_chart_and_loss_curve(tmp_path):
         a, b = (doc["summary"][k] for k in name.split("-"))
         assert gap["diff"] == pytest.approx(a["mean"] - b["mean"]) and gap["se"] == pytest.approx(
             (a["se"] ** 2 + b["se"] ** 2) ** 0.5)
-    assert doc["loss"]["curve"] and doc["wall_seconds"] > 0
+    assert [p["step"] for p in doc["loss"]["curve"]] == [1, 2, 3, 4] and doc["wall_seconds"] > 0  # steps=4
+    run_losses = [json.loads(line)["loss"] for line in (out / "run" / "metrics.jsonl").read_text().splitlines()
+                  if "loss" in json.loads(line)]
+    assert [p["loss"] for p in doc["loss"]["curve"]] == run_losses
     saved = json.loads((out / "results.json").read_text())
     assert saved["summary"] == doc["summary"]
     for name in ("results.png", "loss.png"):

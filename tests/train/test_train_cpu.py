@@ -7,6 +7,7 @@ import json
 import math
 from pathlib import Path
 
+import cv2
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -75,7 +76,8 @@ def test_loss_decreases_and_frozen_parts_unchanged(tmp_path, tiny_model, manifes
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == list(range(1, 21))
     assert {"loss", "lr", "images_per_s", "grad_norm"} <= set(rows[0])
-    assert (tmp_path / "run" / "loss.png").stat().st_size > 1000
+    chart = cv2.imread(str(tmp_path / "run" / "loss.png"))
+    assert min(chart.shape[:2]) > 100 and chart.std() > 5  # a drawn chart, not an empty canvas
 
 
 def test_grad_clipping_really_clips(tmp_path, tiny_model, manifest, run_recipe):
