@@ -93,7 +93,7 @@ def test_max_clips_is_a_stable_seeded_subset(sample_root, tmp_path):
     assert small["per_source"]["epic_kitchens_100"]["clips"] == 3
     recipe = load_recipe(write_recipe(tmp_path / "r.yaml", data), ["sources.0.max_clips=5"])
     build_dataset(recipe, tmp_path / "l", workers=0, progress=False)
-    clips = lambda p: {k.rsplit(":", 1)[0] for k in _rows(p) if k.startswith("epic")}  # noqa: E731
+    clips = lambda p: {k.rsplit(":", 1)[0] for k in _rows(p) if k.startswith("epic")}
     assert clips(tmp_path / "s") < clips(tmp_path / "l")
 
 
@@ -161,7 +161,7 @@ def test_killed_cli_build_resumes_to_the_same_manifest(sample_copy, tmp_path):
     assert len(list(out.glob("stats/*.json"))) == 7 and not (out / "manifest.json").exists()
     shutil.rmtree(traj)
     write_bridge_traj(traj, 12, "flip the pot")
-    assert subprocess.run(cmd + ["--resume"], capture_output=True).returncode == 0
+    assert subprocess.run(cmd + ["--resume"], check=False, capture_output=True).returncode == 0
     reference = build_dataset(load_recipe(recipe), tmp_path / "ref", workers=0, progress=False)
     assert [s["sha256"] for s in Manifest(out).summary["shards"]] == [s["sha256"] for s in reference["shards"]]
 

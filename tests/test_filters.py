@@ -2,10 +2,10 @@
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
-from scr_ft.cli import main
 from scr_ft.config import load_recipe
 from scr_ft.errors import RecipeError
 from scr_ft.manifest import Manifest
@@ -13,7 +13,7 @@ from scr_ft.media.quality import frame_quality, hamming
 from scr_ft.pipeline import build_dataset
 from scr_ft.sample_data import EPIC_SAMPLE
 from scr_ft.sampling import clip_rng, replacement_order, sample_positions, window_bounds
-from tests.conftest import demo_recipe_dict, write_recipe
+from tests.conftest import cli, demo_recipe_dict, write_recipe
 
 # On the sample clips: EPIC frames score 550-1270 (variance of the Laplacian), SS-v2 and Bridge 150-450.
 EPIC_BLUR = 800
@@ -55,8 +55,15 @@ def test_filters_that_pass_everything_change_nothing(sample_root, tmp_path):
     filtered = build_dataset(_recipe(sample_root, tmp_path, lax), tmp_path / "b", workers=0, progress=False)
     assert [s["sha256"] for s in plain["shards"]] == [s["sha256"] for s in filtered["shards"]]
     rows = _rows(tmp_path / "a")
-    assert all(r["phash"] is not None and r["laplacian_var"] > 0 and 0 < r["mean_luma"] < 255 for r in rows)
     assert all(r["duplicate_of"] is None for r in rows)
+    # the stored measures are those of the frame before JPEG: the decoded JPEG measures nearly the same
+    # (measured on the sample: luma within 0.06, Laplacian variance within 2.3 %, phash within 4 bits)
+    images = [r["image"] for r in Manifest(tmp_path / "a").rows(["image"])]
+    for row, jpeg in zip(rows, images, strict=True):
+        again = frame_quality(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR))
+        assert abs(again.mean_luma - row["mean_luma"]) < 0.5, row["sample_id"]
+        assert again.laplacian_var == pytest.approx(row["laplacian_var"], rel=0.1), row["sample_id"]
+        assert hamming(again.phash, row["phash"]) <= 6, row["sample_id"]
 
 
 def test_stored_scores_are_the_scores_of_the_stored_frame(sample_root, tmp_path):
@@ -134,7 +141,7 @@ def test_clip_without_a_passing_frame_is_skipped_with_the_filters_reason(sample_
     rejected = Manifest(tmp_path / "m").rejected()
     assert rejected.num_rows > 0 and set(rejected.column("reason").to_pylist()) == {"blur"}
     # inspect shows the counts and draws the rejected frames without decoding any video
-    assert main(["inspect", str(tmp_path / "m"), "--rejected", "--out", str(tmp_path / "insp")]) == 0
+    assert cli(["inspect", str(tmp_path / "m"), "--rejected", "--out", str(tmp_path / "insp")]) == 0
     out = capsys.readouterr().out
     assert "filters: rejected frames blur=" in out and "rejected frames (" in out
     import cv2

@@ -14,14 +14,13 @@ from pathlib import Path
 
 import pytest
 
-from scr_ft.cli import main as cli_main
 from scr_ft.config import load_recipe
 from scr_ft.lock import HOST, FolderLock, LockHeld, die_with_parent, remove_leftovers
 from scr_ft.manifest import Manifest
 from scr_ft.pipeline import BuildError, build_dataset
 from scr_ft.sample_data import EPIC_SAMPLE, epic_row, write_bridge_traj, write_epic_csv
 from scr_ft.sources import SourceError
-from tests.conftest import demo_recipe_dict, write_recipe
+from tests.conftest import cli, demo_recipe_dict, write_recipe
 
 REPO = Path(__file__).resolve().parents[1]
 TRAJS = ("toykitchen1", "2023-05-01_10-00-00", "raw", "traj_group0")
@@ -31,6 +30,9 @@ def _bridge_recipe(root: Path, tmp: Path, name: str = "r.yaml", **top) -> Path:
     data = {"name": "bridge", "seed": 0, "clips_per_shard": 2, **top,
             "sources": [{"kind": "bridge_v2", "media": str(root / "bridge" / "raw")}]}
     return write_recipe(tmp / name, data)
+
+
+BRIDGE_ROWS = 12  # the sample's Bridge trajectories, as the demo manifest holds them (tests/test_sources.py)
 
 
 def _dead_pid() -> int:
@@ -57,7 +59,7 @@ def _wait_for(predicate, timeout: float = 120.0) -> bool:
     return False
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess:
+def _cli_subprocess(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "scr_ft.cli", *args], capture_output=True, text=True, cwd=REPO,
                           check=False, timeout=180)
 
@@ -74,7 +76,7 @@ def test_second_build_into_a_busy_folder_exits_2_naming_the_holder(sample_copy, 
         assert _wait_for(lambda: (out / "build.json").is_file())
         other = _bridge_recipe(sample_copy, tmp_path, "other.yaml", seed=7)
         for extra in ([], ["--resume"], ["--overwrite"]):
-            second = _cli("build-dataset", str(other), "--out", str(out), "--quiet", *extra)
+            second = _cli_subprocess("build-dataset", str(other), "--out", str(out), "--quiet", *extra)
             assert second.returncode == 2, second.stderr
             assert f"pid {first.pid} on {HOST}" in second.stderr and "Traceback" not in second.stderr
         assert json.loads((out / "build.json").read_text())["seed"] == 0  # the first build's folder, untouched
@@ -89,7 +91,7 @@ def test_a_lock_left_by_a_killed_build_is_taken_over(sample_root, tmp_path):
     dead = _dead_pid()
     (out / ".scr-ft.lock").write_text(json.dumps({"pid": dead, "host": HOST, "command": "scr-ft build-dataset"}))
     summary = build_dataset(load_recipe(_bridge_recipe(sample_root, tmp_path)), out, workers=0, progress=False)
-    assert summary["total_rows"] > 0
+    assert summary["total_rows"] == BRIDGE_ROWS
     assert json.loads((out / ".scr-ft.lock").read_text())["pid"] == os.getpid()
 
 
@@ -125,11 +127,12 @@ def test_build_killed_while_writing_build_json_is_resumable(sample_root, tmp_pat
     torn.write_text('{"name": "bridge", "reci')  # what a kill -9 inside write_json_atomic leaves
     summary = build_dataset(load_recipe(_bridge_recipe(sample_root, tmp_path)), out, workers=0, resume=resume,
                             progress=False)
-    assert summary["total_rows"] > 0 and not torn.exists()
+    assert summary["total_rows"] == BRIDGE_ROWS and not torn.exists()
 
 
 # --- 4. transient failures are retried by --resume ----------------------------------------------
 
+@pytest.mark.slow
 def test_resume_retries_a_timed_out_clip_a_bounded_number_of_times(sample_copy, tmp_path):
     traj = _hanging_traj(sample_copy)
     recipe = load_recipe(_bridge_recipe(sample_copy, tmp_path, clip_timeout_s=2.0))
@@ -281,7 +284,7 @@ def test_header_only_epic_csv_fails_the_build(sample_copy, tmp_path):
     write_epic_csv(sample_copy / "EPIC_100_train.csv", [])
     with pytest.raises(SourceError, match="EPIC_100_train.csv: the CSV has a header and no annotation rows"):
         build_dataset(load_recipe(_epic_recipe(sample_copy, tmp_path)), tmp_path / "m", workers=0, progress=False)
-    assert cli_main(["build-dataset", str(_epic_recipe(sample_copy, tmp_path)), "--out", str(tmp_path / "m"),
+    assert cli(["build-dataset", str(_epic_recipe(sample_copy, tmp_path)), "--out", str(tmp_path / "m"),
                      "--quiet"]) == 2
 
 
@@ -293,7 +296,8 @@ def test_epic_csv_with_a_utf8_bom_is_read(sample_copy, tmp_path):
     csv_path.write_bytes(b"\xef\xbb\xbf" + csv_path.read_bytes())  # as Excel saves it
     bom = build_dataset(load_recipe(_epic_recipe(sample_copy, tmp_path)), tmp_path / "bom", workers=0,
                         progress=False)
-    assert bom["total_rows"] == plain["total_rows"] > 0
+    assert bom["total_rows"] == plain["total_rows"] > 0  # the same rows, byte for byte
+    assert [s["sha256"] for s in bom["shards"]] == [s["sha256"] for s in plain["shards"]]
     assert [s["sha256"] for s in bom["shards"]] == [s["sha256"] for s in plain["shards"]]
 
 
@@ -323,7 +327,7 @@ def test_a_build_whose_every_clip_fails_exits_nonzero(sample_copy, tmp_path):
     with pytest.raises(BuildError, match=r"all \d+ clips failed or were skipped"):
         build_dataset(load_recipe(recipe), tmp_path / "m", workers=0, progress=False)
     assert Manifest(tmp_path / "m").errors().num_rows > 0  # the reasons are kept for inspect
-    assert cli_main(["build-dataset", str(recipe), "--out", str(tmp_path / "m2"), "--quiet"]) == 2
+    assert cli(["build-dataset", str(recipe), "--out", str(tmp_path / "m2"), "--quiet"]) == 2
 
 
 # --- 8. clean errors ------------------------------------------------------------------------------
@@ -339,7 +343,7 @@ def test_inspect_of_a_shard_with_another_schema_is_a_clean_error(sample_root, tm
     # rewritten by another tool (polars writes large_string): concatenating the shards fails in pyarrow
     pq.write_table(table.set_column(table.schema.get_field_index("caption"), "caption",
                                     table.column("caption").cast(pa.large_string())), last)
-    assert cli_main(["inspect", str(out)]) == 2
+    assert cli(["inspect", str(out)]) == 2
     err = capsys.readouterr().err
     assert last.name in err and "schema differs" in err and "caption: large_string" in err
 

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
 
 from scr_ft.probe import ProbeConfig, offline_action_error
+from scr_ft.probe.demos import DemoSet
 from scr_ft.probe.report import ProbeResult, RunRow, results_markdown
 
 
@@ -15,7 +17,9 @@ def test_offline_action_error_on_tiny_checkpoint(tiny_model, light_demos):
                                encoder_overrides={"resolution": 128})
     assert set(out["per_task"]) == {"light_on"} and out["camera"] == "left"
     assert math.isfinite(out["action_mse"]) and out["action_mse"] > 0
-    assert out["frames_encoded"] > 0
+    assert out["action_mse"] == out["per_task"]["light_on"]  # one task: its mean is itself
+    # every frame of the 2 episodes used is encoded once (the hook keeps no feature cache)
+    assert out["frames_encoded"] == sum(len(e.action) for e in DemoSet(light_demos).episodes("light_on", limit=2))
 
 
 def test_config_spec_and_validation():
@@ -49,14 +53,9 @@ def test_markdown_mean_and_standard_error():
 
 
 def test_cli_reports_a_bad_option_without_traceback(tmp_path, capsys):
-    import argparse
+    from tests.conftest import cli
 
-    from scr_ft.probe.cli import register
-
-    parser = argparse.ArgumentParser()
-    register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["probe", "--encoder", "state", "--quick", "--tasks", "fly", "--out", str(tmp_path)])
-    assert args.func(args) == 2
+    assert cli(["probe", "--encoder", "state", "--quick", "--tasks", "fly", "--out", tmp_path]) == 2
     assert "tasks: 'fly' unknown" in capsys.readouterr().err
 
 
@@ -66,4 +65,7 @@ def test_probe_for_export_returns_the_card_table(tiny_model, light_demos, tmp_pa
     result, table = probe_for_export(tiny_model, "franka-kitchen,quick", out=tmp_path / "p", demos_dir=str(light_demos),
                                      epochs=1, eval_every=1, eval_episodes=1, horizon=3, video_episodes=0)
     assert "| this model |" in table and "light_on" in table
-    assert (tmp_path / "p" / "results.json").is_file() and result.features_computed > 0
+    saved = json.loads((tmp_path / "p" / "results.json").read_text())
+    assert saved["features_computed"] == result.features_computed
+    # a fresh out folder: every frame of the quick protocol's demos (4 light_on episodes, one camera) encoded once
+    assert result.features_computed == sum(len(e.action) for e in DemoSet(light_demos).episodes("light_on"))

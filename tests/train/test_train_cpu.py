@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import argparse
+import inspect
 import json
 import math
 from pathlib import Path
 
+import cv2
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -17,6 +18,7 @@ from scr_ft.train.checkpoint import list_checkpoints
 from scr_ft.train.config import TrainConfig
 from scr_ft.train.errors import TrainingDiverged
 from scr_ft.train.launch import run_train
+from tests.conftest import cli
 
 
 def tiny_cfg(manifest: Path, model: Path, out: Path, **kw) -> TrainConfig:
@@ -74,7 +76,8 @@ def test_loss_decreases_and_frozen_parts_unchanged(tmp_path, tiny_model, manifes
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == list(range(1, 21))
     assert {"loss", "lr", "images_per_s", "grad_norm"} <= set(rows[0])
-    assert (tmp_path / "run" / "loss.png").stat().st_size > 1000
+    chart = cv2.imread(str(tmp_path / "run" / "loss.png"))
+    assert min(chart.shape[:2]) > 100 and chart.std() > 5  # a drawn chart, not an empty canvas
 
 
 def test_grad_clipping_really_clips(tmp_path, tiny_model, manifest, run_recipe):
@@ -114,25 +117,27 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, tiny_model, man
     assert all(torch.isfinite(v).all() for v in weights.values())
 
 
-def _cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="scr-ft")
-    train_cli.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
-
-
 def test_nan_guard_exit_code(tmp_path, tiny_model, manifest, monkeypatch, capsys):
     monkeypatch.setattr(finetune, "denoising_loss", lambda *a, **k: torch.tensor(float("inf"), requires_grad=True))
-    rc = _cli(["train", "--data", str(manifest), "--pretrained", str(tiny_model), "--output-dir",
+    rc = cli(["train", "--data", str(manifest), "--pretrained", str(tiny_model), "--output-dir",
                str(tmp_path / "run"), "--cpu", "--max-steps", "2", "--batch-size", "4", "--resolution", "64",
                "--num-workers", "0", "--report-to", "none"])
     assert rc == train_cli.EXIT_DIVERGED
     assert "loss is inf at step 1" in capsys.readouterr().err
 
 
-def test_options_ema_min_snr_offset_bf16_checkpointing(tmp_path, tiny_model, manifest, run_recipe):
+def test_options_ema_min_snr_offset_bf16_checkpointing(tmp_path, tiny_model, manifest, run_recipe, monkeypatch):
     from diffusers import UNet2DConditionModel
 
+    seen = []
+    real = finetune.denoising_loss
+
+    def spy(*args, **kwargs):
+        given = inspect.signature(real).bind(*args, **kwargs).arguments
+        seen.append((given.get("snr_gamma"), given.get("noise_offset")))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(finetune, "denoising_loss", spy)
     cfg = tiny_cfg(manifest, tiny_model, tmp_path / "run", max_steps=2, ema=True, ema_decay=0.5,
                    snr_gamma=5.0, noise_offset=0.05, lr_scheduler="cosine", lr_warmup_steps=1,
                    mixed_precision="bf16", gradient_checkpointing=True, attention="eager",
@@ -141,7 +146,8 @@ def test_options_ema_min_snr_offset_bf16_checkpointing(tmp_path, tiny_model, man
     assert recipe.acc.mixed_precision == "bf16" and recipe.frozen.vae.dtype == torch.bfloat16
     assert all(p.dtype == torch.float32 for p in recipe.acc.unwrap_model(recipe.unet).parameters())  # fp32 master
     losses = [json.loads(line)["loss"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert all(map(math.isfinite, losses))
+    assert len(losses) == 2 and all(map(math.isfinite, losses))
+    assert seen == [(5.0, 0.05)] * 2  # the options reach the loss (whose values tests/train/test_objective.py checks)
     assert [s for s, _ in list_checkpoints(tmp_path / "run")] == [2]  # --checkpoints-total-limit 1
     ckpt = tmp_path / "run" / "checkpoint-2"
     ema = UNet2DConditionModel.from_pretrained(ckpt, subfolder="unet_ema")
