@@ -98,7 +98,7 @@ def main() -> None:
     for name, dim in (("p", suite.proprio_dim), ("a", suite.action_dim)):
         setattr(policy, f"{name}_mean", torch.zeros(dim))
         setattr(policy, f"{name}_std", torch.ones(dim))
-    opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate)
     prop, target = torch.randn(n, suite.proprio_dim), torch.randn(n, suite.action_dim)
     t0 = time.perf_counter()
     for k in range(args.bc_steps):

@@ -5,17 +5,20 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import warnings
 from pathlib import Path
 
 from . import __version__
+from .errors import EXIT_BAD_INPUT, fail, run_command
 
 DEMO_RECIPE = str(Path(__file__).with_name("recipes") / "demo.yaml")  # data_recipes/demo.yaml links here
 
 
 def _add_recipe_args(p: argparse.ArgumentParser) -> None:
+    from .config.parse import add_overrides_arg
+
     p.add_argument("recipe", help="recipe YAML (see data_recipes/)")
-    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
-                   help="edit the recipe, e.g. seed=3 sources.0.max_clips=100 (value parsed as YAML)")
+    add_overrides_arg(p, "recipe", "seed=3 sources.0.max_clips=100")
 
 
 def cmd_build_dataset(args: argparse.Namespace) -> int:
@@ -36,8 +39,7 @@ def cmd_build_dataset(args: argparse.Namespace) -> int:
 
 def _bad_usage(message: str) -> None:
     """Bad input exits 2, like every other input error (SystemExit with a message would exit 1)."""
-    print(f"error: {message}", file=sys.stderr)
-    raise SystemExit(2)
+    raise SystemExit(fail(message))
 
 
 def _job_slice(args: argparse.Namespace) -> tuple[int | None, int | None]:
@@ -71,7 +73,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     report = inspect_manifest(args.manifest, out_dir=args.out, samples=args.samples, seed=args.seed,
                               verify=args.verify, rejected=args.rejected)
     print(report.text)
-    return 1 if report.problems else 0
+    return EXIT_BAD_INPUT if report.problems else 0  # a damaged manifest is bad input, as everywhere
 
 
 def cmd_make_sample_data(args: argparse.Namespace) -> int:
@@ -92,9 +94,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     recipe_path = Path(args.recipe)
     if not recipe_path.is_file():
-        print(f"error: {recipe_path} not found: pass an existing --recipe",
-              file=sys.stderr)
-        return 2
+        return fail(f"{recipe_path} not found: pass an existing --recipe")
     out = Path(args.out)
     stages = 3 if args.data_only else 6
     print(f"[1/{stages}] sample data -> {out / 'sample_data'}")
@@ -130,8 +130,9 @@ def _demo_model_stages(out: Path, steps: int) -> int:
     cfg = TrainConfig(data=str(out / "manifest"), output_dir=str(out / "run"), pretrained=str(out / "tiny_model"),
                       cpu=True, max_steps=steps, batch_size=8, checkpoint_every=steps, num_workers=0,
                       report_to="none", shuffle_buffer=64)  # latents are cached by default
-    if run_train(cfg) != 0:
-        return 1
+    code = run_train(cfg)
+    if code != 0:
+        return code
     print(f"[6/6] export -> {out / 'export'}, then SCREncoder on manifest images")
     result = export_checkpoint(out / "run", out / "export", overwrite=True)
     print(f"exported checkpoint-{result.step} ({result.dtype}) to {result.out_dir}; the base's frozen parts "
@@ -220,22 +221,15 @@ def _quiet_third_party() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .errors import ManifestError, RecipeError
-    from .lock import LockHeld
-    from .pipeline.build import BuildError
-    from .sources import SourceError
+    from .config.parse import parse_args
 
-    args = build_parser().parse_args(argv)
+    args = parse_args(build_parser(), argv)
     if not args.verbose:
         _quiet_third_party()
+        # a deprecated key or flag is one line ("warning: ... write learning_rate"), not a source excerpt
+        warnings.formatwarning = lambda message, category, *_, **__: f"warning: {message}\n"
     try:
-        return args.func(args)
-    except (RecipeError, ManifestError, BuildError, SourceError, LockHeld) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except ImportError as e:  # an optional extra is missing: the message names it
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return run_command(args.func, args)
     except KeyboardInterrupt:
         print("interrupted: complete shards are kept; rerun with --resume", file=sys.stderr)
         return 130

@@ -32,6 +32,8 @@ HOST = socket.gethostname()
 class LockHeld(RuntimeError):
     """Another live process writes this folder."""
 
+    exit_code = 2  # bad input (scr_ft.errors.EXIT_BAD_INPUT)
+
 
 def pid_alive(pid: int) -> bool:
     try:

@@ -40,7 +40,7 @@ def test_build_then_inspect_verify_detects_a_changed_shard(tmp_path, sample_root
     assert "every shard matches" in capsys.readouterr().out
     shard = tmp_path / "m" / "shards" / "shard-00002.parquet"
     shard.write_bytes(shard.read_bytes()[:-1] + b"\0")
-    assert main(["inspect", str(tmp_path / "m"), "--verify"]) == 1
+    assert main(["inspect", str(tmp_path / "m"), "--verify"]) == 2  # a damaged manifest is bad input
     assert "shard-00002.parquet: sha256 differs" in capsys.readouterr().out
     assert main(["build-dataset", str(path), "--out", str(tmp_path / "m")]) == 2  # refuses to clobber
 

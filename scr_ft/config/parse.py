@@ -1,20 +1,52 @@
-"""Typed configs from YAML: dataclass fields, checked with messages that name the key and file.
+"""Typed configs from YAML/JSON: dataclass fields, checked with messages that name the key and file.
 
-`from_dict` builds a dataclass from plain data and collects every problem before raising, so a user
-fixes a recipe in one pass. `apply_overrides` applies `a.b=value` / `sources.0.max_clips=10` edits.
+One mechanism serves every config (`DataRecipe`, `TrainConfig`, `EncoderConfig`, `ProbeConfig`):
+`config_field` declares a field with its help text, `parse_config` builds the dataclass from plain data
+and raises one `ConfigError` listing every problem (so a user fixes a file in one pass),
+`load_config_file` reads YAML or JSON, `config_to_dict`/`save_config` write what `parse_config`
+reads back, and `apply_overrides` applies `a.b=value` / `sources.0.max_clips=10` edits.
+
+Why our own ~200 lines rather than draccus (lerobot's), dacite or pydantic: none of them is a
+dependency of the base install (the data stage needs only numpy/pyarrow/yaml/opencv); dacite stops at
+the first bad field, while a recipe should list every problem at once, each with file and key; PyYAML
+reads `1e-4` as a string (YAML 1.1), which we accept as a float; and the configs stay plain
+dataclasses that run.json and scr_encoder.json serialise with `dataclasses.asdict`.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import json
 import re
 import types
 import typing
+import warnings
+from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 
 import yaml
 
+from ..errors import ConfigError
+
 _YAML11_FLOAT = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")
+_OVERRIDE = re.compile(r"^[A-Za-z_][\w.]*=")  # a.b=value, sources.0.max_clips=5
+
+
+def config_field(default: Any = dataclasses.MISSING, help: str = "", **metadata: Any) -> Any:
+    """A dataclass field whose `help` is its documentation and its `--help` text.
+
+    List, tuple and dict defaults are copied per instance (a `default_factory`).
+    """
+    meta = {"help": help, **metadata}
+    if isinstance(default, (list, dict)):
+        return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def field_help(cls: type) -> dict[str, str]:
+    """{field name: help text} of a config dataclass."""
+    return {f.name: f.metadata.get("help", "") for f in dataclasses.fields(cls)}
 
 
 def _type_name(tp: Any) -> str:
@@ -23,17 +55,17 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
-def _convert(value: Any, tp: Any, key: str, problems: list[str]) -> Any:
+def _convert(value: Any, tp: Any, key: str, problems: list[str], source: str) -> Any:
     origin = get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in get_args(tp) if a is not type(None)]
         if value is None:
             return None
         if len(args) == 1:
-            return _convert(value, args[0], key, problems)
+            return _convert(value, args[0], key, problems, source)
         for arg in args:  # e.g. str | list[str]: first that fits without problems
             trial: list[str] = []
-            out = _convert(value, arg, key, trial)
+            out = _convert(value, arg, key, trial, source)
             if not trial:
                 return out
         problems.append(f"{key}: expected {' or '.join(_type_name(a) for a in args)}, got {value!r}")
@@ -42,19 +74,21 @@ def _convert(value: Any, tp: Any, key: str, problems: list[str]) -> Any:
         if value not in get_args(tp):
             problems.append(f"{key}: must be one of {_type_name(tp)}, got {value!r}")
         return value
-    if origin is list:
-        if not isinstance(value, list):
+    if origin in (list, tuple):
+        # JSON and YAML have lists only: a tuple field reads one back (scr_encoder.json's layers)
+        if not isinstance(value, (list, tuple)):
             problems.append(f"{key}: expected a list, got {type(value).__name__}")
-            return []
-        (item_tp,) = get_args(tp)
-        return [_convert(v, item_tp, f"{key}[{i}]", problems) for i, v in enumerate(value)]
+            return origin()
+        item_tp = get_args(tp)[0] if get_args(tp) else Any
+        items = [_convert(v, item_tp, f"{key}[{i}]", problems, source) for i, v in enumerate(value)]
+        return origin(items)
     if origin is dict:
         if not isinstance(value, dict):
             problems.append(f"{key}: expected a mapping, got {type(value).__name__}")
             return {}
         return dict(value)
     if dataclasses.is_dataclass(tp):
-        return from_dict(tp, value, key, problems)
+        return from_dict(tp, value, key, problems, source=source)
     if tp is bool:
         if not isinstance(value, bool):
             problems.append(f"{key}: expected true/false, got {value!r}")
@@ -77,12 +111,17 @@ def _convert(value: Any, tp: Any, key: str, problems: list[str]) -> Any:
     return value
 
 
-def from_dict(cls: type, data: Any, prefix: str, problems: list[str]) -> Any:
-    """Build dataclass `cls` from `data`; unknown, missing or mistyped keys go to `problems`."""
+def from_dict(cls: type, data: Any, prefix: str, problems: list[str], source: str = "") -> Any:
+    """Build dataclass `cls` from `data`; unknown, missing or mistyped keys go to `problems`.
+
+    A class may list old spellings of its keys in `renamed_keys` ({old: new}): they still load,
+    with a FutureWarning that names the file and the new key.
+    """
     where = f"{prefix}: " if prefix else ""
     if not isinstance(data, dict):
         problems.append(f"{where}expected a mapping, got {type(data).__name__}")
         return None
+    data = upgrade_renamed_keys(cls, data, prefix, problems, source)
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     for key in data:
@@ -91,7 +130,7 @@ def from_dict(cls: type, data: Any, prefix: str, problems: list[str]) -> Any:
     kwargs = {}
     for name, f in fields.items():
         if name in data:
-            kwargs[name] = _convert(data[name], hints[name], _join(prefix, name), problems)
+            kwargs[name] = _convert(data[name], hints[name], _join(prefix, name), problems, source)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             problems.append(f"{_join(prefix, name)}: required key is missing")
     try:
@@ -100,8 +139,103 @@ def from_dict(cls: type, data: Any, prefix: str, problems: list[str]) -> Any:
         return None  # missing required fields: already reported
 
 
+def upgrade_renamed_keys(cls: type, data: dict, prefix: str, problems: list[str], source: str) -> dict:
+    """`data` with the old spellings in `cls.renamed_keys` replaced by the new (a FutureWarning each);
+    both spellings of one key given is a problem. Apply it to a user's layer before merging defaults."""
+    renamed: dict[str, str] = getattr(cls, "renamed_keys", {})
+    if not any(old in data for old in renamed):
+        return data
+    data = dict(data)
+    for old, new in renamed.items():
+        if old not in data:
+            continue
+        value = data.pop(old)
+        if new in data:
+            problems.append(f"{_join(prefix, old)}: give {new} only ({old} is its old name)")
+            continue
+        data[new] = value
+        warnings.warn(f"{source or cls.__name__}: {_join(prefix, old)} is deprecated, write {_join(prefix, new)}",
+                      FutureWarning, stacklevel=4)
+    return data
+
+
 def _join(prefix: str, key: str) -> str:
     return f"{prefix}.{key}" if prefix else key
+
+
+def parse_config(cls: type, data: Any, source: str) -> Any:
+    """`cls` built from plain data (a YAML/JSON mapping), typed field by field.
+
+    Raises:
+        ConfigError: every unknown, missing or mistyped key, each named, with `source` (the file).
+    """
+    problems: list[str] = []
+    cfg = from_dict(cls, data, "", problems, source=source)
+    if problems:
+        raise ConfigError(source, problems)
+    return cfg
+
+
+def load_config_file(path: str | Path) -> dict[str, Any]:
+    """The mapping a YAML (safe_load) or JSON config file holds.
+
+    Raises:
+        ConfigError: missing file, unparsable text, or a top level that is not a mapping.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(str(path), ["file not found"])
+    text = path.read_text()
+    try:
+        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    except (yaml.YAMLError, json.JSONDecodeError) as e:
+        raise ConfigError(str(path), [f"not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {e}"]) from e
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(str(path), [f"top level must be a mapping of fields, got {type(data).__name__}"])
+    return data
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain JSON/YAML data of a config dataclass (tuples become lists); `parse_config` reads it back."""
+    def plain(v: Any) -> Any:
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return plain(dataclasses.asdict(cfg))
+
+
+def save_config(cfg: Any, path: str | Path) -> Path:
+    """Write `cfg` as indented JSON (what `load_config_file` + `parse_config` read back)."""
+    path = Path(path)
+    path.write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
+    return path
+
+
+def with_overrides(data: Any, overrides: list[str] | None, source: str,
+                   error: type[ConfigError] = ConfigError) -> Any:
+    """`data` after `apply_overrides` (a non-mapping `data` is replaced when there are overrides).
+
+    Raises:
+        ConfigError: (or `error`) a malformed override, named with `source`.
+    """
+    if not overrides:
+        return data
+    try:
+        return apply_overrides(data if isinstance(data, dict) else {}, list(overrides))
+    except ValueError as e:
+        raise error(source, [str(e)]) from e
+
+
+def split_overrides(extra: list[str]) -> tuple[list[str], list[str]]:
+    """Split command-line leftovers into `key=value` overrides and everything else (unknown options)."""
+    overrides = [a for a in extra if _OVERRIDE.match(a)]
+    return overrides, [a for a in extra if not _OVERRIDE.match(a)]
+
 
 
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
@@ -128,3 +262,25 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
                     node[part] = {}
                 node = node[part]
     return data
+
+
+def add_overrides_arg(p: argparse.ArgumentParser, what: str, example: str) -> None:
+    """`KEY=VALUE ...`: the one override syntax of every command that reads a config, accepted anywhere
+    on the line (`parse_args` collects the ones after options)."""
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                   help=f"edit the {what}, e.g. {example} (value parsed as YAML; anywhere on the line; an "
+                        "unknown key is an error)")
+
+
+def parse_args(parser: argparse.ArgumentParser, argv: list[str] | None = None) -> argparse.Namespace:
+    """`parser.parse_args`, with `KEY=VALUE` words after options added to the command's overrides
+    (argparse alone takes them only right after the positional arguments)."""
+    args, extra = parser.parse_known_args(argv)
+    overrides, unknown = split_overrides(extra)
+    if unknown:
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    if overrides:
+        if not hasattr(args, "overrides"):
+            parser.error(f"{' '.join(overrides)}: this command reads no config, so takes no KEY=VALUE overrides")
+        args.overrides = [*args.overrides, *overrides]
+    return args

@@ -14,7 +14,7 @@ from typing import Any, ClassVar, Literal
 import yaml
 
 from ..errors import RecipeError
-from .parse import apply_overrides, from_dict
+from .parse import from_dict, with_overrides
 
 
 @dataclass(kw_only=True)
@@ -325,10 +325,6 @@ def load_recipe(path: str | os.PathLike, overrides: list[str] | None = None, che
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as e:
         raise RecipeError(str(path), [f"not valid YAML: {e}"]) from e
-    if overrides:
-        try:
-            data = apply_overrides(data if isinstance(data, dict) else {}, overrides)
-        except ValueError as e:
-            raise RecipeError(str(path), [str(e)]) from e
+    data = with_overrides(data, overrides, str(path), error=RecipeError)
     # relative to the recipe as named, not to a symlink's target (data_recipes/demo.yaml links into the package)
     return parse_recipe(data, str(path), Path(os.path.abspath(path)).parent, check_paths=check_paths)

@@ -7,11 +7,14 @@ SD-1.5 at 256 px `down_1` is 8x8x640 and `down_2`, `down_3`, `mid` are 4x4x1280)
 
 from __future__ import annotations
 
-import dataclasses
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from ..config.parse import config_field as _f
+from ..config.parse import config_to_dict, from_dict, load_config_file, parse_config, save_config
+from ..errors import ConfigError
 
 CONFIG_FILE = "scr_encoder.json"
 CONFIG_VERSION = 1
@@ -19,12 +22,6 @@ LAYER_ORDER = ("down_0", "down_1", "down_2", "down_3", "mid", "up_0", "up_1", "u
 PAPER_LAYERS = ("down_1", "down_2", "down_3", "mid")
 LATENT_POLICIES = ("mean", "sample")
 NOISE_POLICIES = ("fixed", "random")
-
-
-def _f(default: Any, help: str) -> Any:
-    if isinstance(default, (list, tuple, dict)):
-        return field(default_factory=lambda: type(default)(default), metadata={"help": help})
-    return field(default=default, metadata={"help": help})
 
 
 @dataclass
@@ -45,7 +42,11 @@ class EncoderConfig:
         self.layers = tuple(self.layers)
 
     def validate(self) -> None:
-        """Raises: ValueError naming every bad field and how to fix it."""
+        """Collect every problem and raise once; changes nothing.
+
+        Raises:
+            ConfigError: (a ValueError) naming every bad field and how to fix it.
+        """
         p = []
         bad = [x for x in self.layers if x not in LAYER_ORDER]
         if bad or not self.layers:
@@ -65,25 +66,37 @@ class EncoderConfig:
         if self.compression_dim < 1:
             p.append(f"compression_dim: must be >= 1, got {self.compression_dim}")
         if p:
-            raise ValueError("encoder config: " + "; ".join(p))
+            raise ConfigError("encoder config", p)
 
     def ordered_layers(self) -> tuple[str, ...]:
         """The selected layers in the order the U-Net computes them (the concatenation order)."""
         return tuple(x for x in LAYER_ORDER if x in self.layers)
 
     def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["layers"] = list(self.layers)
-        return d
+        """Plain JSON data (layers as a list); `from_dict` reads it back."""
+        return config_to_dict(self)
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> EncoderConfig:
-        """Raises: ValueError on an unknown key."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"encoder config: unknown key(s) {unknown} (valid: {', '.join(sorted(known))})")
-        return cls(**values)
+    def from_dict(cls, values: dict[str, Any], source: str = "encoder config") -> EncoderConfig:
+        """Typed from plain data (scr_encoder.json's `config` or a preset, plus overrides).
+
+        Raises:
+            ConfigError: (a ValueError) every unknown or mistyped key, each named with `source`.
+        """
+        return parse_config(cls, values, source)
+
+    def save(self, path: str | Path) -> Path:
+        """This config alone as a JSON file (`load` reads it; scr_encoder.json holds presets too)."""
+        return save_config(self, path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> EncoderConfig:
+        """A YAML or JSON file of EncoderConfig fields.
+
+        Raises:
+            ConfigError: missing file, bad syntax, unknown or mistyped keys, each named with the file.
+        """
+        return cls.from_dict(load_config_file(path), source=str(path))
 
 
 # The paper's Table "Hyperparameters". Every benchmark uses mid + down[1-3]; prompt "Yes" rows
@@ -102,10 +115,10 @@ DEFAULT_PRESET = "franka_kitchen"
 
 
 def preset_config(name: str, **overrides: Any) -> EncoderConfig:
-    """Raises: ValueError for an unknown preset name."""
+    """Raises: ValueError for an unknown preset name; ConfigError (a ValueError) for bad overrides."""
     if name not in PRESETS:
         raise ValueError(f"preset {name!r} unknown; choose from {', '.join(PRESETS)}")
-    cfg = EncoderConfig.from_dict({**PRESETS[name], **overrides})
+    cfg = EncoderConfig.from_dict({**PRESETS[name], **overrides}, source=f"encoder preset {name}")
     cfg.validate()
     return cfg
 
@@ -127,15 +140,29 @@ def write_encoder_file(out_dir: str | Path, default_preset: str = DEFAULT_PRESET
 def read_encoder_file(folder: str | Path | None) -> dict[str, Any] | None:
     """The parsed `scr_encoder.json` of a folder, or None when it has none (or folder is None).
 
+    Its default config and every preset are checked as EncoderConfig fields, all at once.
+
     Raises:
-        ValueError: a format version this scr-ft does not read.
+        ConfigError: (a ValueError) unreadable JSON, a format version this scr-ft does not read, or
+            bad keys in `config` / `presets.NAME`, each named with the file.
     """
     if folder is None:
         return None
     path = Path(folder) / CONFIG_FILE
     if not path.is_file():
         return None
-    doc = json.loads(path.read_text())
+    doc = load_config_file(path)
     if doc.get("format_version") != CONFIG_VERSION:
-        raise ValueError(f"{path}: format_version {doc.get('format_version')!r}, this scr-ft reads {CONFIG_VERSION}")
+        found = doc.get("format_version")
+        raise ConfigError(str(path), [f"format_version: {found!r}, this scr-ft reads {CONFIG_VERSION}"])
+    problems: list[str] = []
+    from_dict(EncoderConfig, doc.get("config"), "config", problems, source=str(path))
+    presets = doc.get("presets", {})
+    if not isinstance(presets, dict):
+        problems.append(f"presets: expected a mapping of preset name to config, got {type(presets).__name__}")
+        presets = {}
+    for name, values in presets.items():
+        from_dict(EncoderConfig, values, f"presets.{name}", problems, source=str(path))
+    if problems:
+        raise ConfigError(str(path), problems)
     return doc

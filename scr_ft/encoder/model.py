@@ -154,7 +154,7 @@ class SCREncoder(nn.Module):
             values = doc["config"]
         else:
             values = preset_config(DEFAULT_PRESET).to_dict()
-        config = EncoderConfig.from_dict({**values, **overrides})
+        config = EncoderConfig.from_dict({**values, **overrides}, source=f"encoder config of {src}")
         config.validate()
         if preset in PROMPTED and not config.prompt:
             log.warning("preset %s takes the task's text as prompt: pass prompt=... here or to the call", preset)

@@ -1,11 +1,15 @@
-"""`scr-ft export` and `scr-ft attention`: thin argparse over export_checkpoint and SCREncoder."""
+"""`scr-ft export` and `scr-ft attention`: thin argparse over export_checkpoint and SCREncoder.
+
+Exit codes as every command's (`scr_ft.errors.EXIT_*`): an ExportError (no checkpoint, --out
+exists, ...) or a file that fails --verify is bad input, 2.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-EXIT_FAILED = 1
+from ..errors import EXIT_BAD_INPUT, fail, reported
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -17,25 +21,16 @@ def cmd_export(args: argparse.Namespace) -> int:
             print(f"{args.verify}: {p}", file=sys.stderr)
         if not problems:
             print(f"{args.verify}: every file matches checksums.sha256")
-        return EXIT_FAILED if problems else 0
+        return EXIT_BAD_INPUT if problems else 0
     if not args.run or not args.out:
-        print("error: scr-ft export RUN --out DIR (or scr-ft export --verify DIR)", file=sys.stderr)
-        return 2
-    from ..lock import LockHeld
-    from .export import ExportError, export_checkpoint
+        return fail("scr-ft export RUN --out DIR (or scr-ft export --verify DIR)")
+    from .export import export_checkpoint
 
-    try:
-        res = export_checkpoint(args.run, args.out, checkpoint=args.checkpoint, ema=args.ema, dtype=args.dtype,
-                                base=args.base, preset=args.preset, name=args.name,
-                                base_model_id=args.base_model_id, license=args.license,
-                                probe_results=args.probe_results, overwrite=args.overwrite,
-                                template=args.card_template)
-    except ExportError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_FAILED
-    except LockHeld as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    res = export_checkpoint(args.run, args.out, checkpoint=args.checkpoint, ema=args.ema, dtype=args.dtype,
+                            base=args.base, preset=args.preset, name=args.name,
+                            base_model_id=args.base_model_id, license=args.license,
+                            probe_results=args.probe_results, overwrite=args.overwrite,
+                            template=args.card_template)
     print(f"exported {res.checkpoint.name}/{res.unet_source} (step {res.step}) as {res.dtype} -> {res.out_dir}")
     print(f"  frozen parts copied unchanged from {res.base}: {len(res.copied)} files")
     print(f"  reload check passed (output change from the fp32 checkpoint due to the cast: "
@@ -49,21 +44,16 @@ def cmd_export(args: argparse.Namespace) -> int:
 def _probe_into_card(args: argparse.Namespace, out_dir) -> int:
     """Probe the fresh export, then export again with the results so the card (and checksums) hold them."""
     from ..probe import probes_for_export
-    from .export import ExportError, export_checkpoint
+    from .export import export_checkpoint
 
     try:
         _, table, results = probes_for_export(out_dir, spec=args.probe)
     except (ValueError, ImportError) as e:
-        print(f"error: --probe {args.probe}: {e}", file=sys.stderr)
-        return 2
+        return fail(f"--probe {args.probe}: {e}")
     print(table)
-    try:
-        export_checkpoint(args.run, args.out, checkpoint=args.checkpoint, ema=args.ema, dtype=args.dtype,
-                          base=args.base, preset=args.preset, name=args.name, base_model_id=args.base_model_id,
-                          license=args.license, probe_results=results, overwrite=True, template=args.card_template)
-    except ExportError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_FAILED
+    export_checkpoint(args.run, args.out, checkpoint=args.checkpoint, ema=args.ema, dtype=args.dtype,
+                      base=args.base, preset=args.preset, name=args.name, base_model_id=args.base_model_id,
+                      license=args.license, probe_results=results, overwrite=True, template=args.card_template)
     print(f"  probe results ({results}) written into {out_dir}/README.md")
     return 0
 
@@ -77,8 +67,7 @@ def cmd_attention(args: argparse.Namespace) -> int:
 
     bgr = cv2.imread(args.image, cv2.IMREAD_COLOR)
     if bgr is None:
-        print(f"error: {args.image}: not a readable image", file=sys.stderr)
-        return 2
+        return fail(f"{args.image}: not a readable image")
     overrides = {} if args.timestep is None else {"timestep": args.timestep}
     enc = SCREncoder.from_pretrained(args.model, preset=args.preset, device=args.device, verify=args.verify,
                                      **overrides)
@@ -90,8 +79,7 @@ def cmd_attention(args: argparse.Namespace) -> int:
     try:
         out = overlay_png(seen.clamp(0, 255).byte().numpy(), maps, words, args.out)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
     print(f"{out}: {len(words)} word map(s) ({', '.join(words)}) at t={enc.config.timestep}")
     return 0
 
@@ -121,8 +109,8 @@ def register(subparsers) -> None:
                         "metaworld,franka-kitchen,quick; needs scr-ft[probe]) and put their tables in the model card")
     p.add_argument("--card-template", help="model card template (default: the repo's MODEL_CARD.md)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out after the new one is checked")
-    p.add_argument("--verify", metavar="DIR", help="only check DIR against its checksums.sha256 (exit 1 on a mismatch)")
-    p.set_defaults(func=cmd_export)
+    p.add_argument("--verify", metavar="DIR", help="only check DIR against its checksums.sha256 (exit 2 on a mismatch)")
+    p.set_defaults(func=reported(cmd_export))
 
     p = subparsers.add_parser(
         "attention", help="word-level cross-attention maps of a prompt over an image, as an overlay PNG",
@@ -137,4 +125,4 @@ def register(subparsers) -> None:
     p.add_argument("--preset", help="representation preset (e.g. ovmm: t=100)")
     p.add_argument("--device", help="cuda or cpu (default: cuda when available)")
     p.add_argument("--verify", action="store_true", help="check checksums.sha256 first")
-    p.set_defaults(func=cmd_attention)
+    p.set_defaults(func=reported(cmd_attention))

@@ -44,6 +44,8 @@ HUB_PATTERNS = ["model_index.json", "*/config.json", "*/*_config.json", "*/*.txt
 class ExportError(RuntimeError):
     """The export could not be written or failed its reload check; nothing the user had was touched."""
 
+    exit_code = 2  # bad input (scr_ft.errors.EXIT_BAD_INPUT)
+
 
 @dataclass
 class ExportResult:

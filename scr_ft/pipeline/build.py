@@ -32,7 +32,7 @@ from .shard import ShardTask
 
 
 class BuildError(RuntimeError):
-    pass
+    exit_code = 2  # bad input (scr_ft.errors.EXIT_BAD_INPUT)
 
 
 # failures of the machine, not of the clip: `--resume` redoes a shard holding one, up to this many

@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
+import warnings
+from typing import TYPE_CHECKING
+
+from ..config.parse import add_overrides_arg, field_help
+from ..errors import EXIT_INTERNAL, fail, run_command
+
+if TYPE_CHECKING:
+    from .config import ProbeConfig
 
 ENCODER_HELP = ("comma list of encoder kinds run on MODEL: scr (SCREncoder, presets from scr_encoder.json), "
                 "sd-vae (VAE latent baseline), random (random-init floor), state (privileged object state, the "
@@ -17,26 +24,43 @@ def _csv(text: str) -> tuple[str, ...]:
 
 
 def _reported(func):
-    """A bad option or a missing demos folder is one line on stderr and exit code 2, not a traceback."""
+    """A bad option or a missing demos folder is one line on stderr and exit code 2, not a traceback
+    (the probe's option checks raise ValueError); other errors as every command's (`run_command`)."""
     def run(args: argparse.Namespace) -> int:
         try:
-            return func(args)
-        except (ValueError, FileNotFoundError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+            return run_command(func, args)
+        except ValueError as e:
+            return fail(e)
 
     return run
 
 
-def cmd_probe(args: argparse.Namespace) -> int:
-    from .config import ProbeConfig
-    from .features import EncoderSpec
-    from .report import results_markdown
-    from .run import run_probe
-    from .suites import get_suite
+def _file_and_overrides(args: argparse.Namespace) -> tuple[dict, str]:
+    """ProbeConfig fields from --config and KEY=VALUE words, and where they came from (for errors)."""
+    from ..config.parse import load_config_file, with_overrides
 
-    get_suite(args.suite).require_sim()
-    overrides = {}
+    if args.model and _is_override(args.model):  # `scr-ft probe epochs=2 --encoder state`: no MODEL given
+        args.overrides, args.model = [args.model, *args.overrides], ""
+    source = args.config or "probe overrides"
+    return with_overrides(load_config_file(args.config) if args.config else {}, args.overrides, source), source
+
+
+def _is_override(word: str) -> bool:
+    from ..config.parse import split_overrides
+
+    return bool(split_overrides([word])[0])
+
+
+def probe_config_from_args(args: argparse.Namespace) -> ProbeConfig:
+    """The ProbeConfig of `scr-ft probe`: the suite's protocol < --config < KEY=VALUE < flags.
+
+    Raises:
+        ConfigError: bad keys or values (each named with the file); ValueError: contradicting flags.
+    """
+    from .config import ProbeConfig
+
+    overrides, source = _file_and_overrides(args)
+    suite = args.suite or overrides.pop("suite", None) or "franka-kitchen"
     for name in ("out", "demos_dir", "cache_dir", "device", "dtype"):
         if getattr(args, name):
             overrides[name] = getattr(args, name)
@@ -45,7 +69,12 @@ def cmd_probe(args: argparse.Namespace) -> int:
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
     if args.lr is not None:
-        overrides["lr"] = args.lr
+        warnings.warn("--lr is deprecated, use --learning-rate", FutureWarning, stacklevel=2)
+        if args.learning_rate is None:
+            args.learning_rate = args.lr
+    if args.learning_rate is not None:
+        overrides.pop("lr", None)
+        overrides["learning_rate"] = args.learning_rate
     if args.demos_per_task is not None:
         overrides["demos_per_task"] = args.demos_per_task
     if args.tasks:
@@ -58,7 +87,17 @@ def cmd_probe(args: argparse.Namespace) -> int:
         overrides["scene_shift"] = args.scene_shift
     if args.quick and args.protocol not in (None, "quick"):
         raise ValueError(f"--quick and --protocol {args.protocol} contradict each other; give one")
-    cfg = ProbeConfig.for_suite(args.suite, quick=args.quick, protocol=args.protocol, **overrides)
+    return ProbeConfig.for_suite(suite, quick=args.quick, protocol=args.protocol, source=source, **overrides)
+
+
+def cmd_probe(args: argparse.Namespace) -> int:
+    from .features import EncoderSpec
+    from .report import results_markdown
+    from .run import run_probe
+    from .suites import get_suite
+
+    cfg = probe_config_from_args(args)
+    get_suite(cfg.suite).require_sim()  # after the config is checked: its errors need no simulator
     kinds = _csv(args.encoder)
     specs = [EncoderSpec(kind=k, path=args.model, preset=args.preset, unet=args.unet,
                          name=k if len(kinds) > 1 else (args.name or k)) for k in kinds]
@@ -94,7 +133,7 @@ def cmd_probe_demos(args: argparse.Namespace) -> int:
             ok &= t["episodes"] >= cfg.per_task
     if not ok:
         print("error: some tasks have fewer demos than --per-task (see the failed seeds in demos.json)", file=sys.stderr)
-    return 0 if ok else 1
+    return 0 if ok else EXIT_INTERNAL  # the experts failed: not the input
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
@@ -118,7 +157,7 @@ def register(subparsers) -> None:
 
     defaults = ProbeConfig()
     mw = ProbeConfig.for_suite("metaworld")
-    helps = {f.name: f.metadata.get("help", "") for f in dataclasses.fields(ProbeConfig)}
+    helps = field_help(ProbeConfig)
     suites = list(SUITES)
     p = subparsers.add_parser(
         "probe", help="encoder probe (Franka-Kitchen, Meta-World): BC on frozen features, success rates",
@@ -127,7 +166,10 @@ def register(subparsers) -> None:
                     "are each suite's published protocol (hours on a GPU); --quick is a minutes-long CPU check.")
     p.add_argument("model", nargs="?", default="", help="scr-ft export, diffusers SD folder or hub id "
                                                         "(not needed for --encoder state)")
-    p.add_argument("--suite", default="franka-kitchen", choices=suites,
+    p.add_argument("--config", help="YAML (or JSON) file of ProbeConfig fields, applied over the suite's "
+                                    "protocol; KEY=VALUE overrides and flags take precedence over it")
+    add_overrides_arg(p, "probe config", "epochs=50 tasks=[light_on]")
+    p.add_argument("--suite", choices=suites,
                    help="franka-kitchen (default) or metaworld; the protocol defaults below follow the suite")
     p.add_argument("--encoder", default="scr", help=ENCODER_HELP)
     p.add_argument("--preset", help="SCREncoder preset (default: the suite's, franka_kitchen / metaworld)")
@@ -150,7 +192,9 @@ def register(subparsers) -> None:
                  "cpu_threads"):
         p.add_argument("--" + name.replace("_", "-"), type=int,
                        help=f"{helps[name]} (default {getattr(defaults, name)}, metaworld {getattr(mw, name)})")
-    p.add_argument("--lr", type=float, help=f"default {defaults.lr} (metaworld {mw.lr})")
+    p.add_argument("--learning-rate", type=float,
+                   help=f"{helps['learning_rate']}, default {defaults.learning_rate} (metaworld {mw.learning_rate})")
+    p.add_argument("--lr", type=float, help=argparse.SUPPRESS)  # the old name of --learning-rate
     p.add_argument("--scene-shift", type=float, help=helps["scene_shift"])
     p.add_argument("--device", help=helps["device"])
     p.add_argument("--dtype", help=helps["dtype"])

@@ -4,23 +4,26 @@ gives another suite's (its `Suite.protocol`), `quick()` the CI-sized variant."""
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
+from ..config.parse import config_field as _f
+from ..config.parse import config_to_dict, load_config_file, parse_config, save_config, upgrade_renamed_keys
+from ..errors import ConfigError
 from .suites import SUITES, get_suite
 
 PROTOCOLS = ("full", "small", "quick")
 
 
-def _f(default: Any, help: str) -> Any:
-    if isinstance(default, (list, tuple, dict)):
-        return field(default_factory=lambda: type(default)(default), metadata={"help": help})
-    return field(default=default, metadata={"help": help})
-
-
 @dataclass
 class ProbeConfig:
+    # Spelling across stages: `image_size` is the side of stored or rendered images (recipes, demos,
+    # here), `resolution` the side a model sees (TrainConfig, EncoderConfig); `encoder_resolution`
+    # overrides the encoder's `resolution`. `learning_rate` as in TrainConfig (`lr` still loads).
+    renamed_keys: ClassVar[dict[str, str]] = {"lr": "learning_rate"}
+
     suite: str = _f("franka-kitchen", f"benchmark suite ({', '.join(SUITES)})")
     tasks: tuple[str, ...] = _f(("knob_on", "light_on", "slide_open", "hinge_open", "micro_open"),
                                 "probe tasks (env.TASKS maps them onto the kitchen)")
@@ -29,7 +32,7 @@ class ProbeConfig:
     image_size: int = _f(256, "rendered side in pixels (the encoder then resizes to its own resolution)")
     epochs: int = _f(500, "BC epochs over the demo frames")
     batch_size: int = _f(128, "BC batch size")
-    lr: float = _f(1e-4, "Adam learning rate")
+    learning_rate: float = _f(1e-4, "BC Adam learning rate")
     hidden: int = _f(256, "width of the hidden layers of the MLP")
     hidden_layers: int = _f(2, "hidden layers of the MLP")
     activation: str = _f("tanh", "MLP nonlinearity: tanh or relu")
@@ -55,9 +58,10 @@ class ProbeConfig:
 
     @classmethod
     def for_suite(cls, suite: str = "franka-kitchen", quick: bool = False, protocol: str | None = None,
-                  **overrides: Any) -> ProbeConfig:
+                  source: str | None = None, **overrides: Any) -> ProbeConfig:
         """The suite's protocol, then `overrides`. `protocol`: `full` (the published one, default),
-        `small` (the CPU protocol, where the suite has one) or `quick` (= `quick=True`).
+        `small` (the CPU protocol, where the suite has one) or `quick` (= `quick=True`). `source`
+        names where the overrides came from in error messages (a --config file).
 
         Raises:
             ValueError: unknown suite or protocol, or one the suite does not define.
@@ -69,7 +73,39 @@ class ProbeConfig:
         variant = {"full": {}, "small": s.small, "quick": s.quick}[name]
         if variant is None:
             raise ValueError(f"protocol {name!r} is not defined for the {suite} suite")
-        return cls(**{**s.protocol, **variant, **overrides, "suite": suite})
+        where = f"{source or 'probe config'} ({suite}, {name} protocol)"
+        problems: list[str] = []
+        overrides = upgrade_renamed_keys(cls, overrides, "", problems, where)  # `lr` must replace the protocol's value
+        if problems:
+            raise ConfigError(where, problems)
+        return cls.from_dict({**s.protocol, **variant, **overrides, "suite": suite}, source=where)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], source: str = "probe config") -> ProbeConfig:
+        """Typed from plain data (a YAML/JSON file, results.json's `config`); `lr` loads as learning_rate.
+
+        Raises:
+            ConfigError: (a ValueError) every unknown or mistyped key, each named with `source`.
+        """
+        return parse_config(cls, values, source)
+
+    @classmethod
+    def load(cls, path: str | Path) -> ProbeConfig:
+        """A YAML or JSON file of ProbeConfig fields (the suite's protocol is not applied: see --config).
+
+        Raises:
+            ConfigError: missing file, bad syntax, unknown or mistyped keys, each named with the file.
+        """
+        return cls.from_dict(load_config_file(path), source=str(path))
+
+    def save(self, path: str | Path) -> Path:
+        return save_config(self, path)
+
+    @property
+    def lr(self) -> float:
+        """Deprecated: `learning_rate`."""
+        warnings.warn("ProbeConfig.lr is deprecated, use learning_rate", FutureWarning, stacklevel=2)
+        return self.learning_rate
 
     @classmethod
     def quick(cls, **overrides: Any) -> ProbeConfig:
@@ -92,9 +128,13 @@ class ProbeConfig:
         return cls.for_suite(overrides.pop("suite", "franka-kitchen"), protocol=name, **overrides)
 
     def validate(self) -> None:
-        """Raises: ValueError naming every bad field."""
+        """Collect every problem and raise once; changes nothing.
+
+        Raises:
+            ConfigError: (a ValueError) naming every bad field.
+        """
         if self.suite not in SUITES:
-            raise ValueError(f"probe config: suite: {self.suite!r} unknown; choose from {', '.join(SUITES)}")
+            raise ConfigError("probe config", [f"suite: {self.suite!r} unknown; choose from {', '.join(SUITES)}"])
         TASKS, CAMERAS = SUITES[self.suite].tasks, SUITES[self.suite].cameras
         p = []
         p += [f"tasks: {t!r} unknown (choose from {', '.join(TASKS)})" for t in self.tasks if t not in TASKS]
@@ -115,12 +155,12 @@ class ProbeConfig:
             p.append(f"activation: {self.activation!r} unknown; choose tanh or relu")
         if self.scene_shift < 0:
             p.append(f"scene_shift: must be >= 0 m, got {self.scene_shift}")
-        if self.lr <= 0:
-            p.append(f"lr: must be > 0, got {self.lr}")
+        if self.learning_rate <= 0:
+            p.append(f"learning_rate: must be > 0, got {self.learning_rate}")
         if not self.seeds:
             p.append("seeds: give at least one")
         if p:
-            raise ValueError("probe config: " + "; ".join(p))
+            raise ConfigError("probe config", p)
 
     def resolve(self) -> ProbeConfig:
         """A copy with the derived defaults filled in."""
@@ -137,10 +177,8 @@ class ProbeConfig:
         return c
 
     def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        for k in ("tasks", "cameras", "seeds"):
-            d[k] = list(d[k])
-        return d
+        """Plain JSON data (tuples as lists); `from_dict` reads it back."""
+        return config_to_dict(self)
 
     @classmethod
     def from_spec(cls, spec: str, **overrides: Any) -> ProbeConfig:

@@ -146,7 +146,7 @@ def _train_jobs(cfg, enc, spec, task, datas, envs, comp, eval_seeds, out, second
         return rollout_many(list(zip(policies, [cam for cam, _ in jobs], strict=True)), enc, envs, eval_seeds,
                             video_episodes=videos, encode_batch=cfg.encode_batch, stop_at_success=stop_at_success)
 
-    results = train_bc_many([(datas[cam], seed) for cam, seed in jobs], cfg.epochs, cfg.batch_size, cfg.lr,
+    results = train_bc_many([(datas[cam], seed) for cam, seed in jobs], cfg.epochs, cfg.batch_size, cfg.learning_rate,
                             cfg.hidden, comp, evaluate=evaluate, eval_every=cfg.eval_every, device=cfg.device,
                             hidden_layers=cfg.hidden_layers, activation=cfg.activation, history=cfg.history)
     rows = []

@@ -73,11 +73,11 @@ FRANKA_KITCHEN = Suite(
     protocol={},  # ProbeConfig's own defaults are this suite's (the paper's)
     quick={"tasks": ("light_on",), "cameras": ("left",), "demos_per_task": 4, "image_size": 128, "epochs": 40,
            "eval_every": 40, "eval_episodes": 4, "horizon": 80, "encoder_resolution": 128, "seeds": (0,),
-           "parallel_envs": 4, "lr": 1e-3, "video_episodes": 1, "out": "probes/franka-kitchen-quick"},
+           "parallel_envs": 4, "learning_rate": 1e-3, "video_episodes": 1, "out": "probes/franka-kitchen-quick"},
     # --protocol small: chosen by measurement (README, "Franka-Kitchen probe": the settings tried)
     small={"tasks": ("light_on", "slide_open"), "cameras": ("left",), "demos_per_task": 10, "image_size": 64,
            "encoder_resolution": 64, "epochs": 100, "eval_every": 50, "eval_episodes": 10, "horizon": 120,
-           "seeds": (0, 1, 2), "parallel_envs": 10, "lr": 1e-3, "scene_shift": 0.0, "video_episodes": 1,
+           "seeds": (0, 1, 2), "parallel_envs": 10, "learning_rate": 1e-3, "scene_shift": 0.0, "video_episodes": 1,
            "cpu_threads": 1, "out": "probes/franka-kitchen-small"},
 )
 
@@ -92,7 +92,7 @@ METAWORLD = Suite(
     sim="scr_ft.probe.metaworld_env:require_sim",
     # the SCR authors' Metaworld_BC_config.yaml
     protocol={"tasks": tuple(metaworld.TASKS), "cameras": ("top_cap2",), "demos_per_task": 25, "image_size": 256,
-              "epochs": 100, "batch_size": 256, "lr": 1e-3, "hidden": 256, "hidden_layers": 3, "activation": "relu",
+              "epochs": 100, "batch_size": 256, "learning_rate": 1e-3, "hidden": 256, "hidden_layers": 3, "activation": "relu",
               "history": 3, "eval_every": 10, "eval_episodes": 25, "horizon": 500,
               "seeds": (12345, 23451, 34512), "out": "probes/metaworld"},
     quick={"tasks": ("button-press-topdown",), "demos_per_task": 4, "image_size": 128, "encoder_resolution": 128,

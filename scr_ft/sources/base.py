@@ -16,6 +16,8 @@ ChoosePositions = Callable[[int], list[int]]
 class SourceError(ValueError):
     """The source's annotations cannot be read at all (wrong columns, not JSON...): fails the build early."""
 
+    exit_code = 2  # bad input (scr_ft.errors.EXIT_BAD_INPUT)
+
 
 def read_json(path: str, when_missing: str) -> Any:
     """A source's JSON metadata file. Raises: SourceError naming the file (`when_missing` says what

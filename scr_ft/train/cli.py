@@ -1,7 +1,8 @@
 """`scr-ft train`, `scr-ft cache-latents`, `scr-ft tiny-model`: thin argparse over the recipe.
 
 Every `train` flag is generated from a `TrainConfig` field (its help is the field's help), so the
-CLI, YAML files (`--config`) and run.json speak the same names.
+CLI, YAML files (`--config`), `KEY=VALUE` overrides and run.json speak the same names. Precedence:
+TrainConfig defaults < `--config` file < `KEY=VALUE` overrides < flags.
 """
 
 from __future__ import annotations
@@ -12,11 +13,8 @@ import logging
 import sys
 import typing
 
-from ..errors import ManifestError, RecipeError
+from ..errors import reported
 from .config import TrainConfig
-from .errors import LaunchError, ReplicaMismatch, TrainingDiverged
-
-EXIT_USAGE, EXIT_DIVERGED = 2, 3
 
 
 def _optional(convert):
@@ -29,8 +27,12 @@ def _optional(convert):
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     """One flag per TrainConfig field: --max-steps, --batch-size, ... (defaults shown in --help)."""
     hints = typing.get_type_hints(TrainConfig)
-    p.add_argument("--config", help="YAML file of TrainConfig fields; flags given here override it")
+    from ..config.parse import add_overrides_arg
+
+    p.add_argument("--config", help="YAML (or JSON) file of TrainConfig fields; overrides and flags given "
+                                    "here take precedence over it")
     p.add_argument("--from-config", help=argparse.SUPPRESS)  # resolved JSON passed to spawned ranks
+    add_overrides_arg(p, "run config", "max_steps=100 learning_rate=5e-5")
     for f in dataclasses.fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")
         hint = hints[f.name]
@@ -52,7 +54,12 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     if getattr(args, "from_config", None):
         with open(args.from_config) as fh:
             return TrainConfig.from_dict(json.load(fh), source=args.from_config)
-    cfg = TrainConfig.from_yaml(args.config) if getattr(args, "config", None) else TrainConfig()
+    from ..config.parse import load_config_file, with_overrides
+
+    path = getattr(args, "config", None)
+    source = path or "train config"
+    values = with_overrides(load_config_file(path) if path else {}, getattr(args, "overrides", None), source)
+    cfg = TrainConfig.from_dict(values, source=source)
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if hasattr(args, f.name)}
     return dataclasses.replace(cfg, **given)
 
@@ -62,30 +69,18 @@ def _setup_console_logging() -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from ..lock import LockHeld
+    """Exit codes (through `errors.run_command`): 0, 2 bad input, 3 the loss diverged."""
     from .launch import run_train
 
     _setup_console_logging()
-    try:
-        return run_train(config_from_args(args))
-    except TrainingDiverged as e:
-        print(f"scr-ft train: stopped: {e}", file=sys.stderr)
-        return EXIT_DIVERGED
-    except (RecipeError, ManifestError, FileNotFoundError, LaunchError, ReplicaMismatch, LockHeld) as e:
-        print(f"scr-ft train: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
+    return run_train(config_from_args(args))
 
 
 def cmd_cache_latents(args: argparse.Namespace) -> int:
     from .cache import cache_latents
 
     _setup_console_logging()
-    try:
-        out = cache_latents(args.data, args.pretrained, args.resolution, args.cache_dir, args.batch, args.cpu)
-    except (ManifestError, FileNotFoundError) as e:
-        print(f"scr-ft cache-latents: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    print(out)
+    print(cache_latents(args.data, args.pretrained, args.resolution, args.cache_dir, args.batch, args.cpu))
     return 0
 
 
@@ -106,7 +101,7 @@ def register(subparsers) -> None:
         "Defaults are the SCR-FT paper's: 5000 steps, global batch 512, lr 1e-4, 256 px, AdamW.",
     )
     add_train_arguments(p)
-    p.set_defaults(func=cmd_train)
+    p.set_defaults(func=reported(cmd_train))
 
     c = subparsers.add_parser("cache-latents", help="encode a manifest once with the frozen VAE and text encoder")
     c.add_argument("--data", required=True, help="manifest folder")
@@ -115,7 +110,7 @@ def register(subparsers) -> None:
     c.add_argument("--cache-dir", default=None, help="output folder (default: <data>/latent_cache/<fingerprint>)")
     c.add_argument("--batch", type=int, default=32, help="images per VAE forward")
     c.add_argument("--cpu", action="store_true", help="encode on CPU even if a GPU is visible")
-    c.set_defaults(func=cmd_cache_latents)
+    c.set_defaults(func=reported(cmd_cache_latents))
 
     t = subparsers.add_parser("tiny-model", help="write a tiny random pipeline with SD-1.5's block structure")
     t.add_argument("out", help="output folder (diffusers layout)")
@@ -123,4 +118,4 @@ def register(subparsers) -> None:
     t.add_argument("--width", type=int, default=32, help="first U-Net level's channels (SD-1.5: 320)")
     t.add_argument("--full-size", action="store_true",
                    help="SD-1.5's real sizes instead (random weights, ~4.3 GB): for benchmarks only")
-    t.set_defaults(func=cmd_tiny_model)
+    t.set_defaults(func=reported(cmd_tiny_model))

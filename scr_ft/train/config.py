@@ -9,21 +9,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..errors import RecipeError
+from ..config.parse import config_field as _f
+from ..config.parse import config_to_dict, load_config_file, parse_config, with_overrides
+from ..errors import ConfigError
 
 PAPER_BASE_MODEL = "stable-diffusion-v1-5/stable-diffusion-v1-5"
 LR_SCHEDULES = ("constant", "linear", "cosine")
 PRECISIONS = ("no", "bf16", "fp16")
 ATTENTION = ("sdpa", "eager")
 TRACKERS = ("tensorboard", "none")
-
-
-def _f(default: Any, help: str, **kw) -> Any:
-    return field(default=default, metadata={"help": help, **kw})
 
 
 @dataclass
@@ -89,31 +87,25 @@ class TrainConfig:
         return [f.name for f in dataclasses.fields(cls)]
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any], source: str = "config") -> TrainConfig:
+    def from_dict(cls, values: dict[str, Any], source: str = "train config") -> TrainConfig:
         """Build from a plain dict (YAML file, run.json), typed by the mechanism recipes use.
 
         Raises:
-            RecipeError: unknown keys or values of the wrong type, each named.
+            ConfigError: unknown keys or values of the wrong type, each named.
         """
-        from ..config.parse import from_dict
-
-        problems: list[str] = []
-        cfg = from_dict(cls, values, "", problems)
-        if problems:
-            raise RecipeError(source, problems)
-        return cfg
+        return parse_config(cls, values, source)
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> TrainConfig:
-        import yaml
+    def from_yaml(cls, path: str | Path, overrides: list[str] | None = None) -> TrainConfig:
+        """Read a YAML (or JSON) file of TrainConfig fields, then apply `key=value` overrides.
 
-        values = yaml.safe_load(Path(path).read_text()) or {}
-        if not isinstance(values, dict):
-            raise RecipeError(str(path), ["top level must be a mapping of TrainConfig fields"])
-        return cls.from_dict(values, source=str(path))
+        Raises:
+            ConfigError: a missing or unparsable file, or bad keys, each named with the file.
+        """
+        return cls.from_dict(with_overrides(load_config_file(path), overrides, str(path)), source=str(path))
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        return config_to_dict(self)
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2)
@@ -122,7 +114,7 @@ class TrainConfig:
         """Collect every problem and raise once; changes nothing.
 
         Raises:
-            RecipeError: listing each bad key and how to fix it.
+            ConfigError: listing each bad key and how to fix it.
         """
         p: list[str] = []
         if not self.data:
@@ -174,7 +166,7 @@ class TrainConfig:
         if self.cache_dir and not self.cache_latents:
             p.append("cache_dir: set but cache_latents is off; drop --no-cache-latents to train on that cache")
         if p:
-            raise RecipeError("train config", p)
+            raise ConfigError("train config", p)
 
     def world_size(self) -> int:
         return (self.gpus or 1) * self.nodes
@@ -203,10 +195,10 @@ def plan_batch(cfg: TrainConfig, world_size: int, on_gpu: bool) -> BatchPlan:
     """Derive per-process micro-batch and gradient accumulation from the global batch.
 
     Raises:
-        RecipeError: the global batch does not split evenly.
+        ConfigError: the global batch does not split evenly.
     """
     if cfg.batch_size % world_size:
-        raise RecipeError("train config", [
+        raise ConfigError("train config", [
             f"batch_size: the global batch {cfg.batch_size} must divide evenly over {world_size} processes"
         ])
     per_rank = cfg.batch_size // world_size
@@ -215,7 +207,7 @@ def plan_batch(cfg: TrainConfig, world_size: int, on_gpu: bool) -> BatchPlan:
         if per_rank % micro:
             msg = (f"micro_batch_size: {micro} must divide the per-process batch {per_rank} "
                    f"(batch_size {cfg.batch_size} / {world_size} processes)")
-            raise RecipeError("train config", [msg])
+            raise ConfigError("train config", [msg])
     else:
         # Largest divisor of the per-process batch under a cap that fits SD-1.5 at 256 px in bf16
         # on an 80 GB card without checkpointing (GPU), or keeps a CPU step short.

@@ -1,13 +1,21 @@
-"""Training errors with messages that say what to do."""
+"""Training errors with messages that say what to do (`exit_code`: see scr_ft.errors.EXIT_*)."""
+
+from ..errors import EXIT_BAD_INPUT, EXIT_DIVERGED
 
 
 class LaunchError(RuntimeError):
     """The processes that started do not match what was asked for (a launcher trap, no GPU)."""
 
+    exit_code = EXIT_BAD_INPUT
+
 
 class TrainingDiverged(RuntimeError):
     """The loss became NaN/inf; the run stopped before applying that step."""
 
+    exit_code = EXIT_DIVERGED
+
 
 class ReplicaMismatch(RuntimeError):
     """DDP ranks hold different weights at a checkpoint: they did not train as one group."""
+
+    exit_code = EXIT_BAD_INPUT  # a launch that did not form one group

@@ -133,7 +133,7 @@ def test_tampered_file_fails_verification_naming_it(tmp_path, exported, capsys):
     assert any(p.startswith("vae/diffusion_pytorch_model.safetensors: sha256 differs") for p in problems)
     assert any(p.startswith("unet/extra.txt: not listed") for p in problems)
     capsys.readouterr()
-    assert cli(["export", "--verify", str(copy)]) == 1
+    assert cli(["export", "--verify", str(copy)]) == 2
     assert "vae/diffusion_pytorch_model.safetensors: sha256 differs" in capsys.readouterr().err
     with pytest.raises(ValueError, match="vae/diffusion_pytorch_model.safetensors"):
         SCREncoder.from_pretrained(copy, verify=True)
@@ -168,11 +168,11 @@ def test_cli_export_errors_and_overwrite(tmp_path, trained_run, capsys):
     assert cli(["export", str(trained_run), "--out", str(out), "--checkpoint", "1"]) == 0
     assert "step 1" in capsys.readouterr().out
     before = sha(out / "unet" / "diffusion_pytorch_model.safetensors")
-    assert cli(["export", str(trained_run), "--out", str(out)]) == 1
+    assert cli(["export", str(trained_run), "--out", str(out)]) == 2
     assert "exists" in capsys.readouterr().err
     assert cli(["export", str(trained_run), "--out", str(out), "--overwrite"]) == 0
     assert sha(out / "unet" / "diffusion_pytorch_model.safetensors") != before  # now step 2
-    assert cli(["export", str(trained_run), "--out", str(tmp_path / "x"), "--checkpoint", "99"]) == 1
+    assert cli(["export", str(trained_run), "--out", str(tmp_path / "x"), "--checkpoint", "99"]) == 2
     err = capsys.readouterr().err
     assert "--checkpoint 99: not in" in err and "(has 1, 2)" in err
     assert cli(["export", str(trained_run / "checkpoint-1"), "--out", str(tmp_path / "y")]) == 0

@@ -30,7 +30,7 @@ def test_config_spec_and_validation():
     with pytest.raises(ValueError, match="one suite"):
         ProbeConfig.from_spec("metaworld,franka-kitchen")
     mw = ProbeConfig.for_suite("metaworld")
-    assert (mw.epochs, mw.batch_size, mw.lr, mw.history, mw.hidden_layers, mw.activation, mw.horizon) == \
+    assert (mw.epochs, mw.batch_size, mw.learning_rate, mw.history, mw.hidden_layers, mw.activation, mw.horizon) == \
         (100, 256, 1e-3, 3, 3, "relu", 500)
     assert mw.seeds == (12345, 23451, 34512) and mw.cameras == ("top_cap2",)
     with pytest.raises(ValueError, match="cameras: 'left' unknown"):

@@ -145,7 +145,7 @@ def test_state_bc_beats_a_random_policy(tmp_path):
     envs = [MetaWorldEnv(task, horizon=100) for _ in range(4)]
     seeds = [EVAL_SEED_BASE + k for k in range(8)]
     try:
-        res = train_bc(data, epochs=60, batch_size=mw.batch_size, lr=mw.lr, hidden=mw.hidden, compression_dim=0,
+        res = train_bc(data, epochs=60, batch_size=mw.batch_size, lr=mw.learning_rate, hidden=mw.hidden, compression_dim=0,
                        seed=0, hidden_layers=mw.hidden_layers, activation=mw.activation, history=mw.history,
                        evaluate=lambda p: rollout(p, enc, envs, None, seeds, stop_at_success=False), eval_every=30)
         rng = np.random.default_rng(0)

@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from scr_ft.errors import RecipeError
+from scr_ft.errors import ConfigError
 from scr_ft.train.config import TrainConfig
 
 
@@ -35,5 +35,5 @@ def test_probe_every_logs_the_proxy_at_checkpoints(tiny_model, light_demos, tmp_
 
 def test_probe_every_must_follow_checkpoints():
     cfg = TrainConfig(data="m", output_dir="r", checkpoint_every=500, probe_every=750)
-    with pytest.raises(RecipeError, match="probe_every: 750 must be a multiple of checkpoint_every"):
+    with pytest.raises(ConfigError, match="probe_every: 750 must be a multiple of checkpoint_every"):
         cfg.validate()

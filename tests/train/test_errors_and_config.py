@@ -8,7 +8,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from scr_ft.errors import RecipeError
+from scr_ft.errors import ConfigError
 from scr_ft.manifest.writer import finalize
 from scr_ft.train import cli as train_cli
 from scr_ft.train.config import TrainConfig, plan_batch
@@ -98,7 +98,7 @@ def test_paper_defaults():
 def test_validate_names_every_bad_key():
     cfg = TrainConfig(data="d", output_dir="o", max_steps=0, resolution=100, lr_scheduler="step", learning_rate=-1,
                       cache_dir="c", cache_latents=False)
-    with pytest.raises(RecipeError) as e:
+    with pytest.raises(ConfigError) as e:
         cfg.validate()
     text = str(e.value)
     for key in ("max_steps", "resolution: must be a multiple of 8", "lr_scheduler", "learning_rate",
@@ -110,7 +110,7 @@ def test_validate_names_every_bad_key():
 def test_unknown_yaml_key(tmp_path):
     path = tmp_path / "r.yaml"
     path.write_text("max_steps: 10\nlearning_rte: 0.1\n")
-    with pytest.raises(RecipeError, match="learning_rte: unknown key"):
+    with pytest.raises(ConfigError, match="learning_rte: unknown key"):
         TrainConfig.from_yaml(path)
 
 
@@ -119,9 +119,9 @@ def test_batch_plan():
     assert plan_batch(cfg, 2, on_gpu=True).__dict__ == {"world_size": 2, "micro_batch": 64, "grad_accum": 4}
     plan = plan_batch(TrainConfig(micro_batch_size=128), 2, on_gpu=True)
     assert (plan.micro_batch, plan.grad_accum, plan.global_batch) == (128, 2, 512)
-    with pytest.raises(RecipeError, match="micro_batch_size: 48 must divide the per-process batch 256"):
+    with pytest.raises(ConfigError, match="micro_batch_size: 48 must divide the per-process batch 256"):
         plan_batch(TrainConfig(micro_batch_size=48), 2, on_gpu=True)
-    with pytest.raises(RecipeError, match="batch_size"):
+    with pytest.raises(ConfigError, match="batch_size"):
         plan_batch(TrainConfig(batch_size=512), 3, on_gpu=True)
 
 

@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from scr_ft.errors import ManifestError, RecipeError
+from scr_ft.errors import ConfigError, ManifestError
 from scr_ft.lock import HOST, FolderLock, LockHeld
 from scr_ft.train.checkpoint import Checkpointer, checkpoint_problems, list_checkpoints, resolve_resume
 from scr_ft.train.config import TrainConfig
@@ -160,7 +160,7 @@ def test_export_of_a_checkpoint_missing_its_unet_weights_is_a_clean_error(tmp_pa
     run = tmp_path / "run"
     shutil.copytree(trained_run, run)
     (run / "checkpoint-2" / "unet" / "diffusion_pytorch_model.safetensors").unlink()
-    assert main(["export", str(run / "checkpoint-2"), "--out", str(tmp_path / "out")]) == 1
+    assert main(["export", str(run / "checkpoint-2"), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert "not a complete checkpoint" in err and "diffusion_pytorch_model.safetensors" in err
     assert not (tmp_path / "out").exists()
@@ -224,7 +224,7 @@ def test_train_yaml_values_are_typed_with_the_recipe_mechanism(tmp_path):
     cfg = TrainConfig.from_yaml(path)
     assert cfg.learning_rate == 1e-4 and isinstance(cfg.learning_rate, float)
     path.write_text("learning_rate: fast\nmax_steps: '10'\nema: 1\ngpus: two\n")
-    with pytest.raises(RecipeError) as e:
+    with pytest.raises(ConfigError) as e:
         TrainConfig.from_yaml(path)
     text = str(e.value)
     for key in ("learning_rate: expected a number, got 'fast'", "max_steps: expected an integer",

@@ -11,6 +11,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from scr_ft.errors import EXIT_DIVERGED
 from scr_ft.train import cli as train_cli
 from scr_ft.train import finetune
 from scr_ft.train.checkpoint import list_checkpoints
@@ -126,7 +127,7 @@ def test_nan_guard_exit_code(tmp_path, tiny_model, manifest, monkeypatch, capsys
     rc = _cli(["train", "--data", str(manifest), "--pretrained", str(tiny_model), "--output-dir",
                str(tmp_path / "run"), "--cpu", "--max-steps", "2", "--batch-size", "4", "--resolution", "64",
                "--num-workers", "0", "--report-to", "none"])
-    assert rc == train_cli.EXIT_DIVERGED
+    assert rc == EXIT_DIVERGED == 3
     assert "loss is inf at step 1" in capsys.readouterr().err
 
 
