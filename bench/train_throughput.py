@@ -41,7 +41,7 @@ def plain_loop(model: str, data: str, steps: int, batch: int, resolution: int, w
     from transformers import CLIPTextModel, CLIPTokenizer
 
     from scr_ft.manifest import Manifest
-    from scr_ft.train.rows import decode_image
+    from scr_ft.train.rows import manifest_pixels
 
     tok = CLIPTokenizer.from_pretrained(model, subfolder="tokenizer")
     vae = AutoencoderKL.from_pretrained(model, subfolder="vae").requires_grad_(False).eval()
@@ -58,7 +58,7 @@ def plain_loop(model: str, data: str, steps: int, batch: int, resolution: int, w
         def __getitem__(self, i):
             ids = tok(rows[i]["caption"], padding="max_length", max_length=77, truncation=True,
                       return_tensors="pt").input_ids[0]
-            return decode_image(rows[i]["image"], resolution), ids
+            return manifest_pixels(rows[i]["image"], resolution), ids
 
     loader = torch.utils.data.DataLoader(Rows(), batch_size=batch, shuffle=True, num_workers=workers,
                                          drop_last=True, persistent_workers=workers > 0)

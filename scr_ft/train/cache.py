@@ -29,7 +29,7 @@ from ..io import write_json_atomic
 from ..manifest import Manifest
 from .components import Frozen
 from .data import ShardLRU
-from .rows import TRAIN_COLUMNS, decode_image, shard_sizes
+from .rows import TRAIN_COLUMNS, manifest_pixels, shard_sizes
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +97,7 @@ def encode_shard(
     means, stds = [], []
     images = table.column("image")
     for i in range(0, len(captions), batch):
-        pixels = torch.stack([decode_image(images[j].as_py(), resolution)
+        pixels = torch.stack([manifest_pixels(images[j].as_py(), resolution)
                               for j in range(i, min(i + batch, len(captions)))])
         dist = frozen.vae.encode(pixels.to(device, dtype=dtype)).latent_dist
         means.append(dist.mean.to(torch.float16).cpu())
@@ -209,7 +209,7 @@ def cache_latents(data: str, pretrained: str, resolution: int = 256, cache_dir: 
     from .components import check_pretrained, load_frozen
     from .rows import open_training_manifest
 
-    manifest = open_training_manifest(data)
+    manifest = open_training_manifest(data, resolution)
     check_pretrained(pretrained)
     device = torch.device("cuda" if torch.cuda.is_available() and not cpu else "cpu")
     frozen = load_frozen(pretrained, device)

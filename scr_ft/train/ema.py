@@ -8,7 +8,15 @@ import torch
 
 
 class EMA:
-    """shadow <- decay * shadow + (1 - decay) * weights, after every optimizer step."""
+    """shadow <- decay * shadow + (1 - decay) * weights, after every optimizer step.
+
+    Not diffusers' `EMAModel`, for two reasons: its decay is min(decay, (1 + n) / (10 + n)) at step n
+    unless told otherwise (a warmup the `ema_decay` option does not promise), and its
+    `save_pretrained` writes its own state (decay, optimization_step, ...) into the U-Net's
+    config.json, while `unet_ema/` here is a plain diffusers U-Net folder that export ships as is
+    and resume reads back bit-exactly (fp32 shadow, safetensors). With `min_decay=decay,
+    update_after_step=-1` EMAModel computes the same average (tests/train/test_diffusers_parity.py).
+    """
 
     def __init__(self, model: torch.nn.Module, decay: float):
         self.decay = decay

@@ -125,7 +125,7 @@ def run_train(cfg: TrainConfig) -> int:
     cfg.validate()
     cfg.pretrained = resolve_pretrained(cfg.pretrained)  # the ranks and run.json get the absolute path
     # cheap checks first, in the parent: nothing is spawned for a bad path or manifest
-    manifest = open_training_manifest(cfg.data)
+    manifest = open_training_manifest(cfg.data, cfg.resolution)  # warns when it would upsample
     check_pretrained(cfg.pretrained)
     check_tracker(cfg)
     if launched_externally() and os.environ.get(LOCK_HELD_ENV):

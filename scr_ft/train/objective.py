@@ -41,16 +41,29 @@ def denoising_loss(unet, noise_scheduler, latents, text, gen, snr_gamma=None, no
     pred = unet(noisy, t, encoder_hidden_states=text).sample
     per_image = F.mse_loss(pred.float(), target.float(), reduction="none").mean(dim=(1, 2, 3))
     if snr_gamma:
-        ac = noise_scheduler.alphas_cumprod.to(latents.device)[t].float()
-        snr = ac / (1 - ac)
-        clipped = torch.clamp(snr, max=snr_gamma)
-        # min-SNR-gamma: weight = min(SNR, gamma) / SNR in epsilon space; /(SNR+1) for v; raw for x0
-        weight = {"epsilon": clipped / snr, "v_prediction": clipped / (snr + 1), "sample": clipped}[kind]
-        per_image = per_image * weight
+        per_image = per_image * min_snr_weights(noise_scheduler, t, snr_gamma, kind)
     return per_image.mean()
 
 
+def min_snr_weights(noise_scheduler, t: torch.Tensor, gamma: float, prediction_type: str) -> torch.Tensor:
+    """Min-SNR-gamma loss weights (Hang et al. 2023) of timesteps `t`: min(SNR, gamma) / SNR for an
+    epsilon target, / (SNR + 1) for v, unscaled for x0. The SNR is diffusers' `compute_snr`."""
+    from diffusers.training_utils import compute_snr
+
+    snr = compute_snr(noise_scheduler, t)
+    clipped = torch.clamp(snr, max=gamma)
+    return {"epsilon": clipped / snr, "v_prediction": clipped / (snr + 1), "sample": clipped}[prediction_type]
+
+
 def lr_lambda(cfg: TrainConfig):
+    """The LR factor after `step` optimizer steps: linear warmup, then constant, linear or cosine decay.
+
+    After warmup it equals diffusers' `get_scheduler` (same formulas). It is written here, not taken
+    from diffusers, for the warmup: diffusers' factor is step / warmup, so the first optimizer step
+    runs at lr 0 (wasted, and a 1-step warmup is a step that changes nothing); ours is
+    (step + 1) / warmup, i.e. diffusers' value one step later, reaching the full LR on step
+    `warmup`. Both are LambdaLR, so resume (which restores `last_epoch`) is bit-exact either way.
+    """
     warm, total, kind = cfg.lr_warmup_steps, cfg.max_steps, cfg.lr_scheduler
 
     def factor(step: int) -> float:  # step = optimizer steps already taken

@@ -5,6 +5,7 @@ Images are fed to the VAE in [-1, 1], RGB, channels first: the scaling SD's VAE 
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -13,15 +14,20 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from ..errors import ManifestError
+from ..errors import ClipError, ManifestError
 from ..manifest import Manifest
+from ..media.image import decode_image, resize_center_crop
 from .data import ShardLRU
+
+log = logging.getLogger(__name__)
 
 TRAIN_COLUMNS = {"image": pa.binary(), "caption": pa.string()}
 
 
-def open_training_manifest(path: str | Path) -> Manifest:
+def open_training_manifest(path: str | Path, resolution: int | None = None) -> Manifest:
     """Open a manifest and check, before any model is loaded, that it can feed training.
+
+    With `resolution`, also warn when the manifest's images are smaller (see `check_image_size`).
 
     Raises:
         ManifestError: missing folder, incomplete or empty manifest, or columns of the wrong type.
@@ -49,7 +55,23 @@ def open_training_manifest(path: str | Path) -> Manifest:
             f"--data {root}: {manifest.shard_paths[0].name} does not have the training schema: "
             + "; ".join(problems)
         )
+    if resolution is not None:
+        check_image_size(manifest, resolution)
     return manifest
+
+
+def check_image_size(manifest: Manifest, resolution: int) -> str | None:
+    """Warn (and return the warning) when the manifest's `image_size` is below the training
+    `resolution`: every image would be upsampled, blurring what the U-Net learns from. A larger
+    `image_size` is fine (downsampled with an area filter). Manifests without `image_size`: no check."""
+    size = manifest.summary.get("image_size")
+    if not isinstance(size, int) or size >= resolution:
+        return None
+    message = (f"--data {manifest.root}: its images are {size} px (manifest image_size) but --resolution is "
+               f"{resolution}: every image is upsampled {resolution / size:.2g}x. Rebuild the manifest with "
+               f"image_size: {resolution}, or train with --resolution {size}")
+    log.warning(message)
+    return message
 
 
 def shard_sizes(manifest: Manifest) -> list[int]:
@@ -62,22 +84,20 @@ def lru_size(sizes: list[int], shuffle_buffer: int, cap: int = 16) -> int:
     return max(2, min(cap, -(-shuffle_buffer // typical) + 2))
 
 
-def decode_image(jpeg: bytes, resolution: int) -> torch.Tensor:
-    """JPEG bytes -> float tensor (3, res, res) in [-1, 1], RGB; resize short side, centre crop."""
-    import cv2
+def manifest_pixels(jpeg: bytes, resolution: int) -> torch.Tensor:
+    """A manifest JPEG as the VAE's input: float tensor (3, res, res) in [-1, 1], RGB.
 
-    bgr = cv2.imdecode(np.frombuffer(jpeg, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError("undecodable JPEG in the manifest")
-    h, w = bgr.shape[:2]
-    if (h, w) != (resolution, resolution):
-        scale = resolution / min(h, w)
-        size = (max(resolution, round(w * scale)), max(resolution, round(h * scale)))
-        interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_CUBIC
-        bgr = cv2.resize(bgr, size, interpolation=interp)
-        h, w = bgr.shape[:2]
-        top, left = (h - resolution) // 2, (w - resolution) // 2
-        bgr = bgr[top : top + resolution, left : left + resolution]
+    Decoded and centre-cropped/resized by `media.image` (the functions that wrote the manifest);
+    a manifest image is already square, so this is one resize (none when image_size == resolution).
+
+    Raises:
+        ManifestError: the bytes are not a decodable, complete image.
+    """
+    try:
+        bgr = resize_center_crop(decode_image(jpeg, "manifest image"), resolution)
+    except ClipError as e:
+        raise ManifestError(f"{e.detail} (reason {e.reason}); rebuild or verify the manifest "
+                            "(scr-ft inspect --verify)") from e
     rgb = np.ascontiguousarray(bgr[:, :, ::-1])
     return torch.from_numpy(rgb).permute(2, 0, 1).float().div_(127.5).sub_(1.0)
 
@@ -128,7 +148,7 @@ class ImageTransform:
             row["caption"], padding="max_length", max_length=self.tokenizer.model_max_length,
             truncation=True, return_tensors="pt",
         ).input_ids[0]
-        return {"pixels": decode_image(row["image"], self.resolution), "input_ids": ids}
+        return {"pixels": manifest_pixels(row["image"], self.resolution), "input_ids": ids}
 
 
 def cached_transform(row: dict[str, Any]) -> dict[str, Any]:

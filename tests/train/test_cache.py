@@ -36,7 +36,7 @@ def cached(tmp_path_factory, tiny_model, make_manifest):
 def test_cache_layout_and_values(cached, tiny_model):
     from diffusers import AutoencoderKL
 
-    from scr_ft.train.rows import decode_image
+    from scr_ft.train.rows import manifest_pixels
 
     data, cache_dir = cached
     info = json.loads((cache_dir / CACHE_FILE).read_text())
@@ -47,7 +47,7 @@ def test_cache_layout_and_values(cached, tiny_model):
     rows = Manifest(data).read_shard(0, ["image", "caption"]).to_pylist()
     vae = AutoencoderKL.from_pretrained(tiny_model, subfolder="vae")
     with torch.no_grad():
-        dist = vae.encode(decode_image(rows[3]["image"], 64)[None]).latent_dist
+        dist = vae.encode(manifest_pixels(rows[3]["image"], 64)[None]).latent_dist
     torch.testing.assert_close(shard["mean"][3].float(), dist.mean[0], atol=2e-3, rtol=2e-3)
     torch.testing.assert_close(shard["std"][3].float(), dist.std[0], atol=2e-3, rtol=2e-3)
 

@@ -35,12 +35,12 @@ def fixed_eval_loss(unet, model_dir: Path, manifest: Path) -> float:
     """Denoising loss on fixed rows, noise and timesteps: comparable across weights."""
     from scr_ft.manifest import Manifest
     from scr_ft.train.components import load_frozen, load_noise_scheduler
-    from scr_ft.train.rows import decode_image
+    from scr_ft.train.rows import manifest_pixels
 
     frozen = load_frozen(str(model_dir), torch.device("cpu"))
     sched = load_noise_scheduler(str(model_dir))
     rows = Manifest(manifest).read_shard(0, ["image", "caption"]).to_pylist()[:8]
-    pixels = torch.stack([decode_image(r["image"], 64) for r in rows])
+    pixels = torch.stack([manifest_pixels(r["image"], 64) for r in rows])
     ids = frozen.tokenizer([r["caption"] for r in rows], padding="max_length", max_length=77,
                            truncation=True, return_tensors="pt").input_ids
     latents = frozen.vae.encode(pixels).latent_dist.mean * frozen.vae.config.scaling_factor
