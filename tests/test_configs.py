@@ -195,3 +195,27 @@ def test_exit_codes_bad_input_is_2(tmp_path, capsys):
     assert main(["merge-manifests", str(tmp_path / "none")]) == EXIT_BAD_INPUT
     assert main(["demo", "--recipe", str(tmp_path / "none.yaml")]) == EXIT_BAD_INPUT
     shutil.rmtree(tmp_path / "out", ignore_errors=True)
+
+
+def test_exit_codes_internal_errors_keep_their_traceback(tmp_path, monkeypatch, sample_root):
+    from scr_ft.pipeline import build
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(build, "build_dataset", broken)
+    path = write_recipe(tmp_path / "r.yaml", demo_recipe_dict(sample_root))
+    with pytest.raises(RuntimeError, match="a bug"):  # not reported as bad input: Python exits 1
+        main(["build-dataset", str(path), "--out", str(tmp_path / "m")])
+    with pytest.raises(SystemExit) as e:
+        main(["train", "--no-such-flag"])
+    assert e.value.code == EXIT_BAD_INPUT
+
+
+def test_probe_demos_per_task_old_flag_is_a_deprecated_alias():
+    from scr_ft.probe.cli import demos_per_task
+
+    assert demos_per_task(parse_args(build_parser(), ["probe-demos", "--out", "d", "--demos-per-task", "4"])) == 4
+    args = parse_args(build_parser(), ["probe-demos", "--out", "d", "--per-task", "3"])
+    with pytest.warns(FutureWarning, match="--per-task is deprecated"):
+        assert demos_per_task(args) == 3

@@ -6,6 +6,12 @@ and raises one `ConfigError` listing every problem (so a user fixes a file in on
 `load_config_file` reads YAML or JSON, `config_to_dict`/`save_config` write what `parse_config`
 reads back, and `apply_overrides` applies `a.b=value` / `sources.0.max_clips=10` edits.
 
+One spelling per idea across stages: `image_size` is the side of stored or rendered images
+(recipes, probe demos, ProbeConfig), `resolution` the side a model sees (TrainConfig,
+EncoderConfig; ProbeConfig's `encoder_resolution` overrides the encoder's); `learning_rate`
+(TrainConfig, ProbeConfig); a singular name holds one value (`camera: images0`), a plural a list
+(`cameras: [...]`). An old spelling stays readable through a class's `renamed_keys` (with a warning).
+
 Why our own ~200 lines rather than draccus (lerobot's), dacite or pydantic: none of them is a
 dependency of the base install (the data stage needs only numpy/pyarrow/yaml/opencv); dacite stops at
 the first bad field, while a recipe should list every problem at once, each with file and key; PyYAML

@@ -112,12 +112,20 @@ def cmd_probe(args: argparse.Namespace) -> int:
     return 0
 
 
+def demos_per_task(args: argparse.Namespace) -> int:
+    """--demos-per-task, or the old --per-task (with a warning)."""
+    if args.per_task is not None:
+        warnings.warn("--per-task is deprecated, use --demos-per-task", FutureWarning, stacklevel=2)
+        return args.per_task
+    return args.demos_per_task
+
+
 def cmd_probe_demos(args: argparse.Namespace) -> int:
     from .demos import DemoConfig, write_demos
     from .suites import get_suite
 
     get_suite(args.suite).require_sim()
-    cfg = DemoConfig(suite=args.suite, per_task=args.per_task, image_size=args.image_size)
+    cfg = DemoConfig(suite=args.suite, per_task=demos_per_task(args), image_size=args.image_size)
     if args.tasks:
         cfg.tasks = _csv(args.tasks)
     if args.cameras is not None:
@@ -132,7 +140,8 @@ def cmd_probe_demos(args: argparse.Namespace) -> int:
                   f"({t['tried']} tried)  steps {min(t['steps'], default=0)}-{max(t['steps'], default=0)}")
             ok &= t["episodes"] >= cfg.per_task
     if not ok:
-        print("error: some tasks have fewer demos than --per-task (see the failed seeds in demos.json)", file=sys.stderr)
+        print("error: some tasks have fewer demos than --demos-per-task (see the failed seeds in demos.json)",
+              file=sys.stderr)
     return 0 if ok else EXIT_INTERNAL  # the experts failed: not the input
 
 
@@ -206,7 +215,9 @@ def register(subparsers) -> None:
                                           "the successful ones, with per-camera frames. Needs scr-ft[probe].")
     p.add_argument("--suite", default="franka-kitchen", choices=suites)
     p.add_argument("--out", required=True, help="demos folder")
-    p.add_argument("--per-task", type=int, default=25, help="successful demos per task (default 25)")
+    p.add_argument("--demos-per-task", type=int, default=25, help="successful demos per task (default 25), as in "
+                                                                  "scr-ft probe")
+    p.add_argument("--per-task", type=int, help=argparse.SUPPRESS)  # the old name of --demos-per-task
     p.add_argument("--tasks", help="comma list (default: all five of the suite)")
     p.add_argument("--cameras", help="comma list (default left,right,top; metaworld: top_cap2; '' for none)")
     p.add_argument("--image-size", type=int, default=256)

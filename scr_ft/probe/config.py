@@ -19,9 +19,7 @@ PROTOCOLS = ("full", "small", "quick")
 
 @dataclass
 class ProbeConfig:
-    # Spelling across stages: `image_size` is the side of stored or rendered images (recipes, demos,
-    # here), `resolution` the side a model sees (TrainConfig, EncoderConfig); `encoder_resolution`
-    # overrides the encoder's `resolution`. `learning_rate` as in TrainConfig (`lr` still loads).
+    # spellings as in every stage (config/parse.py): image_size, encoder_resolution, learning_rate
     renamed_keys: ClassVar[dict[str, str]] = {"lr": "learning_rate"}
 
     suite: str = _f("franka-kitchen", f"benchmark suite ({', '.join(SUITES)})")
