@@ -27,7 +27,7 @@ def test_bad_recipe_exits_2_naming_key_and_file(tmp_path, sample_root):
     data = demo_recipe_dict(sample_root, frame_per_clip=4)
     path = write_recipe(tmp_path / "typo.yaml", data)
     proc = subprocess.run([sys.executable, "-m", "scr_ft.cli", "build-dataset", str(path), "--out",
-                           str(tmp_path / "m")], capture_output=True, text=True)
+                           str(tmp_path / "m")], check=False, capture_output=True, text=True)
     assert proc.returncode == 2
     assert str(path) in proc.stderr and "frame_per_clip: unknown key" in proc.stderr
     assert "Traceback" not in proc.stderr and not (tmp_path / "m").exists()
@@ -46,11 +46,12 @@ def test_build_then_inspect_verify_detects_a_changed_shard(tmp_path, sample_root
 
 
 def test_help_lists_every_stage():
-    proc = subprocess.run([sys.executable, "-m", "scr_ft.cli", "--help"], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "scr_ft.cli", "--help"], check=False, capture_output=True,
+                          text=True)
     for command in ("build-dataset", "inspect", "make-sample-data", "demo"):
         assert command in proc.stdout
     proc = subprocess.run([sys.executable, "-m", "scr_ft.cli", "build-dataset", "--help"], capture_output=True,
-                          text=True)
+                          check=False, text=True)
     assert "--resume" in proc.stdout and "--retry-failed" in proc.stdout and "KEY=VALUE" in proc.stdout
 
 

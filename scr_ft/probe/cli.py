@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import warnings
 from typing import TYPE_CHECKING
 
@@ -139,10 +138,10 @@ def cmd_probe_demos(args: argparse.Namespace) -> int:
             print(f"  {task:20s} {t['episodes']:4d} kept  expert success {100 * t['expert_success_rate']:.1f}% "
                   f"({t['tried']} tried)  steps {min(t['steps'], default=0)}-{max(t['steps'], default=0)}")
             ok &= t["episodes"] >= cfg.per_task
-    if not ok:
-        print("error: some tasks have fewer demos than --demos-per-task (see the failed seeds in demos.json)",
-              file=sys.stderr)
-    return 0 if ok else EXIT_INTERNAL  # the experts failed: not the input
+    if not ok:  # the scripted experts failed, not the input
+        return fail("some tasks have fewer demos than --demos-per-task (see the failed seeds in demos.json)",
+                    EXIT_INTERNAL)
+    return 0
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
