@@ -1,10 +1,11 @@
 """Typed configs from YAML/JSON: dataclass fields, checked with messages that name the key and file.
 
 One mechanism serves every config (`DataRecipe`, `TrainConfig`, `EncoderConfig`, `ProbeConfig`):
-`config_field` declares a field with its help text, `parse_config` builds the dataclass from plain data
-and raises one `ConfigError` listing every problem (so a user fixes a file in one pass),
-`load_config_file` reads YAML or JSON, `config_to_dict`/`save_config` write what `parse_config`
-reads back, and `apply_overrides` applies `a.b=value` / `sources.0.max_clips=10` edits.
+`config_field` declares a field with its help text (recipe classes comment theirs instead),
+`parse_config` builds the dataclass from plain data and raises one `ConfigError` listing every
+problem (so a user fixes a file in one pass), `load_config_file` reads YAML or JSON,
+`config_to_dict`/`save_config` write what `parse_config` reads back, `apply_overrides` applies
+`a.b=value` / `sources.0.max_clips=10` edits and `parse_args` takes them anywhere on a command line.
 
 One spelling per idea across stages: `image_size` is the side of stored or rendered images
 (recipes, probe demos, ProbeConfig), `resolution` the side a model sees (TrainConfig,
@@ -12,7 +13,7 @@ EncoderConfig; ProbeConfig's `encoder_resolution` overrides the encoder's); `lea
 (TrainConfig, ProbeConfig); a singular name holds one value (`camera: images0`), a plural a list
 (`cameras: [...]`). An old spelling stays readable through a class's `renamed_keys` (with a warning).
 
-Why our own ~200 lines rather than draccus (lerobot's), dacite or pydantic: none of them is a
+Why our own module rather than draccus (lerobot's), dacite or pydantic: none of them is a
 dependency of the base install (the data stage needs only numpy/pyarrow/yaml/opencv); dacite stops at
 the first bad field, while a recipe should list every problem at once, each with file and key; PyYAML
 reads `1e-4` as a string (YAML 1.1), which we accept as a float; and the configs stay plain
@@ -42,7 +43,7 @@ _OVERRIDE = re.compile(r"^[A-Za-z_][\w.]*=")  # a.b=value, sources.0.max_clips=5
 def config_field(default: Any = dataclasses.MISSING, help: str = "", **metadata: Any) -> Any:
     """A dataclass field whose `help` is its documentation and its `--help` text.
 
-    List, tuple and dict defaults are copied per instance (a `default_factory`).
+    List and dict defaults are copied per instance (a `default_factory`); use tuples for fixed lists.
     """
     meta = {"help": help, **metadata}
     if isinstance(default, (list, dict)):
@@ -241,7 +242,6 @@ def split_overrides(extra: list[str]) -> tuple[list[str], list[str]]:
     """Split command-line leftovers into `key=value` overrides and everything else (unknown options)."""
     overrides = [a for a in extra if _OVERRIDE.match(a)]
     return overrides, [a for a in extra if not _OVERRIDE.match(a)]
-
 
 
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
