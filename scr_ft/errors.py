@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -38,11 +39,10 @@ def run_command(func: Callable[[Any], int], args: Any) -> int:
 def reported(func: Callable[[Any], int]) -> Callable[[Any], int]:
     """`func` run through `run_command`: what each subcommand's `func` is, so that calling it
     directly (tests, `python -m scr_ft.train`) gives the same exit codes as `scr-ft`."""
+    @functools.wraps(func)  # keeps its name and module (what `scr-ft --help` wiring tests look at)
     def command(args: Any) -> int:
         return run_command(func, args)
 
-    command.__name__ = command.__qualname__ = func.__name__
-    command.__doc__ = func.__doc__
     return command
 
 
