@@ -12,7 +12,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from scr_ft.train import cli as train_cli
+from scr_ft.errors import EXIT_DIVERGED
 from scr_ft.train import finetune
 from scr_ft.train.checkpoint import list_checkpoints
 from scr_ft.train.config import TrainConfig
@@ -36,12 +36,12 @@ def fixed_eval_loss(unet, model_dir: Path, manifest: Path) -> float:
     """Denoising loss on fixed rows, noise and timesteps: comparable across weights."""
     from scr_ft.manifest import Manifest
     from scr_ft.train.components import load_frozen, load_noise_scheduler
-    from scr_ft.train.rows import decode_image
+    from scr_ft.train.rows import manifest_pixels
 
     frozen = load_frozen(str(model_dir), torch.device("cpu"))
     sched = load_noise_scheduler(str(model_dir))
     rows = Manifest(manifest).read_shard(0, ["image", "caption"]).to_pylist()[:8]
-    pixels = torch.stack([decode_image(r["image"], 64) for r in rows])
+    pixels = torch.stack([manifest_pixels(r["image"], 64) for r in rows])
     ids = frozen.tokenizer([r["caption"] for r in rows], padding="max_length", max_length=77,
                            truncation=True, return_tensors="pt").input_ids
     latents = frozen.vae.encode(pixels).latent_dist.mean * frozen.vae.config.scaling_factor
@@ -122,7 +122,7 @@ def test_nan_guard_exit_code(tmp_path, tiny_model, manifest, monkeypatch, capsys
     rc = cli(["train", "--data", str(manifest), "--pretrained", str(tiny_model), "--output-dir",
                str(tmp_path / "run"), "--cpu", "--max-steps", "2", "--batch-size", "4", "--resolution", "64",
                "--num-workers", "0", "--report-to", "none"])
-    assert rc == train_cli.EXIT_DIVERGED
+    assert rc == EXIT_DIVERGED == 3
     assert "loss is inf at step 1" in capsys.readouterr().err
 
 
