@@ -206,9 +206,7 @@ def test_exit_codes_internal_errors_keep_their_traceback(tmp_path, monkeypatch, 
     path = write_recipe(tmp_path / "r.yaml", demo_recipe_dict(sample_root))
     with pytest.raises(RuntimeError, match="a bug"):  # not reported as bad input: Python exits 1
         cli(["build-dataset", str(path), "--out", str(tmp_path / "m")])
-    with pytest.raises(SystemExit) as e:
-        cli(["train", "--no-such-flag"])
-    assert e.value.code == EXIT_BAD_INPUT
+    assert cli(["train", "--no-such-flag"]) == EXIT_BAD_INPUT  # argparse's own exit
 
 
 def test_probe_demos_per_task_old_flag_is_a_deprecated_alias():
