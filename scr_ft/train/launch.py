@@ -8,6 +8,7 @@ and the recipe checks that the group it joined has the size that was asked for.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import subprocess
@@ -18,10 +19,10 @@ import torch
 
 from .components import check_pretrained
 from .config import TrainConfig, resolve_pretrained
-from .errors import LaunchError
+from .errors import LaunchError, TrainingDiverged
 from .hooks import CheckpointHook
 from .rows import open_training_manifest
-from .run_layout import LAUNCH_CONFIG
+from .run_layout import DIVERGED_FILE, LAUNCH_CONFIG
 
 log = logging.getLogger("scr_ft.train")
 
@@ -136,6 +137,13 @@ def run_worker(cfg: TrainConfig, on_checkpoint: list[CheckpointHook] | None = No
     recipe.setup()
     try:
         return recipe.train()
+    except TrainingDiverged as e:
+        # torchrun reports any failed rank as exit 1: rank 0 leaves the reason for our launcher (_start)
+        if launched_externally() and int(os.environ.get("RANK", "0")) == 0:
+            marker = Path(cfg.output_dir) / DIVERGED_FILE
+            marker.parent.mkdir(parents=True, exist_ok=True)
+            marker.write_text(json.dumps({"message": str(e)}))
+        raise
     finally:
         recipe.cleanup()
 
@@ -212,5 +220,10 @@ def _start(cfg: TrainConfig, on_checkpoint: list[CheckpointHook] | None) -> int:
     env[PARENT_PID_ENV] = str(os.getpid())
     if cfg.cpu:
         env["ACCELERATE_USE_CPU"] = "1"  # with torchrun this gives real gloo DDP on CPU
+    diverged = Path(cfg.output_dir) / DIVERGED_FILE
+    diverged.unlink(missing_ok=True)  # a marker from an earlier launch says nothing about this one
     log.info("starting %d processes: torchrun %s", cfg.gpus, " ".join(cmd[3:]))
-    return subprocess.run(cmd, env=env, check=False).returncode
+    returncode = subprocess.run(cmd, env=env, check=False).returncode
+    if returncode != 0 and diverged.is_file():
+        raise TrainingDiverged(json.loads(diverged.read_text())["message"])  # exit code 3, as in one process
+    return returncode

@@ -7,6 +7,7 @@
       logs/rank_00000.log         each rank's log (log_file)
       tensorboard/                with --report-to tensorboard (TENSORBOARD_DIR)
       .launch/train.json          the config the ranks of `--gpus N` start from (LAUNCH_CONFIG)
+      .launch/diverged.json       rank 0's TrainingDiverged message, for the launcher's exit code 3 (DIVERGED_FILE)
       checkpoint-<step>/          see train/checkpoint.py for how it is written (checkpoint_dir)
         unet/  unet_ema/          diffusers U-Net; the EMA one only with --ema (unet_dir)
         optimizer.pt  scheduler.json  grad_scaler.json
@@ -28,6 +29,7 @@ LOSS_PNG = "loss.png"
 LOGS_DIR = "logs"
 TENSORBOARD_DIR = "tensorboard"
 LAUNCH_CONFIG = ".launch/train.json"
+DIVERGED_FILE = ".launch/diverged.json"
 
 CKPT_PREFIX = "checkpoint-"
 CKPT_RE = re.compile(rf"^{CKPT_PREFIX}(\d+)$")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -98,3 +99,17 @@ def test_ddp_builds_the_cache_on_every_rank(runs):
     rank1 = (root / "full" / "logs" / "rank_00001.log").read_text()
     assert "cached shard 2/3" in rank1  # rank 1 encoded its own shard (i % world == rank)
     assert json.loads((root / "full" / "run.json").read_text())["derived"]["cached_latents"] is True
+
+
+@pytest.mark.slow
+def test_a_diverged_multi_process_run_exits_3(tmp_path, tiny_model, make_manifest):
+    """torchrun reports a failed rank as 1; the launcher turns rank 0's divergence back into 3."""
+    data = make_manifest(tmp_path / "m", [8])
+    cmd = [sys.executable, "-m", "scr_ft.train", "--data", str(data), "--pretrained", str(tiny_model),
+           "--output-dir", str(tmp_path / "run"), "--cpu", "--gpus", "2", "--batch-size", "4",
+           "--micro-batch-size", "2", "--resolution", "64", "--num-workers", "0", "--report-to", "none",
+           "--max-steps", "4", "--learning-rate", "1e30"]  # Adam moves every weight by ~lr: step 2 is nan
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600, check=False)
+    assert proc.returncode == 3, proc.stderr[-3000:]
+    assert re.search(r"error: loss is (nan|inf) at step 2: stopped before applying the update", proc.stderr)
