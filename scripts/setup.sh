@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# One-command setup: a virtual environment in .venv with scr-ft and everything its tests need.
+# One-command setup: a virtual environment in .venv with scr-ft and everything its tests need,
+# the probes' simulators included (scripts/setup_probe.sh; SCR_FT_SETUP_PROBE=0 leaves them out).
 #   bash scripts/setup.sh
 # torch is installed first and pinned (SCR_FT_TORCH overrides it, e.g. a CUDA build on a GPU
 # machine): installing the package first would let pip pull a multi-GB default build.
@@ -14,4 +15,7 @@ PYTHON=${PYTHON:-python3}
 # the tiny test pipeline reads the CLIP BPE vocabulary shipped in this wheel; --no-deps keeps its
 # torchvision requirement (and the torch upgrade it would pull) out
 .venv/bin/python -m pip install -q --no-deps open_clip_torch
+if [ "${SCR_FT_SETUP_PROBE:-1}" != 0 ]; then
+  bash scripts/setup_probe.sh   # Mesa EGL/OSMesa, gymnasium-robotics, metaworld, mujoco 3.3.0 (~20 s)
+fi
 echo "scr-ft installed in .venv: . .venv/bin/activate && scr-ft --help"

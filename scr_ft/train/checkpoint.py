@@ -18,8 +18,9 @@ is written into `.checkpoint-<step>.tmp/` and renamed when every rank has finish
 checkpoint of the same step renames the old one aside, renames the new one in, then deletes the
 old; pruning deletes the marker first. So a kill -9 at any moment leaves each checkpoint-<step>/
 complete or not counted, and never deletes the last complete one before its successor is in
-place. Only rank 0 writes shared files; each rank writes only its own RNG files. No pickles are
-written or read.
+place. Only rank 0 writes shared files; each rank writes only its own RNG files. Every file is JSON or
+safetensors except optimizer.pt, a `torch.save` of the optimizer's state dict (tensors and plain
+values), read back with `torch.load(weights_only=True)`, which refuses anything else.
 """
 
 from __future__ import annotations
