@@ -21,6 +21,8 @@ from torch import nn
 from ..encoder import build_compression_layer
 from .features import FeatureEncoder, TaskFeatures
 
+LR_SCHEDULES = ("constant", "cosine")
+
 
 def _compression_for(shape: tuple[int, ...], out_dim: int) -> tuple[nn.Module, int]:
     if len(shape) == 1:  # state vector: no compression
@@ -95,20 +97,25 @@ class TrainResult:
 
 def train_bc(data: TaskFeatures, epochs: int, batch_size: int, lr: float, hidden: int, compression_dim: int,
              seed: int, evaluate=None, eval_every: int = 0, device: str = "cpu", hidden_layers: int = 2,
-             activation: str = "tanh", history: int = 1) -> TrainResult:
+             activation: str = "tanh", history: int = 1, lr_schedule: str = "constant") -> TrainResult:
     """Train one policy; `evaluate(policy) -> (success_rate, frames)` runs every `eval_every` epochs and
     after the last one. The best evaluation is kept (the paper's protocol)."""
     many = None if evaluate is None else (lambda policies: [evaluate(policies[0])])
     return train_bc_many([(data, seed)], epochs, batch_size, lr, hidden, compression_dim, many, eval_every, device,
-                         hidden_layers, activation, history)[0]
+                         hidden_layers, activation, history, lr_schedule)[0]
 
 
 def train_bc_many(jobs: list[tuple[TaskFeatures, int]], epochs: int, batch_size: int, lr: float, hidden: int,
                   compression_dim: int, evaluate=None, eval_every: int = 0, device: str = "cpu",
-                  hidden_layers: int = 2, activation: str = "tanh", history: int = 1) -> list[TrainResult]:
+                  hidden_layers: int = 2, activation: str = "tanh", history: int = 1,
+                  lr_schedule: str = "constant") -> list[TrainResult]:
     """Train one policy per (features, seed) job in lockstep, so that every evaluation sees them all at once:
     `evaluate(policies) -> [(success_rate, frames), ...]` (one closed-loop run whose encoder forwards batch
-    across the jobs' cameras and seeds). Each job's result equals what `train_bc` alone gives it."""
+    across the jobs' cameras and seeds). Each job's result equals what `train_bc` alone gives it.
+    `lr_schedule`: `constant` (the paper's) or `cosine` (per epoch down to 0 at the last: the final
+    policy is not one noisy Adam step among many)."""
+    if lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"lr_schedule {lr_schedule!r} unknown; choose from {', '.join(LR_SCHEDULES)}")
     states, on_device = [], {}
     for data, seed in jobs:
         torch.manual_seed(seed)
@@ -122,8 +129,10 @@ def train_bc_many(jobs: list[tuple[TaskFeatures, int]], epochs: int, batch_size:
                                    torch.from_numpy(data.proprio).to(device), torch.from_numpy(data.action).to(device))
         feats, window, prop, action = on_device[id(data)]
         target = (action - policy.a_mean) / policy.a_std
+        opt = torch.optim.Adam(policy.parameters(), lr=lr)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs) if lr_schedule == "cosine" else None
         states.append({"policy": policy, "gen": gen, "feats": feats, "window": window, "prop": prop,
-                       "target": target, "opt": torch.optim.Adam(policy.parameters(), lr=lr), "loss": 0.0,
+                       "target": target, "opt": opt, "sched": sched, "loss": 0.0,
                        "res": TrainResult(best_success=-1.0, best_epoch=-1)})
     for epoch in range(1, epochs + 1):
         for st in states:
@@ -141,6 +150,8 @@ def train_bc_many(jobs: list[tuple[TaskFeatures, int]], epochs: int, batch_size:
                 st["opt"].step()
                 loss_sum, batches = loss_sum + loss.item(), batches + 1
             st["loss"] = loss_sum / max(1, batches)
+            if st["sched"] is not None:
+                st["sched"].step()
             st["res"].seconds_train += time.perf_counter() - t0
         if evaluate is not None and ((eval_every and epoch % eval_every == 0) or epoch == epochs):
             t0 = time.perf_counter()
@@ -176,47 +187,50 @@ def rollout(policy: BCPolicy, encoder: FeatureEncoder, envs: list, camera: str |
                         stop_at_success)[0]
 
 
-def rollout_many(jobs: list[tuple[BCPolicy | None, str | None]], encoder: FeatureEncoder, envs: list,
+def rollout_many(jobs: list[tuple[BCPolicy | None, str | None]], encoder: FeatureEncoder, envs,
                  seeds: list[int], video_episodes: list[int] | None = None, encode_batch: int = 32,
                  action_fn=None, stop_at_success: bool = True) -> list[tuple[float, list[list[np.ndarray]]]]:
     """Every (policy, camera) job on every evaluation seed, `len(envs)` episodes in lockstep.
 
-    At each step the frames of all running episodes - whatever their job's camera or training seed -
-    go through the encoder in one batched call (in chunks of `encode_batch`), then each job's policy
-    acts on its own rows, on the features of each episode's last `history` frames. Any env renders
-    any camera. `stop_at_success`: an episode ends at its first success (Franka-Kitchen); otherwise
-    it runs to the horizon and the env's success at the last step counts (Meta-World, the authors'
-    protocol). Returns per job (success rate, video frames of its first `video_episodes[j]` episodes).
+    `envs`: a list of envs of one task, or an `EnvPool` (the same episodes, stepped and rendered in
+    worker processes). At each step the frames of all running episodes - whatever their job's camera
+    or training seed - go through the encoder in one batched call (in chunks of `encode_batch`), then
+    each job's policy acts on its own rows, on the features of each episode's last `history` frames.
+    Any env renders any camera. `stop_at_success`: an episode ends at its first success
+    (Franka-Kitchen); otherwise it runs to the horizon and the env's success at the last step counts
+    (Meta-World, the authors' protocol). Returns per job (success rate, video frames of its first
+    `video_episodes[j]` episodes).
     """
-    from .demos import jpeg_roundtrip
+    from .envpool import EnvPool, _Envs
 
+    pool = envs if isinstance(envs, EnvPool) else _Envs(list(envs))
     video_episodes = video_episodes or [0] * len(jobs)
     episodes = [(j, k, s) for j in range(len(jobs)) for k, s in enumerate(seeds)]
     successes: list[list[bool]] = [[] for _ in jobs]
     videos: list[list[list[np.ndarray]]] = [[] for _ in jobs]
-    for start in range(0, len(episodes), len(envs)):
-        wave = episodes[start:start + len(envs)]
-        active = envs[:len(wave)]
-        obs = [env.reset(s).proprio for env, (_, _, s) in zip(active, wave, strict=True)]
+    want_state = action_fn is None and not encoder.is_image
+    for start in range(0, len(episodes), len(pool)):
+        wave = episodes[start:start + len(pool)]
+        frames = {i: [] for i, (j, k, _) in enumerate(wave) if k < video_episodes[j] and jobs[j][1] is not None}
+
+        # the camera each episode renders: only where the encoder or a video needs the frame
+        camera = [jobs[j][1] if (encoder.is_image and action_fn is None) or i in frames else None
+                  for i, (j, _, _) in enumerate(wave)]
+        obs = dict(enumerate(pool.reset([(i, s, camera[i], want_state) for i, (_, _, s) in enumerate(wave)])))
         alive = list(range(len(wave)))
         windows: dict[int, list[torch.Tensor]] = {}  # per episode: features of its last `history` frames
-        frames = {i: [] for i, (j, k, _) in enumerate(wave) if k < video_episodes[j] and jobs[j][1] is not None}
         while alive:
-            imgs = {}
             for i in alive:
-                cam = jobs[wave[i][0]][1]
-                if cam is not None and (encoder.is_image or i in frames):
-                    imgs[i] = jpeg_roundtrip(active[i].render(cam))  # the demos' JPEG path
-                    if i in frames:
-                        frames[i].append(imgs[i])
-            proprio = np.stack([obs[i] for i in alive])
+                if i in frames:
+                    frames[i].append(obs[i].image)
+            proprio = np.stack([obs[i].proprio for i in alive])
             if action_fn is not None:
                 actions = action_fn(proprio)
             else:
                 if encoder.is_image:
-                    feats = encoder.encode(np.stack([imgs[i] for i in alive]), batch=encode_batch)
+                    feats = encoder.encode(np.stack([obs[i].image for i in alive]), batch=encode_batch)
                 else:
-                    feats = encoder.vector_features(np.stack([active[i].task_state() for i in alive]))
+                    feats = encoder.vector_features(np.stack([obs[i].state for i in alive]))
                 actions = None
                 for j in sorted({wave[i][0] for i in alive}):
                     policy = jobs[j][0]
@@ -229,15 +243,16 @@ def rollout_many(jobs: list[tuple[BCPolicy | None, str | None]], encoder: Featur
                     if actions is None:
                         actions = np.zeros((len(alive), a.shape[1]), np.float32)
                     actions[rows] = a
+            stepped = pool.step([(i, actions[r], camera[i], want_state) for r, i in enumerate(alive)],
+                                stop_at_success)
             still = []
-            for r, i in enumerate(alive):
-                res = active[i].step(actions[r])
-                obs[i] = res.proprio
-                if not ((res.success and stop_at_success) or res.done):
+            for i, o in zip(alive, stepped, strict=True):
+                obs[i] = o
+                if not ((o.success and stop_at_success) or o.done):
                     still.append(i)
             alive = still
         for i, (j, _, _) in enumerate(wave):
-            successes[j].append(active[i].success)
+            successes[j].append(obs[i].success)
             if i in frames:
                 videos[j].append(frames[i])
     return [(float(np.mean(s)) if s else 0.0, v) for s, v in zip(successes, videos, strict=True)]

@@ -30,6 +30,7 @@ class ProbeConfig:
     epochs: int = _f(500, "BC epochs over the demo frames")
     batch_size: int = _f(128, "BC batch size")
     lr: float = _f(1e-4, "Adam learning rate")
+    lr_schedule: str = _f("constant", "BC learning rate over epochs: constant (the paper's) or cosine (to 0 at the last)")
     hidden: int = _f(256, "width of the hidden layers of the MLP")
     hidden_layers: int = _f(2, "hidden layers of the MLP")
     activation: str = _f("tanh", "MLP nonlinearity: tanh or relu")
@@ -43,6 +44,8 @@ class ProbeConfig:
     seeds: tuple[int, ...] = _f((0, 1, 2), "training seeds; results are mean +- standard error over them")
     parallel_envs: int = _f(0, "evaluation episodes run in lockstep (over cameras, seeds and episodes), so the encoder "
                                "sees batches; 0: 75 on CUDA (3 seeds x 25 episodes), 8 on CPU")
+    env_workers: int = _f(-1, "processes that step and render the evaluation envs of image encoders (rendering is the "
+                              "CPU cost); -1: one per core on a CPU, none on CUDA; 0: in this process")
     encoder_resolution: int = _f(0, "resize images to this side before the encoder; 0: the encoder's own (256)")
     encode_batch: int = _f(32, "images per encoder forward")
     video_episodes: int = _f(2, "episodes of the best evaluation saved as MP4 per task x camera (first seed)")
@@ -79,7 +82,7 @@ class ProbeConfig:
     @classmethod
     def small(cls, **overrides: Any) -> ProbeConfig:
         """The CPU protocol (chosen by measurement, see the README's table of settings tried):
-        2 tasks, 1 camera, 10 demos, 64 px, 100 epochs, 2 x 10 evaluation episodes, 3 seeds."""
+        2 tasks, 1 camera, 20 demos, 64 px, 100 epochs, one evaluation of the final policy (10 episodes), 3 seeds."""
         return cls.for_suite(overrides.pop("suite", "franka-kitchen"), protocol="small", **overrides)
 
     @classmethod
@@ -103,6 +106,8 @@ class ProbeConfig:
             p.append("tasks: empty")
         if not self.cameras:
             p.append("cameras: empty")
+        if self.env_workers < -1:
+            p.append(f"env_workers: must be >= -1 (-1: automatic), got {self.env_workers}")
         if self.parallel_envs < 0:
             p.append(f"parallel_envs: must be >= 0 (0: automatic), got {self.parallel_envs}")
         for name in ("demos_per_task", "epochs", "batch_size", "hidden", "hidden_layers", "history", "eval_episodes",
@@ -111,6 +116,8 @@ class ProbeConfig:
                 p.append(f"{name}: must be >= 1, got {getattr(self, name)}")
         if self.image_size < 16:
             p.append(f"image_size: must be >= 16, got {self.image_size}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            p.append(f"lr_schedule: {self.lr_schedule!r} unknown; choose constant or cosine")
         if self.activation not in ("tanh", "relu"):
             p.append(f"activation: {self.activation!r} unknown; choose tanh or relu")
         if self.scene_shift < 0:
@@ -134,6 +141,10 @@ class ProbeConfig:
             c.device = "cuda" if torch.cuda.is_available() else "cpu"
         if not c.parallel_envs:
             c.parallel_envs = 75 if c.device.startswith("cuda") else 8
+        if c.env_workers < 0:
+            from .envpool import auto_workers
+
+            c.env_workers = auto_workers(c.device)
         return c
 
     def to_dict(self) -> dict[str, Any]:

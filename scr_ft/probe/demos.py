@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -110,8 +111,11 @@ def jpeg_roundtrip(rgb: np.ndarray) -> np.ndarray:
     return jpeg_decode(jpeg_bytes(rgb))
 
 
-def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict:
-    """Generate (or finish) the demos of every task; returns the summary written to demos.json."""
+def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True, workers: int = -1) -> dict:
+    """Generate (or finish) the demos of every task; returns the summary written to demos.json.
+
+    `workers`: processes writing tasks side by side (the expert's rendering is single-threaded);
+    -1: one per core; 0 or 1: in this process. The episodes do not depend on it."""
     from .suites import get_suite
 
     cfg = cfg.resolve()
@@ -126,47 +130,18 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict
         raise ValueError(f"{out}: holds demos with cameras {old['config']['cameras']} at "
                          f"{old['config']['image_size']} px, scene shift {old['config'].get('scene_shift', 0.0)}; "
                          f"use another --out for {list(cfg.cameras)} at {cfg.image_size} px, shift {cfg.scene_shift}")
-    schema = demo_schema(cfg.cameras, suite.proprio_dim, suite.action_dim)
-    tasks = {}
     t_start = time.perf_counter()
-    for task in cfg.tasks:
-        folder = out / task
-        have = sorted(folder.glob("episode_*.parquet")) if folder.is_dir() else []
-        prev = (old or {}).get("tasks", {}).get(task, {})
-        tried, failed, steps = prev.get("tried", 0), prev.get("failed_seeds", []), prev.get("steps", [])
-        kept = len(have)
-        tried = max(tried, len(have))  # a killed run wrote episodes but no summary
-        next_seed = max([cfg.seed_base + tried, *[_seed_of(p) + 1 for p in have]])
-        options = {"scene_shift": cfg.scene_shift} if cfg.scene_shift else {}
-        with suite.make_env(task, cfg.cameras, cfg.image_size, cfg.horizon, **options) as env:
-            while kept < cfg.per_task and tried < cfg.max_tries * cfg.per_task:
-                seed = next_seed
-                next_seed += 1
-                tried += 1
-                rows: list[dict] = []
+    prev = {t: (old or {}).get("tasks", {}).get(t, {}) for t in cfg.tasks}
+    workers = min(len(cfg.tasks), workers if workers >= 0 else _cores())
+    if workers > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
 
-                def record(t, proprio, action, rows=rows, seed=seed, index=kept):
-                    row = {"episode_index": index, "seed": seed, "frame_index": t, "proprio": proprio.tolist(),
-                           "state": env.task_state().tolist(), "action": action.astype(np.float32).tolist(),
-                           "success": bool(env.success)}
-                    for cam, img in env.render_all().items():
-                        row[f"image_{cam}"] = jpeg_bytes(img)
-                    rows.append(row)
-
-                res = suite.run_expert(env, seed, on_step=record)
-                if not res["success"]:
-                    failed.append(seed)
-                    log.warning("%s: expert failed on seed %d", task, seed)
-                    continue
-                write_parquet_atomic(folder / EPISODE_PATTERN.format(index=kept), pa.Table.from_pylist(rows, schema=schema))
-                steps.append(res["steps"])
-                kept += 1
-                if progress:
-                    print(f"  {task}: {kept}/{cfg.per_task} demos ({tried} tried, {len(failed)} failed)", flush=True)
-        tasks[task] = {"episodes": kept, "tried": tried, "failed_seeds": failed, "steps": steps,
-                       "expert_success_rate": (tried - len(failed)) / max(1, tried)}
-        if kept < cfg.per_task:
-            log.warning("%s: only %d of %d demos after %d tries", task, kept, cfg.per_task, tried)
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+            futures = {t: ex.submit(_write_task, str(out), cfg, t, prev[t], progress) for t in cfg.tasks}
+            tasks = {t: f.result() for t, f in futures.items()}
+    else:
+        tasks = {t: _write_task(str(out), cfg, t, prev[t], progress) for t in cfg.tasks}
     summary = {"format_version": FORMAT_VERSION, "scr_ft_version": __version__, "suite": cfg.suite,
                "config": {**asdict(cfg), "tasks": list(cfg.tasks), "cameras": list(cfg.cameras)},
                "tasks": {**(old or {}).get("tasks", {}), **tasks},
@@ -174,6 +149,55 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True) -> dict
                "seconds": round((old or {}).get("seconds", 0.0) + time.perf_counter() - t_start, 2)}  # over resumed calls
     write_json_atomic(out / SUMMARY_FILE, summary)
     return summary
+
+
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _write_task(out: str, cfg: DemoConfig, task: str, prev: dict, progress: bool) -> dict:
+    """The demos of one task (finishing what `prev`, its old summary entry, recorded); its summary entry."""
+    from .suites import get_suite
+
+    suite = get_suite(cfg.suite)
+    schema = demo_schema(cfg.cameras, suite.proprio_dim, suite.action_dim)
+    out = Path(out)
+    folder = out / task
+    have = sorted(folder.glob("episode_*.parquet")) if folder.is_dir() else []
+    tried, failed, steps = prev.get("tried", 0), prev.get("failed_seeds", []), prev.get("steps", [])
+    kept = len(have)
+    tried = max(tried, len(have))  # a killed run wrote episodes but no summary
+    next_seed = max([cfg.seed_base + tried, *[_seed_of(p) + 1 for p in have]])
+    options = {"scene_shift": cfg.scene_shift} if cfg.scene_shift else {}
+    with suite.make_env(task, cfg.cameras, cfg.image_size, cfg.horizon, **options) as env:
+        while kept < cfg.per_task and tried < cfg.max_tries * cfg.per_task:
+            seed = next_seed
+            next_seed += 1
+            tried += 1
+            rows: list[dict] = []
+
+            def record(t, proprio, action, rows=rows, seed=seed, index=kept):
+                row = {"episode_index": index, "seed": seed, "frame_index": t, "proprio": proprio.tolist(),
+                       "state": env.task_state().tolist(), "action": action.astype(np.float32).tolist(),
+                       "success": bool(env.success)}
+                for cam, img in env.render_all().items():
+                    row[f"image_{cam}"] = jpeg_bytes(img)
+                rows.append(row)
+
+            res = suite.run_expert(env, seed, on_step=record)
+            if not res["success"]:
+                failed.append(seed)
+                log.warning("%s: expert failed on seed %d", task, seed)
+                continue
+            write_parquet_atomic(folder / EPISODE_PATTERN.format(index=kept), pa.Table.from_pylist(rows, schema=schema))
+            steps.append(res["steps"])
+            kept += 1
+            if progress:
+                print(f"  {task}: {kept}/{cfg.per_task} demos ({tried} tried, {len(failed)} failed)", flush=True)
+    if kept < cfg.per_task:
+        log.warning("%s: only %d of %d demos after %d tries", task, kept, cfg.per_task, tried)
+    return {"episodes": kept, "tried": tried, "failed_seeds": failed, "steps": steps,
+            "expert_success_rate": (tried - len(failed)) / max(1, tried)}
 
 
 def _seed_of(path: Path) -> int:

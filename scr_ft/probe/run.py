@@ -15,6 +15,7 @@ from pathlib import Path
 
 from .config import ProbeConfig
 from .demos import EVAL_SEED_BASE, DemoConfig, DemoSet, read_summary, write_demos
+from .envpool import EnvPool
 from .features import MODEL_FREE, EncoderSpec, FeatureEncoder, demo_features
 from .report import ProbeResult, RunRow, write_mp4, write_outputs
 
@@ -69,8 +70,6 @@ def run_probe(encoders, cfg: ProbeConfig | None = None, progress: bool = True,
 
 
 def _run(encoders, cfg: ProbeConfig, progress: bool, loaded) -> ProbeResult:
-    import torch
-
     from .suites import get_suite
 
     suite = get_suite(cfg.suite)
@@ -87,7 +86,7 @@ def _run(encoders, cfg: ProbeConfig, progress: bool, loaded) -> ProbeResult:
     if len(set(labels)) != len(labels):
         raise ValueError(f"encoders: labels {labels} repeat; give each a name")
     out = Path(cfg.out)
-    seconds = {"demos": 0.0, "load": 0.0, "features": 0.0, "train": 0.0, "eval": 0.0, "report": 0.0}
+    seconds = {"demos": 0.0, "load": 0.0, "features": 0.0, "envs": 0.0, "train": 0.0, "eval": 0.0, "report": 0.0}
     t0 = time.perf_counter()
     demos = ensure_demos(cfg, progress)
     seconds["demos"] = time.perf_counter() - t0
@@ -97,42 +96,62 @@ def _run(encoders, cfg: ProbeConfig, progress: bool, loaded) -> ProbeResult:
     rows, identities, computed = [], [], 0
     cache = None if cfg.cache_dir == "-" else cfg.cache_dir
     eval_seeds = [EVAL_SEED_BASE + k for k in range(cfg.eval_episodes)]
-    for spec in specs:
-        t0 = time.perf_counter()
-        enc = (loaded or {}).get(spec.label) or FeatureEncoder(spec, device=cfg.device, dtype=cfg.dtype or None)
-        seconds["load"] += time.perf_counter() - t0
-        identities.append({"name": spec.label, **enc.identity()})
-        comp = cfg.compression_dim or enc.compression_dim or 2048
-        cams = cfg.cameras if enc.is_image else (None,)
-        for task in cfg.tasks:
-            datas = {}
-            for cam in cams:
-                t0 = time.perf_counter()
-                datas[cam] = demo_features(enc, demos, task, cam, cache, batch=cfg.encode_batch,
-                                           limit=cfg.demos_per_task)
-                seconds["features"] += time.perf_counter() - t0
-                computed += datas[cam].computed
-            # one lockstep evaluation for every camera x seed policy: the encoder's batches span them all
-            n_envs = min(cfg.parallel_envs, cfg.eval_episodes * len(cams) * len(cfg.seeds))
-            options = {"scene_shift": cfg.scene_shift} if cfg.scene_shift else {}
-            envs = [suite.make_env(task, (), cfg.image_size, cfg.horizon, **options) for _ in range(n_envs)]
-            try:
-                rows += _train_jobs(cfg, enc, spec, task, datas, envs, comp, eval_seeds, out, seconds, progress,
-                                    stop_at_success=not suite.success_at_end)
-            finally:
-                for e in envs:
-                    e.close()
-        if enc.scr is not None:
-            enc.scr.to("cpu")
-            del enc
-            if torch.cuda.is_available():
-                torch.cuda.empty_cache()
+    pools: dict[tuple, EnvPool] = {}  # per task: made once, shared by the encoders
+    try:
+        for spec in specs:
+            rows, computed = _run_encoder(cfg, spec, demos, loaded, pools, cache, eval_seeds, out, seconds,
+                                          identities, rows, computed, progress)
+    finally:
+        for pool in pools.values():
+            pool.close()
     t0 = time.perf_counter()
     result = ProbeResult(config=cfg.to_dict(), encoders=identities, rows=rows, expert=expert, seconds=seconds,
                          features_computed=computed, out=str(out))
     seconds["report"] = time.perf_counter() - t0  # the outputs below are written with the final timings
     write_outputs(result, out)
     return result
+
+
+def _run_encoder(cfg, spec, demos, loaded, pools, cache, eval_seeds, out, seconds, identities, rows, computed,
+                 progress):
+    """One encoder on every task: cached demo features, then BC + evaluation of every camera x seed."""
+    import torch
+
+    from .suites import get_suite
+
+    suite = get_suite(cfg.suite)
+    t0 = time.perf_counter()
+    enc = (loaded or {}).get(spec.label) or FeatureEncoder(spec, device=cfg.device, dtype=cfg.dtype or None)
+    seconds["load"] += time.perf_counter() - t0
+    identities.append({"name": spec.label, **enc.identity()})
+    comp = cfg.compression_dim or enc.compression_dim or 2048
+    cams = cfg.cameras if enc.is_image else (None,)
+    for task in cfg.tasks:
+        datas = {}
+        for cam in cams:
+            t0 = time.perf_counter()
+            datas[cam] = demo_features(enc, demos, task, cam, cache, batch=cfg.encode_batch,
+                                       limit=cfg.demos_per_task)
+            seconds["features"] += time.perf_counter() - t0
+            computed += datas[cam].computed
+        # one lockstep evaluation for every camera x seed policy: the encoder's batches span them all;
+        # image kinds render in worker processes (the CPU cost), the others step in this one
+        n_envs = min(cfg.parallel_envs, cfg.eval_episodes * len(cams) * len(cfg.seeds))
+        workers = cfg.env_workers if enc.is_image else 0
+        key = (task, n_envs, workers)
+        if key not in pools:
+            t0 = time.perf_counter()
+            options = {"scene_shift": cfg.scene_shift} if cfg.scene_shift else {}
+            pools[key] = EnvPool(cfg.suite, task, n_envs, cfg.image_size, cfg.horizon, workers, options)
+            seconds["envs"] += time.perf_counter() - t0
+        rows += _train_jobs(cfg, enc, spec, task, datas, pools[key], comp, eval_seeds, out, seconds, progress,
+                            stop_at_success=not suite.success_at_end)
+    if enc.scr is not None:
+        enc.scr.to("cpu")
+        del enc
+        if torch.cuda.is_available():
+            torch.cuda.empty_cache()
+    return rows, computed
 
 
 def _train_jobs(cfg, enc, spec, task, datas, envs, comp, eval_seeds, out, seconds, progress,
@@ -148,7 +167,8 @@ def _train_jobs(cfg, enc, spec, task, datas, envs, comp, eval_seeds, out, second
 
     results = train_bc_many([(datas[cam], seed) for cam, seed in jobs], cfg.epochs, cfg.batch_size, cfg.lr,
                             cfg.hidden, comp, evaluate=evaluate, eval_every=cfg.eval_every, device=cfg.device,
-                            hidden_layers=cfg.hidden_layers, activation=cfg.activation, history=cfg.history)
+                            hidden_layers=cfg.hidden_layers, activation=cfg.activation, history=cfg.history,
+                            lr_schedule=cfg.lr_schedule)
     rows = []
     for (cam, seed), res in zip(jobs, results, strict=True):
         seconds["train"] += res.seconds_train

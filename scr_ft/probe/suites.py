@@ -75,8 +75,8 @@ FRANKA_KITCHEN = Suite(
            "eval_every": 40, "eval_episodes": 4, "horizon": 80, "encoder_resolution": 128, "seeds": (0,),
            "parallel_envs": 4, "lr": 1e-3, "video_episodes": 1, "out": "probes/franka-kitchen-quick"},
     # --protocol small: chosen by measurement (README, "Franka-Kitchen probe": the settings tried)
-    small={"tasks": ("light_on", "slide_open"), "cameras": ("left",), "demos_per_task": 10, "image_size": 64,
-           "encoder_resolution": 64, "epochs": 100, "eval_every": 50, "eval_episodes": 10, "horizon": 120,
+    small={"tasks": ("light_on", "slide_open"), "cameras": ("left",), "demos_per_task": 20, "image_size": 64,
+           "encoder_resolution": 64, "epochs": 100, "eval_every": 100, "eval_episodes": 10, "horizon": 120,
            "seeds": (0, 1, 2), "parallel_envs": 10, "lr": 1e-3, "scene_shift": 0.0, "video_episodes": 1,
            "cpu_threads": 1, "out": "probes/franka-kitchen-small"},
 )
