@@ -41,7 +41,7 @@ def cmd_probe(args: argparse.Namespace) -> int:
         if getattr(args, name):
             overrides[name] = getattr(args, name)
     for name in ("epochs", "eval_every", "eval_episodes", "horizon", "image_size", "parallel_envs", "batch_size",
-                 "cpu_threads"):
+                 "cpu_threads", "env_workers"):
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
     if args.lr is not None:
@@ -147,7 +147,7 @@ def register(subparsers) -> None:
     p.add_argument("--demos-per-task", type=int, help=f"default {defaults.demos_per_task}")
     p.add_argument("--seeds", type=int, help=f"number of training seeds, default {len(defaults.seeds)}")
     for name in ("epochs", "eval_every", "eval_episodes", "horizon", "image_size", "parallel_envs", "batch_size",
-                 "cpu_threads"):
+                 "cpu_threads", "env_workers"):
         p.add_argument("--" + name.replace("_", "-"), type=int,
                        help=f"{helps[name]} (default {getattr(defaults, name)}, metaworld {getattr(mw, name)})")
     p.add_argument("--lr", type=float, help=f"default {defaults.lr} (metaworld {mw.lr})")
