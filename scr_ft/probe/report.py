@@ -95,7 +95,9 @@ def results_markdown(result: ProbeResult) -> str:
     history = f", history {cfg['history']} frames" if cfg.get("history", 1) > 1 else ""
     note = (f"{title}: success %, mean ± s.e. over {len(cfg['seeds'])} seed(s); {cfg['demos_per_task']} demos/task, "
             f"cameras {', '.join(cfg['cameras'])}, {cfg['image_size']} px{history}, {cfg['epochs']} epochs, "
-            f"best of evaluations every {cfg['eval_every']} epochs x {cfg['eval_episodes']} episodes.")
+            + (f"one evaluation of the final policy x {cfg['eval_episodes']} episodes."
+               if cfg["eval_every"] >= cfg["epochs"] else
+               f"best of evaluations every {cfg['eval_every']} epochs x {cfg['eval_episodes']} episodes."))
     return note + "\n\n" + "\n".join(lines) + "\n"
 
 
