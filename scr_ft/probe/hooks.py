@@ -120,7 +120,7 @@ def offline_action_error(model: str | Path, demos: str | Path, *, unet: str | Pa
 
     Args:
         model: a diffusers SD folder (the training run's base pipeline, or an export).
-        demos: a demos folder (`scr-ft probe-demos --out DEMOS --per-task 5 --image-size 128`).
+        demos: a demos folder (`scr-ft probe-demos --out DEMOS --demos-per-task 5 --image-size 128`).
         unet: the checkpoint's U-Net folder, replacing `model`'s unet/ (e.g. `<ckpt>/unet_ema`).
         tasks / camera: default every task of the demos and their first camera.
         episodes: demo episodes used per task, of which the last `held_out` are held out.

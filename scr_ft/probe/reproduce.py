@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from ..io import write_bytes_atomic, write_json_atomic
+from ..train.run_layout import LOSS_PNG, METRICS_FILE, checkpoint_dir
 
 TRAIN_DEMO_SEED_BASE = 500_000  # probe demos use 0.., evaluation 1_000_000..
 LABELS = ("untrained", "trained", "pixels", "blind", "state")
@@ -86,7 +87,7 @@ def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: boo
     seconds["dataset"] = time.perf_counter() - t0
 
     t0 = stage(3, f"train the tiny model {cfg.steps} steps -> {out / 'run'}")
-    last = out / "run" / f"checkpoint-{cfg.steps}"
+    last = checkpoint_dir(out / "run", cfg.steps)
     reuse = cfg.resume and (last / "unet").is_dir() and (out / "tiny_model" / "model_index.json").is_file()
     if reuse:
         print(f"  reusing {last} (--resume)")
@@ -104,9 +105,9 @@ def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: boo
     finally:
         torch.set_num_threads(threads)
     seconds["train"] = time.perf_counter() - t0
-    loss = _loss_summary(out / "run" / "metrics.jsonl")
-    if (out / "run" / "loss.png").is_file():
-        shutil.copyfile(out / "run" / "loss.png", out / "loss.png")
+    loss = _loss_summary(out / "run" / METRICS_FILE)
+    if (out / "run" / LOSS_PNG).is_file():
+        shutil.copyfile(out / "run" / LOSS_PNG, out / LOSS_PNG)
 
     t0 = stage(4, f"export -> {out / 'export'}")
     export_checkpoint(out / "run", out / "export", overwrite=True)
