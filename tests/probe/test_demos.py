@@ -55,7 +55,7 @@ def test_writer_resumes_and_refuses_other_cameras(tmp_path):
 
 
 def test_probe_demos_cli(tmp_path, capsys):
-    assert cli(["probe-demos", "--out", tmp_path, "--per-task", "1", "--tasks", "knob_on", "--cameras", "",
+    assert cli(["probe-demos", "--out", tmp_path, "--demos-per-task", "1", "--tasks", "knob_on", "--cameras", "",
                 "--quiet"]) == 0
     assert "knob_on" in capsys.readouterr().out
     assert DemoSet(tmp_path).tasks == ("knob_on",)
