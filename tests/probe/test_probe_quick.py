@@ -7,10 +7,12 @@ import argparse
 import json
 
 import av
+import pytest
 
 from scr_ft.probe import EncoderSpec, FeatureEncoder, ProbeConfig, run_probe
 
 
+@pytest.mark.slow
 def test_quick_probe_writes_all_outputs_then_reuses_the_cache(tiny_model, light_demos, tmp_path, capsys):
     from scr_ft.probe.cli import register
 
@@ -52,6 +54,7 @@ def test_quick_probe_writes_all_outputs_then_reuses_the_cache(tiny_model, light_
     assert [p.stat().st_mtime_ns for p in caches] == mtimes
 
 
+@pytest.mark.slow  # closed-loop rollouts, ~2 min: in the default command, not the fast tier
 def test_state_beats_pixels_on_fixed_seeds(tmp_path):
     """A reduced `--protocol small` (one task, the fixed kitchen, fixed demo / evaluation / training seeds):
     the object state must give a higher closed-loop success rate than the 8 x 8 x 3 average-pooled
