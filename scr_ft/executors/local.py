@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import queue
+import pickle
 import time
 import traceback
+from multiprocessing.connection import Connection, wait
 
 from ..lock import die_with_parent
 from .base import Executor, ShardFailure, ShardWork, Task
@@ -22,16 +23,19 @@ _POLL_S = 0.2
 _SHARD_RETRIES = 2  # for errors outside any clip (e.g. a failed write)
 
 
-def _worker(work: ShardWork, tasks: mp.Queue, events: mp.Queue, wid: int, parent: int) -> None:
+def _worker(work: ShardWork, tasks: mp.Queue, events: Connection, wid: int, parent: int) -> None:
+    # `events` is this worker's own pipe, written synchronously: a shared mp.Queue sends from a
+    # feeder thread, so a worker killed right after put() may never send its heartbeat, or die
+    # holding the queue's lock and block every other worker
     die_with_parent(parent)  # a killed build leaves no worker behind, even one killed while we imported
     work.prepare()
-    events.put(("ready", wid, -1, None))  # the watchdog's clock starts now, not at spawn
+    events.send(("ready", wid, -1, None))  # the watchdog's clock starts now, not at spawn
     while (task := tasks.get()) is not None:
         try:
-            stats = work(task, lambda pos: events.put(("clip", wid, task.index, pos)))
-            events.put(("done", wid, task.index, stats))
+            stats = work(task, lambda pos: events.send(("clip", wid, task.index, pos)))
+            events.send(("done", wid, task.index, stats))
         except Exception:  # noqa: BLE001 - reported to the parent, which retries the shard
-            events.put(("error", wid, task.index, traceback.format_exc()))
+            events.send(("error", wid, task.index, traceback.format_exc()))
 
 
 class LocalExecutor(Executor):
@@ -62,7 +66,7 @@ class _Pool:
         self.work = work
         self.n = ex.workers
         self.on_clip_done, self.on_shard_done = on_clip_done, on_shard_done
-        self.events: mp.Queue = self.ctx.Queue()
+        self.events: dict[int, Connection] = {}  # wid -> the parent's end of that worker's pipe
         self.procs: dict[int, tuple[mp.Process, mp.Queue]] = {}
         self.busy: dict[int, tuple[Task, int, float]] = {}  # wid -> (task, clip pos, last heard)
         self.ready: set[int] = set()  # workers that finished starting: only they get shards
@@ -74,14 +78,19 @@ class _Pool:
     def _spawn(self) -> int:
         wid, self.next_wid = self.next_wid, self.next_wid + 1
         q = self.ctx.Queue()
-        p = self.ctx.Process(target=_worker, args=(self.work, q, self.events, wid, os.getpid()),
+        receiver, sender = self.ctx.Pipe(duplex=False)
+        p = self.ctx.Process(target=_worker, args=(self.work, q, sender, wid, os.getpid()),
                              daemon=True)
         p.start()
+        sender.close()  # the worker holds it now: its death ends the pipe
         self.procs[wid] = (p, q)
+        self.events[wid] = receiver
         return wid
 
     def _replace(self, wid: int) -> None:
         proc, q = self.procs.pop(wid)
+        self._drain(wid)  # what it said before it died counts (its last clip)
+        self.events.pop(wid).close()
         self.ready.discard(wid)
         if proc.is_alive():
             proc.kill()
@@ -96,9 +105,9 @@ class _Pool:
             self.progress[index] = done_upto
 
     def run(self, tasks: list[Task]) -> list[ShardFailure]:
-        pending = list(tasks)
-        retries: dict[int, int] = {}
-        failures: list[ShardFailure] = []
+        self.pending = pending = list(tasks)
+        self.retries = retries = {}
+        self.failures = failures = []
         for _ in range(min(self.n, len(tasks))):
             self._spawn()
         try:
@@ -109,24 +118,9 @@ class _Pool:
                     task = pending.pop(0)
                     self.procs[wid][1].put(task)
                     self.busy[wid] = (task, 0, time.monotonic())
-                try:
-                    kind, wid, index, payload = self.events.get(timeout=_POLL_S)
-                except queue.Empty:
-                    kind = None
-                if kind == "ready":
-                    self.ready.add(wid)
-                elif kind is not None:
-                    self.heard.add(wid)
-                if kind == "clip" and wid in self.busy:
-                    task = self.busy[wid][0]
-                    self.busy[wid] = (task, payload, time.monotonic())
-                    self._count(index, payload)
-                elif kind == "done" and wid in self.busy:
-                    task = self.busy.pop(wid)[0]
-                    self._count(index, len(task.clips))
-                    self.on_shard_done(payload)
-                elif kind == "error" and wid in self.busy:
-                    self._retry(self.busy.pop(wid)[0], payload, pending, retries, failures)
+                for conn in wait(list(self.events.values()), timeout=_POLL_S):
+                    wid = next(w for w, c in self.events.items() if c is conn)
+                    self._drain(wid)
                 self._watch(pending, retries, failures)
         finally:
             for proc, q in self.procs.values():
@@ -137,6 +131,34 @@ class _Pool:
                 if proc.is_alive():
                     proc.kill()
         return failures
+
+    def _drain(self, wid: int) -> None:
+        """Handle every message waiting in worker `wid`'s pipe (none once it is closed or broken)."""
+        conn = self.events[wid]
+        while True:
+            try:
+                if not conn.poll():
+                    return
+                kind, wid, index, payload = conn.recv()
+            except (EOFError, OSError, pickle.UnpicklingError):  # the worker died (mid-message)
+                return
+            self._handle(kind, wid, index, payload)
+
+    def _handle(self, kind, wid, index, payload) -> None:
+        if kind == "ready":
+            self.ready.add(wid)
+        else:
+            self.heard.add(wid)
+        if kind == "clip" and wid in self.busy:
+            task = self.busy[wid][0]
+            self.busy[wid] = (task, payload, time.monotonic())
+            self._count(index, payload)
+        elif kind == "done" and wid in self.busy:
+            task = self.busy.pop(wid)[0]
+            self._count(index, len(task.clips))
+            self.on_shard_done(payload)
+        elif kind == "error" and wid in self.busy:
+            self._retry(self.busy.pop(wid)[0], payload, self.pending, self.retries, self.failures)
 
     @staticmethod
     def _retry(task: Task, error: str, pending, retries: dict[int, int], failures) -> None:
@@ -149,6 +171,8 @@ class _Pool:
     def _watch(self, pending: list[Task], retries: dict[int, int], failures: list[ShardFailure]) -> None:
         """Replace hung or dead workers; their shard is redone with the culprit clip marked failed."""
         now = time.monotonic()
+        for wid in [w for w, (p, _) in self.procs.items() if not p.is_alive()]:
+            self._drain(wid)  # its last words (the clip it started, or its shard done) first
         for wid in [w for w, (p, _) in self.procs.items() if w not in self.busy and not p.is_alive()]:
             code = self.procs[wid][0].exitcode
             self._replace(wid)  # died while starting: no shard was its fault
