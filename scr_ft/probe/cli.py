@@ -152,8 +152,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         raise ValueError("only the miniature reproduction exists on a CPU: scr-ft reproduce --mini OUT")
     require_sim()
     overrides = {"tasks": _csv(args.tasks)} if args.tasks else {}
+    train_tasks = _csv(args.train_tasks) if args.train_tasks else MiniConfig.train_tasks
     cfg = MiniConfig(seeds=args.seeds, steps=args.steps, train_demos_per_task=args.train_demos,
-                     probe_overrides=overrides, resume=args.resume)
+                     train_tasks=train_tasks, probe_overrides=overrides, resume=args.resume)
     reproduce_mini(args.out, cfg, progress=not args.quiet)
     return 0
 
@@ -161,6 +162,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 def register(subparsers) -> None:
     """Add `probe` and `probe-demos` to scr-ft's subcommands."""
     from .config import ProbeConfig
+    from .reproduce import MiniConfig
     from .suites import SUITES
 
     defaults = ProbeConfig()
@@ -235,7 +237,9 @@ def register(subparsers) -> None:
     p.add_argument("--seeds", type=int, default=3, help="BC seeds of the probe (default 3)")
     p.add_argument("--steps", type=int, default=200, help="training steps of the tiny model (default 200)")
     p.add_argument("--train-demos", type=int, default=20, help="fine-tuning demos per task (default 20)")
-    p.add_argument("--tasks", help="probe (and fine-tuning) tasks, comma list (default: the small protocol's)")
+    p.add_argument("--tasks", help="probe tasks, comma list (default: the small protocol's, knob_on)")
+    p.add_argument("--train-tasks", help="fine-tuning demo tasks, comma list (default: "
+                                         f"{','.join(MiniConfig.train_tasks)})")
     p.add_argument("--resume", action="store_true", help="keep OUT's finished training run instead of training again")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_reported(cmd_reproduce))

@@ -68,7 +68,11 @@ def _worker(conn, suite: str, task: str, image_size: int, horizon: int, options:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from .suites import get_suite
 
-    envs = _Envs([get_suite(suite).make_env(task, (), image_size, horizon, **options) for _ in range(n)])
+    try:
+        envs = _Envs([get_suite(suite).make_env(task, (), image_size, horizon, **options) for _ in range(n)])
+    except Exception as e:  # noqa: BLE001 - reported to the parent, which raises it
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+        return
     conn.send("ready")
     try:
         while True:
@@ -120,8 +124,16 @@ class EnvPool:
                 self._procs.append(p)
                 self._conns.append(parent)
             for w, c in enumerate(self._conns):
-                if c.recv() != "ready":
-                    raise RuntimeError(f"env worker {w} failed to start")
+                try:
+                    ready = c.recv()
+                except EOFError:  # the worker died before it could say why (its traceback is on stderr)
+                    self._procs[w].join(5)
+                    raise RuntimeError(
+                        f"env worker {w} exited during startup (exit code {self._procs[w].exitcode}); workers are "
+                        "spawned, so a script that runs the probe must guard its entry point with "
+                        "`if __name__ == '__main__':` (or pass env_workers=0)") from None
+                if ready != "ready":
+                    raise RuntimeError(f"env worker {w} failed to start: {ready[1]}")
         except BaseException:
             self.close()
             raise

@@ -32,7 +32,10 @@ LABELS = ("untrained", "trained", "pixels", "blind", "state")
 @dataclass
 class MiniConfig:
     train_demos_per_task: int = 20  # fine-tuning episodes per task (x cameras x 4 frames = manifest rows)
-    train_scene_shift: float = 0.05  # m: the fine-tuning demos' kitchen moves by up to this (more varied frames)
+    # fine-tuning tasks: the kitchen's other motions too (more varied frames and captions than the probe's task);
+    # None: the probe's tasks
+    train_tasks: tuple[str, ...] | None = ("knob_on", "light_on", "slide_open")
+    train_scene_shift: float | None = None  # m: the fine-tuning demos' kitchen shift; None: the probe's
     image_size: int = 64  # manifest / training side (the tiny VAE's x8 gives the U-Net's 8 x 8 latents)
     steps: int = 200  # optimizer steps
     batch_size: int = 16
@@ -70,11 +73,13 @@ def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: boo
         print(f"[{n}/5] {text}", flush=True)
         return time.perf_counter()
 
+    train_tasks = tuple(cfg.train_tasks or probe_cfg.tasks)
+    train_shift = probe_cfg.scene_shift if cfg.train_scene_shift is None else cfg.train_scene_shift
     t0 = stage(1, f"fine-tuning demos -> {out / 'train_demos'} ({cfg.train_demos_per_task}/task, seeds from "
                   f"{TRAIN_DEMO_SEED_BASE})")
-    write_demos(out / "train_demos", DemoConfig(tasks=probe_cfg.tasks, cameras=probe_cfg.cameras,
+    write_demos(out / "train_demos", DemoConfig(tasks=train_tasks, cameras=probe_cfg.cameras,
                                                 per_task=cfg.train_demos_per_task, image_size=cfg.image_size,
-                                                scene_shift=cfg.train_scene_shift, seed_base=TRAIN_DEMO_SEED_BASE),
+                                                scene_shift=train_shift, seed_base=TRAIN_DEMO_SEED_BASE),
                 progress=progress)
     seconds["demos"] = time.perf_counter() - t0
 

@@ -75,9 +75,12 @@ FRANKA_KITCHEN = Suite(
            "eval_every": 40, "eval_episodes": 4, "horizon": 80, "encoder_resolution": 128, "seeds": (0,),
            "parallel_envs": 4, "learning_rate": 1e-3, "video_episodes": 1, "out": "probes/franka-kitchen-quick"},
     # --protocol small: chosen by measurement (README, "Franka-Kitchen probe": the settings tried)
-    small={"tasks": ("light_on", "slide_open"), "cameras": ("left",), "demos_per_task": 20, "image_size": 64,
-           "encoder_resolution": 64, "epochs": 100, "eval_every": 100, "eval_episodes": 10, "horizon": 120,
-           "seeds": (0, 1, 2), "parallel_envs": 10, "learning_rate": 1e-3, "scene_shift": 0.0, "video_episodes": 1,
+    # the moving kitchen (scene_shift): where to reach must be seen. knob_on: the task whose privileged-state
+    # policy is steadiest and beats the pooled pixels (slide_open's does not; light_on's and hinge_open's are
+    # erratic). 20 episodes per evaluation: the spread over BC seeds is mostly evaluation noise
+    small={"tasks": ("knob_on",), "cameras": ("left",), "demos_per_task": 20, "image_size": 64,
+           "encoder_resolution": 64, "epochs": 100, "eval_every": 100, "eval_episodes": 20, "horizon": 120,
+           "seeds": (0, 1, 2), "parallel_envs": 20, "learning_rate": 1e-3, "scene_shift": 0.1, "video_episodes": 1,
            "cpu_threads": 1, "out": "probes/franka-kitchen-small"},
 )
 

@@ -5,6 +5,7 @@ those written in one process."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from scr_ft.probe.bc import BCPolicy, rollout_many
@@ -44,3 +45,8 @@ def test_demos_written_per_task_in_processes_equal_one_process(tmp_path):
     for task in cfg.tasks:
         a, b = (DemoSet(tmp_path / f"w{w}").episodes(task, cameras=("left",))[0] for w in (0, 2))
         assert np.array_equal(a.action, b.action) and np.array_equal(a.frames("left"), b.frames("left"))
+
+
+def test_a_worker_that_cannot_make_its_env_says_why():
+    with pytest.raises(RuntimeError, match="env worker 0 failed to start: .*no_such_task"):
+        EnvPool("franka-kitchen", "no_such_task", 2, 32, 10, workers=1)

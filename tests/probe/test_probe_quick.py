@@ -56,18 +56,17 @@ def test_quick_probe_writes_all_outputs_then_reuses_the_cache(tiny_model, light_
 
 @pytest.mark.slow  # closed-loop rollouts, ~2 min: in the default command, not the fast tier
 def test_state_beats_pixels_on_fixed_seeds(tmp_path):
-    """A reduced `--protocol small` (one task, the fixed kitchen, fixed demo / evaluation / training seeds):
-    the object state must give a higher closed-loop success rate than the 8 x 8 x 3 average-pooled
-    image, by at least two of the ten evaluation episodes. Deterministic for one MuJoCo build and one
-    torch thread; the rates themselves move with the MuJoCo version (state 0.6 vs pixels 0.4 on
-    mujoco 3.11, 0.4 vs 0.1 on 3.3.0, which metaworld pins), the order did not."""
-    cfg = ProbeConfig.small(tasks=("slide_open",), demos_per_task=10, eval_episodes=10, seeds=(0,), scene_shift=0.0,
-                            epochs=100, eval_every=50, horizon=100, video_episodes=0, out=str(tmp_path / "p"),
-                            cache_dir="-")
+    """`--protocol small` with two of its three BC seeds (its task, demos, moving kitchen and evaluation
+    episodes; fixed demo / evaluation / training seeds): the object state must give a higher closed-loop
+    success rate than the 8 x 8 x 3 average-pooled image, by at least 4 of the 40 evaluation episodes.
+    Deterministic for one MuJoCo build and one torch thread; the rates move with the MuJoCo version
+    (mujoco 3.3.0, which metaworld pins: see the README's settings tried)."""
+    cfg = ProbeConfig.small(seeds=(0, 1), video_episodes=0, out=str(tmp_path / "p"), cache_dir="-")
+    assert cfg.scene_shift > 0 and cfg.eval_episodes == 20  # the protocol's moving kitchen, unreduced episodes
     result = run_probe([EncoderSpec("state"), EncoderSpec("pixels")], cfg, progress=False)
     state, pixels = result.mean_se("state")[0], result.mean_se("pixels")[0]
     print(f"state {state:.2f} pixels {pixels:.2f}")
-    assert state - pixels >= 0.2 - 1e-9, result.to_dict()["summary"]
+    assert state - pixels >= 0.1 - 1e-9, result.to_dict()["summary"]
 
 
 def _eps(root):

@@ -13,7 +13,7 @@ from scr_ft.probe.reproduce import LABELS, MiniConfig, reproduce_mini
 @pytest.mark.slow
 def test_reproduce_mini_writes_table_chart_and_loss_curve(tmp_path):
     out = tmp_path / "mini"
-    cfg = MiniConfig(train_demos_per_task=1, steps=4, batch_size=4, seeds=2,
+    cfg = MiniConfig(train_demos_per_task=1, train_tasks=("light_on",), steps=4, batch_size=4, seeds=2,
                      probe_overrides={"tasks": ("light_on",), "demos_per_task": 2, "epochs": 2, "eval_every": 2,
                                       "eval_episodes": 1, "parallel_envs": 1, "horizon": 3, "video_episodes": 0})
     doc = reproduce_mini(out, cfg, progress=False)
@@ -44,6 +44,10 @@ def test_reproduce_mini_writes_table_chart_and_loss_curve(tmp_path):
     train = {e.seed for e in DemoSet(out / "train_demos").episodes("light_on")}
     probe = {e.seed for e in DemoSet(out / "probe" / "demos").episodes("light_on")}
     assert train and probe and not train & probe and all(s < EVAL_SEED_BASE for s in train)
+    # the fine-tuning frames show the kitchen moving as the probe's episodes do
+    shifts = [json.loads((out / d / "demos.json").read_text())["config"]["scene_shift"]
+              for d in ("train_demos", "probe/demos")]
+    assert shifts == [doc["probe_config"]["scene_shift"]] * 2 and shifts[0] > 0
     from scr_ft.manifest import Manifest
 
     captions = {r["caption"] for r in Manifest(out / "manifest").rows(["caption"])}
