@@ -58,7 +58,7 @@ def test_quick_probe_writes_all_outputs_then_reuses_the_cache(tiny_model, light_
 def test_state_beats_pixels_on_fixed_seeds(tmp_path):
     """`--protocol small` with two of its three BC seeds (its task, demos, moving kitchen and evaluation
     episodes; fixed demo / evaluation / training seeds): the object state must give a higher closed-loop
-    success rate than the 8 x 8 x 3 average-pooled image, by at least 4 of the 40 evaluation episodes.
+    success rate than the 8 x 8 x 3 average-pooled image, by at least 8 of the 40 evaluation episodes (mujoco 3.3.0: 0.70 vs 0.375).
     Deterministic for one MuJoCo build and one torch thread; the rates move with the MuJoCo version
     (mujoco 3.3.0, which metaworld pins: see the README's settings tried)."""
     cfg = ProbeConfig.small(seeds=(0, 1), video_episodes=0, out=str(tmp_path / "p"), cache_dir="-")
@@ -66,7 +66,7 @@ def test_state_beats_pixels_on_fixed_seeds(tmp_path):
     result = run_probe([EncoderSpec("state"), EncoderSpec("pixels")], cfg, progress=False)
     state, pixels = result.mean_se("state")[0], result.mean_se("pixels")[0]
     print(f"state {state:.2f} pixels {pixels:.2f}")
-    assert state - pixels >= 0.1 - 1e-9, result.to_dict()["summary"]
+    assert state - pixels >= 0.2 - 1e-9, result.to_dict()["summary"]
 
 
 def _eps(root):
