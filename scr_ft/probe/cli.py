@@ -187,7 +187,8 @@ def register(subparsers) -> None:
     p.add_argument("--name", help="label of the encoder in tables (one encoder)")
     p.add_argument("--protocol", choices=["full", "small", "quick"],
                    help="full: the suite's published protocol (default; hours on a GPU); small: the Franka-Kitchen "
-                        "CPU protocol (2 tasks, 64 px, 3 seeds; README: what it can and cannot tell apart); "
+                        "CPU protocol (knob_on in the moving kitchen, 64 px, 3 seeds x 20 episodes; README: what it "
+                        "can and cannot tell apart); "
                         "quick: the smoke test")
     p.add_argument("--quick", action="store_true", help="= --protocol quick: 1 task, 1 camera, 4 demos, 40 epochs, 4 evaluation episodes, 128 px (minutes on a CPU)")
     p.add_argument("--out", help=f"{helps['out']} (default probes/<suite>, quick: probes/<suite>-quick)")
@@ -227,7 +228,7 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser(
         "reproduce", help="miniature SCR-FT: kitchen demos -> manifest -> train the tiny model -> export -> probe",
-        description="The whole chain in one command on a CPU (~30 min on 2 cores): scripted Franka-Kitchen demos "
+        description="The whole chain in one command on a CPU (~16 min on 2 idle cores): scripted Franka-Kitchen demos "
                     "(their own seeds) become a manifest through build-dataset (probe_demos source, 4 frames from the "
                     "middle third, 'Robot hand <instruction>'), the tiny model is fine-tuned with the denoising loss "
                     "and exported, then --protocol small probes untrained, trained, pixels, blind and state. Writes "
