@@ -160,6 +160,8 @@ class ProbeConfig:
             p.append(f"activation: {self.activation!r} unknown; choose tanh or relu")
         if self.scene_shift < 0:
             p.append(f"scene_shift: must be >= 0 m, got {self.scene_shift}")
+        elif self.scene_shift and self.suite != "franka-kitchen":
+            p.append(f"scene_shift: moves the Franka kitchen; the {self.suite} suite has no such setting")
         if self.learning_rate <= 0:
             p.append(f"learning_rate: must be > 0, got {self.learning_rate}")
         if not self.seeds:

@@ -72,6 +72,8 @@ def test_protocols():
         ProbeConfig.protocol("huge")
     with pytest.raises(ValueError, match="scene_shift"):
         ProbeConfig(scene_shift=-1).validate()
+    with pytest.raises(ValueError, match="scene_shift: moves the Franka kitchen"):
+        ProbeConfig.for_suite("metaworld", scene_shift=0.1).validate()
 
 
 def test_rollout_with_blind_encoder_runs(light_demos):
