@@ -102,9 +102,19 @@ def encode_shard(
         dist = frozen.vae.encode(pixels.to(device, dtype=dtype)).latent_dist
         means.append(dist.mean.to(torch.float16).cpu())
         stds.append(dist.std.to(torch.float16).cpu())
+    if not captions:  # every clip of this shard failed at build time: a legitimate empty shard
+        means = stds = [torch.zeros(0, *_latent_shape(frozen, resolution), dtype=torch.float16)]
+        texts = [torch.zeros(0, tok.model_max_length, frozen.text_encoder.config.hidden_size, dtype=torch.float16)]
     tensors = {"mean": torch.cat(means), "std": torch.cat(stds), "caption_index": caption_index,
                "text": torch.cat(texts)}
     return {k: v.contiguous() for k, v in tensors.items()}
+
+
+def _latent_shape(frozen: Frozen, resolution: int) -> tuple[int, int, int]:
+    """C x H x W of one image's latent: the VAE halves the side once per block after the first."""
+    config = frozen.vae.config
+    side = resolution // 2 ** (len(config.block_out_channels) - 1)
+    return config.latent_channels, side, side
 
 
 def build_cache(
