@@ -29,7 +29,9 @@ angles of the `end_effector` site, rad).
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import sys
 from dataclasses import dataclass
 from typing import Any, Self
 
@@ -64,6 +66,22 @@ def offscreen_gl() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     if os.environ["MUJOCO_GL"] == "osmesa":
         os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+
+def load_triton_before_gl() -> None:
+    """Import triton, when it is installed, before this process makes its first GL context.
+
+    Mesa's llvmpipe (EGL/OSMesa on a CPU) loads its own libLLVM when a context is made; triton's
+    libtriton.so (PyPI's default CUDA torch ships triton, and diffusers -> torch._dynamo imports it)
+    segfaults in its initialisers when loaded after that, and works when loaded before. Every probe
+    command renders before it imports the encoder, so the renderer takes triton first (0.3 s, once).
+    """
+    if "triton" in sys.modules or importlib.util.find_spec("triton") is None:
+        return
+    try:
+        import triton  # noqa: F401
+    except Exception:  # noqa: BLE001 - a broken triton is torch's concern; torch copes without it
+        pass
 
 
 def require_sim():
@@ -119,6 +137,7 @@ class SimEnv:
             raise ValueError(f"cameras {bad} unknown; choose from {', '.join(all_cameras)}")
 
     def _setup_renderer(self) -> None:
+        load_triton_before_gl()  # the one place a GL context is made, for every suite
         m, s = self.model, self.image_size
         m.vis.global_.offwidth, m.vis.global_.offheight = s, s  # a default 2560x1920 buffer is slow
         m.vis.quality.offsamples = 0
