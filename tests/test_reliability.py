@@ -432,3 +432,155 @@ def test_torchrun_and_its_ranks_die_with_scr_ft_train(tmp_path):
         proc.kill()  # kill -9 of `scr-ft train` only
         proc.wait()
     assert torchrun and _wait_for(lambda: not any(_alive(p) for p in [*torchrun, rank_pid]), timeout=30)
+
+
+# --- 9. every path a source reads stays in its root; captions and clip ids are checked --------------
+
+def _build_one(tmp: Path, source: dict, name: str = "m"):
+    recipe = load_recipe(write_recipe(tmp / f"{name}.yaml", {"name": name, "seed": 0, "sources": [source]}))
+    summary = build_dataset(recipe, tmp / name, workers=0, progress=False)
+    m = Manifest(tmp / name)
+    return summary, list(m.rows(["sample_id", "clip_id", "media_path", "caption", "image_sha256"])), \
+        m.errors().to_pylist()
+
+
+def _reasons(errors: list[dict]) -> dict[str, str]:
+    return {e["clip_id"]: e["reason"] for e in errors}
+
+
+def test_ssv2_ids_that_leave_the_media_root_are_refused(sample_copy, tmp_path):
+    media = sample_copy / "20bn-something-something-v2"
+    outside = sample_copy / "outside"
+    outside.mkdir()
+    shutil.copy(media / "1001.webm", outside / "x.webm")  # readable: only the check keeps it out
+    labels = json.loads((sample_copy / "labels" / "train.json").read_text())
+    labels += [{"id": str(outside / "x"), "label": "absolute id", "template": "", "placeholders": []},
+               {"id": "../outside/x", "label": "relative id", "template": "", "placeholders": []}]
+    (sample_copy / "labels" / "train.json").write_text(json.dumps(labels))
+    summary, rows, errors = _build_one(tmp_path, {"kind": "ssv2", "media": str(media),
+                                                  "annotations": str(sample_copy / "labels" / "train.json")})
+    assert _reasons(errors) == {str(outside / "x"): "path_escape", "../outside/x": "path_escape"}
+    assert all(e["status"] == "failed" and "outside the source root" in e["detail"] for e in errors)
+    assert {r["media_path"] for r in rows} == {f"{i}.webm" for i in (1001, 1002, 1003, 1004)}
+    assert summary["per_source"]["ssv2"]["failed"] == {"path_escape": 2}
+    assert summary["per_source"]["ssv2"]["clips"] == 6
+
+
+def test_epic_paths_outside_the_root_are_refused_and_links_inside_it_followed(sample_copy, tmp_path):
+    media = sample_copy / "EPIC-KITCHENS"
+    ref, ref_rows, _ = _build_one(tmp_path, {"kind": "epic_kitchens_100", "media": str(media),
+                                             "annotations": str(sample_copy / "EPIC_100_train.csv")}, "ref")
+    # inside the root: the MP4 and the frame folder's JPEGs are links to files elsewhere under it
+    (media / "store").mkdir()
+    (media / "P01" / "videos" / "P01_01.MP4").rename(media / "store" / "P01_01.MP4")
+    (media / "P01" / "videos" / "P01_01.MP4").symlink_to("../../store/P01_01.MP4")
+    for jpg in sorted((media / "P03" / "rgb_frames" / "P03_03").glob("*.jpg")):
+        jpg.rename(media / "store" / jpg.name)
+        jpg.symlink_to(media / "store" / jpg.name)
+    # outside it: a participant_id with `..`, and a frame folder whose JPEGs link out of the root
+    outside = sample_copy / "outside"
+    shutil.copytree(media / "store", outside / "P01" / "videos", ignore=shutil.ignore_patterns("*.jpg"))
+    shutil.copytree(media / "P03" / "rgb_frames" / "P03_03", media / "P04" / "rgb_frames" / "P04_04",
+                    symlinks=True)
+    for jpg in (media / "P04" / "rgb_frames" / "P04_04").glob("*.jpg"):
+        shutil.copy(media / "store" / jpg.name, outside / jpg.name)
+        jpg.unlink()
+        jpg.symlink_to(outside / jpg.name)
+    rows = [epic_row(*r) for r in EPIC_SAMPLE]
+    escaped = epic_row("P01_01_7", 1, 180, "open fridge")
+    escaped["participant_id"] = "../outside/P01"
+    linked = epic_row("P04_04_0", 5, 60, "turn on tap")
+    rows += [escaped, linked]
+    write_epic_csv(sample_copy / "EPIC_100_train.csv", rows)
+    summary, got_rows, errors = _build_one(tmp_path, {"kind": "epic_kitchens_100", "media": str(media),
+                                                      "annotations": str(sample_copy / "EPIC_100_train.csv")})
+    assert _reasons(errors) == {"P01_01_7": "path_escape", "P04_04_0": "path_escape"}
+    assert "EPIC_100_train.csv:10" in {e["clip_id"]: e["detail"] for e in errors}["P01_01_7"]
+    assert not any(r["media_path"].startswith("..") for r in got_rows)
+    # the links inside the root read the same frames as the files did
+    assert {r["sample_id"]: r["image_sha256"] for r in got_rows} == \
+        {r["sample_id"]: r["image_sha256"] for r in ref_rows}
+    assert summary["per_source"]["epic_kitchens_100"]["failed"] == {"path_escape": 2}
+
+
+def test_bridge_links_out_of_the_root_are_refused_and_links_inside_it_followed(sample_copy, tmp_path):
+    raw = sample_copy / "bridge" / "raw"
+    group = raw / Path(*TRAJS[:-1]) / "traj_group0"
+    ref, ref_rows, _ = _build_one(tmp_path, {"kind": "bridge_v2", "media": str(raw)}, "ref")
+    outside = sample_copy / "outside"
+    outside.mkdir()
+    # inside: traj0's camera folder is a link to a folder elsewhere under the root
+    (group / "traj0" / "images0").rename(raw / "kept_images")
+    (group / "traj0" / "images0").symlink_to(raw / "kept_images")
+    # outside: a camera folder, one trajectory's JPEGs, and a lang.txt that lead out of the root
+    write_bridge_traj(group / "traj5", 12, "stack the cups")
+    (group / "traj5" / "images0").rename(outside / "images0")
+    (group / "traj5" / "images0").symlink_to(outside / "images0")
+    write_bridge_traj(group / "traj6", 12, "stack the cups")
+    for jpg in (group / "traj6" / "images0").glob("*.jpg"):
+        jpg.rename(outside / f"t6_{jpg.name}")
+        jpg.symlink_to(outside / f"t6_{jpg.name}")
+    write_bridge_traj(group / "traj7", 12, None)
+    (outside / "secret.txt").write_text("a line from outside the dataset\n")
+    (group / "traj7" / "lang.txt").symlink_to(outside / "secret.txt")
+    summary, rows, errors = _build_one(tmp_path, {"kind": "bridge_v2", "media": str(raw)})
+    reasons = {k.rsplit("/", 1)[-1]: v for k, v in _reasons(errors).items()}
+    assert reasons == {"traj3": "no_language", "traj5": "path_escape", "traj6": "path_escape",
+                       "traj7": "path_escape"}
+    assert "a line from outside" not in json.dumps(errors) + json.dumps([r["caption"] for r in rows])
+    assert {r["sample_id"]: r["image_sha256"] for r in rows} == {r["sample_id"]: r["image_sha256"] for r in ref_rows}
+    assert summary["per_source"]["bridge_v2"]["failed"] == {"path_escape": 3}
+
+
+def test_captions_with_control_characters_or_undecodable_bytes_are_refused(sample_copy, tmp_path):
+    rows = [epic_row(*r) for r in EPIC_SAMPLE]
+    rows[1]["narration"] = "take\x00 milk"
+    rows[2]["narration"] = "pour \x1b[2Jmilk"
+    write_epic_csv(sample_copy / "EPIC_100_train.csv", rows)
+    summary, got, errors = _build_one(tmp_path, {"kind": "epic_kitchens_100",
+                                                 "media": str(sample_copy / "EPIC-KITCHENS"),
+                                                 "annotations": str(sample_copy / "EPIC_100_train.csv")}, "epic")
+    assert _reasons(errors) == {"P01_01_1": "bad_caption", "P01_01_2": "bad_caption"}
+    detail = {e["clip_id"]: e["detail"] for e in errors}
+    assert detail["P01_01_1"].startswith("EPIC_100_train.csv:3: text has control character U+0000")
+    assert "U+001B" in detail["P01_01_2"]
+    assert len({r["clip_id"] for r in got}) == 6 and all(r["caption"].isprintable() for r in got)
+
+    lang = sample_copy / "bridge" / "raw" / Path(*TRAJS) / "traj1" / "lang.txt"
+    lang.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR\xff\xd8\xff\xe0")  # a binary file named lang.txt
+    summary, got, errors = _build_one(tmp_path, {"kind": "bridge_v2", "media": str(sample_copy / "bridge" / "raw")},
+                                      "bridge")
+    reasons = {k.rsplit("/", 1)[-1]: v for k, v in _reasons(errors).items()}
+    assert reasons == {"traj1": "bad_caption", "traj3": "no_language"}
+    assert "undecodable bytes" in [e for e in errors if e["reason"] == "bad_caption"][0]["detail"]
+    assert summary["per_source"]["bridge_v2"]["failed"] == {"bad_caption": 1}
+
+
+def test_a_clip_id_listed_twice_is_counted_once_and_the_repeat_refused(sample_copy, tmp_path, capsys):
+    from scr_ft.pipeline.build import format_summary
+
+    rows = [epic_row(*r) for r in EPIC_SAMPLE[:1]]
+    rows.append(epic_row("P01_01_0", 200, 420, "take milk"))  # the same narration_id, another clip
+    write_epic_csv(sample_copy / "EPIC_100_train.csv", rows)
+    summary, got, errors = _build_one(tmp_path, {"kind": "epic_kitchens_100",
+                                                 "media": str(sample_copy / "EPIC-KITCHENS"),
+                                                 "annotations": str(sample_copy / "EPIC_100_train.csv")}, "epic")
+    (err,) = errors
+    assert (err["clip_id"], err["status"], err["reason"]) == ("P01_01_0", "failed", "duplicate_clip_id")
+    assert err["detail"] == "EPIC_100_train.csv:3: clip id 'P01_01_0' is listed again (first at EPIC_100_train.csv:2)"
+    assert len(got) == 4 and len({r["sample_id"] for r in got}) == 4
+    assert {r["caption"] for r in got} == {"Human hand open fridge"}  # the first row keeps the id
+    c = summary["per_source"]["epic_kitchens_100"]
+    assert (c["clips"], c["clips_ok"], c["failed"]) == (2, 1, {"duplicate_clip_id": 1})
+    assert "4 rows from 1/2 clips" in format_summary(summary)
+
+    # the same id in two label files of one SS-v2 source
+    labels = sample_copy / "labels"
+    (labels / "validation.json").write_text(json.dumps([{"id": "1002", "label": "closing drawer",
+                                                         "template": "", "placeholders": []}]))
+    summary, got, errors = _build_one(tmp_path, {
+        "kind": "ssv2", "media": str(sample_copy / "20bn-something-something-v2"),
+        "annotations": [str(labels / "train.json"), str(labels / "validation.json")]}, "ssv2")
+    assert _reasons(errors) == {"1002": "duplicate_clip_id"}
+    assert "closing drawer" not in {r["caption"] for r in got}
+    assert summary["per_source"]["ssv2"]["clips"] == 5 and summary["per_source"]["ssv2"]["clips_ok"] == 4

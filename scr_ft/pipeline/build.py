@@ -81,8 +81,26 @@ def _lock_build(out: Folder, sliced: bool, shard_index: int | None, num_jobs: in
     return held
 
 
+def mark_duplicate_ids(clips: list[Clip], first: dict[tuple[str, str], Clip]) -> None:
+    """Fail every clip whose (source, clip_id) an earlier clip already has (`first`, updated in place).
+
+    Rows are keyed by `source:clip_id:frame`: a second clip of the same id would give rows that
+    collide with the first's and be counted as the same clip. The first in plan order keeps the id.
+    """
+    for clip in clips:
+        key = (clip.source, clip.clip_id)
+        if key not in first:
+            first[key] = clip
+            continue
+        where = clip.meta.get("row") or clip.clip_id
+        earlier = first[key].meta.get("row")
+        clip.reject = ("failed", "duplicate_clip_id",
+                       f"{where}: clip id {clip.clip_id!r} is listed again{f' (first at {earlier})' if earlier else ''}")
+
+
 def plan_clips(recipe: DataRecipe) -> list[tuple[int, Clip]]:
     plan = []
+    first: dict[tuple[str, str], Clip] = {}
     for i, cfg in enumerate(recipe.sources):
         clips = list(build_source(cfg).list_clips())
         if cfg.max_clips is not None and len(clips) > cfg.max_clips:
@@ -92,6 +110,7 @@ def plan_clips(recipe: DataRecipe) -> list[tuple[int, Clip]]:
 
             keep = {id(c) for c in sorted(clips, key=rank)[: cfg.max_clips]}
             clips = [c for c in clips if id(c) in keep]
+        mark_duplicate_ids(clips, first)
         plan.extend((i, c) for c in clips)
     return plan
 

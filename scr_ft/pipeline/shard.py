@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import unicodedata
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,11 +35,41 @@ def positions_chooser(recipe: DataRecipe, cfg: SourceConfig, clip: Clip) -> Call
                                       recipe.short_clip)
 
 
+def _caption_fault(text: str) -> str | None:
+    """What makes `text` unfit for a caption: a control character (NUL, ESC, a tab or newline
+    inside it...), a lone surrogate, or U+FFFD (what a reader decoding with errors="replace", such
+    as Bridge's lang.txt, makes of bytes that are not UTF-8)."""
+    for i, ch in enumerate(text):
+        if ch == "\ufffd":
+            return f"undecodable bytes (U+FFFD) at character {i}"
+        if unicodedata.category(ch) in ("Cc", "Cs"):
+            return f"control character U+{ord(ch):04X} at character {i}"
+    return None
+
+
+def check_caption(clip: Clip, caption: str) -> None:
+    """Every source's caption passes here before its media is opened.
+
+    Raises:
+        ClipError: `bad_caption`, naming the clip (and its annotation row) and the character.
+    """
+    for what, text in (("text", clip.text), ("caption", caption)):
+        fault = _caption_fault(text)
+        if fault is not None:
+            where = clip.meta.get("row") or clip.clip_id
+            shown = text if len(text) <= 80 else text[:77] + "..."
+            raise ClipError("bad_caption", f"{where}: {what} has {fault}: {shown!r}")
+
+
 def clip_rows(recipe: DataRecipe, cfg: SourceConfig, source: Source, clip: Clip,
               rejected: RejectLog | None = None) -> list[dict[str, Any]]:
     """Rows for one clip, or ClipError. Frame choice depends only on (seed, source, clip_id, length)
     and, with recipe filters, on the frames' pixels (see pipeline/filters.py)."""
     k = recipe.frames_for(cfg)
+    caption = recipe.template_for(cfg).format(
+        embodiment=cfg.embodiment, text=clip.text, source=clip.source, clip_id=clip.clip_id
+    ).strip()
+    check_caption(clip, caption)
     skip = caption_rejection(recipe.filters, clip)
     if skip is not None:
         raise skip
@@ -53,9 +84,6 @@ def clip_rows(recipe: DataRecipe, cfg: SourceConfig, source: Source, clip: Clip,
 
     first = read(positions_chooser(recipe, cfg, clip))
     chosen = select_frames(recipe, k, clip, first, lambda positions: read(lambda n: positions), rejected)
-    caption = recipe.template_for(cfg).format(
-        embodiment=cfg.embodiment, text=clip.text, source=clip.source, clip_id=clip.clip_id
-    ).strip()
     num_frames = int(clip.meta["num_frames"])  # set by the source once it has counted
     clip_prov = clip.meta.get("provenance", {})
     rows = []

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable, Iterator
 from typing import Any
 
 from ..config.recipe import SourceConfig
+from ..errors import ClipError
+from ..io import resolve_inside
 from ..types import Clip, Frame
 
 # Given the clip's frame count, return the 0-based positions to read (see sampling.window).
@@ -31,6 +34,28 @@ def read_json(path: str, when_missing: str) -> Any:
         raise SourceError(f"{path}: {e.strerror}") from e
     except json.JSONDecodeError as e:
         raise SourceError(f"{path}: not valid JSON ({e})") from e
+
+
+def inside(root: str, rel: str, where: str = "") -> str:
+    """`root/rel` for a path a source took from its data (an annotation, a label file, metadata, a
+    folder listing that may hold symlinks), checked before anything is opened there.
+
+    Raises ClipError("path_escape") when `rel` is absolute or, once `..` and every symlink are
+    resolved, lands outside `root` (itself resolved, so a root reached through a link is fine):
+    a clip must never read, nor its row record, a file outside the folder the recipe names.
+    Symlinks that stay inside the root are followed as usual. `where` (a CSV line, a clip id)
+    starts the detail.
+    """
+    prefix = f"{where}: " if where else ""
+    try:
+        resolve_inside(root, rel)
+    except ValueError as e:
+        target = rel if os.path.isabs(rel) else os.path.realpath(os.path.join(root, rel))
+        raise ClipError("path_escape", f"{prefix}{rel} leads to {target}, outside the source root "
+                                       f"{os.path.realpath(root)}") from e
+    except (OSError, RuntimeError) as e:  # a symlink loop: nothing there can be read
+        raise ClipError("missing_media", f"{prefix}{os.path.join(root, rel)}: {e}") from e
+    return os.path.join(root, rel)
 
 
 class Source:

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from ..errors import ClipError
 from ..media import read_image_file
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError
+from .base import ChoosePositions, Source, SourceError, inside
 
 BRIDGE_FPS = 5.0  # the raw release is recorded at 5 Hz
 _IMAGE = re.compile(r"im_(\d+)\.(?:jpg|jpeg|png)$", re.IGNORECASE)
@@ -52,7 +52,11 @@ class BridgeSource(Source):
 
     def _clip(self, traj_dir: str, rel: str) -> Clip:
         clip = Clip(self.kind, rel, f"{rel}/{self.cfg.camera}", "", {})
-        lang = os.path.join(traj_dir, "lang.txt")
+        try:  # lang.txt may be a symlink: its target must stay in the root like the images'
+            lang = inside(self.cfg.media, f"{rel}/lang.txt", rel)
+        except ClipError as e:
+            clip.reject = ("failed", e.reason, e.detail)
+            return clip
         text = ""
         if os.path.isfile(lang):
             with open(lang, encoding="utf-8", errors="replace") as f:
@@ -63,7 +67,7 @@ class BridgeSource(Source):
         return clip
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
-        folder = os.path.join(self.cfg.media, clip.media_path)
+        folder = inside(self.cfg.media, clip.media_path, clip.clip_id)  # the camera folder may be a symlink
         try:
             names = os.listdir(folder)
         except OSError as e:
@@ -74,6 +78,7 @@ class BridgeSource(Source):
         clip.meta["num_frames"] = len(numbered)
         return [
             Frame(position=p, frame_index=p, timestamp_s=p / BRIDGE_FPS, media_frame=numbered[p][0],
-                  image_bgr=read_image_file(os.path.join(folder, numbered[p][1])))
+                  image_bgr=read_image_file(inside(self.cfg.media, f"{clip.media_path}/{numbered[p][1]}",
+                                                   clip.clip_id)))
             for p in choose(len(numbered))
         ]

@@ -21,7 +21,7 @@ from collections.abc import Iterator
 from ..errors import ClipError
 from ..media import VideoReader, decode_image, read_image_file, square_bgr, to_bgr
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError
+from .base import ChoosePositions, Source, SourceError, inside
 
 COLUMNS = [
     "narration_id", "participant_id", "video_id", "narration_timestamp", "start_timestamp", "stop_timestamp",
@@ -188,9 +188,11 @@ class EpicKitchensSource(Source):
     def _media(self, clip: Clip) -> tuple[str, str]:
         pid, vid = clip.meta["participant_id"], clip.meta["video_id"]
         root = self.cfg.media
-        video = next((p for p in (f"{root}/{pid}/videos/{vid}.MP4", f"{root}/{pid}/videos/{vid}.mp4")
+        # participant_id and video_id come from the CSV: every place they name must stay in the root
+        mp4, tar, folder = (inside(root, f"{pid}/{rel}", clip.meta["row"])
+                            for rel in (f"videos/{vid}.MP4", f"rgb_frames/{vid}.tar", f"rgb_frames/{vid}"))
+        video = next((p for p in (mp4, inside(root, f"{pid}/videos/{vid}.mp4", clip.meta["row"]))
                       if os.path.isfile(p)), None)
-        tar, folder = f"{root}/{pid}/rgb_frames/{vid}.tar", f"{root}/{pid}/rgb_frames/{vid}"
         mode = self.cfg.frames_from
         if mode in ("auto", "video") and video:
             return "video", video
@@ -223,8 +225,10 @@ class EpicKitchensSource(Source):
                 if self._tar is None or self._tar.path != path:
                     self._tar = _TarFrames(path)
                 images = {n: self._tar.read(name) for n, name in zip(numbers, names)}
-            else:
-                images = {n: read_image_file(os.path.join(path, name)) for n, name in zip(numbers, names)}
+            else:  # a frame file may be a symlink
+                images = {n: read_image_file(inside(self.cfg.media, os.path.join(clip.media_path, name),
+                                                    clip.meta["row"]))
+                          for n, name in zip(numbers, names)}
             media_frames = numbers
         return [
             Frame(position=p, frame_index=n, timestamp_s=(n - start) / grid, media_frame=m, image_bgr=images[m])

@@ -31,7 +31,7 @@ import numpy as np
 
 from ..errors import ClipError
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError, read_json
+from .base import ChoosePositions, Source, SourceError, inside, read_json
 
 EXTRA = "pip install 'scr-ft[lerobot]'"
 TOLERANCE_S = 1e-4  # lerobot's own default: a frame must sit this close to its row's timestamp
@@ -182,7 +182,8 @@ class LeRobotSource(Source):
         """(frame_index, timestamp) of the episode's rows in the data parquet, in frame order."""
         import pyarrow.parquet as pq
 
-        path = os.path.join(self.root, clip.meta["data_path"])
+        # data_path and video_path come from meta/info.json's templates: they must stay in the root
+        path = inside(self.root, clip.meta["data_path"], clip.clip_id)
         if self._rows_cache is None or self._rows_cache[0] != path:
             try:
                 table = pq.read_table(path, columns=["episode_index", "frame_index", "timestamp"])
@@ -205,7 +206,7 @@ class LeRobotSource(Source):
                                                f"{clip.meta['data_path']} holds {len(frame_numbers)}")
         clip.meta["num_frames"] = len(frame_numbers)
         positions = choose(len(frame_numbers))
-        video = os.path.join(self.root, clip.media_path)
+        video = inside(self.root, clip.media_path, clip.clip_id)
         if not os.path.isfile(video):
             raise ClipError("missing_media", f"{video}: no such file")
         offset = clip.meta["from_timestamp"]

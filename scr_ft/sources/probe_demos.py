@@ -18,7 +18,7 @@ from ..demo_format import DEMO_FPS, EPISODE_PREFIX, EPISODE_SUFFIX, INSTRUCTIONS
 from ..errors import ClipError
 from ..media.image import decode_image
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError, read_json
+from .base import ChoosePositions, Source, SourceError, inside, read_json
 
 
 class ProbeDemosSource(Source):
@@ -49,7 +49,7 @@ class ProbeDemosSource(Source):
                                {"camera": cam, "task": task})
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
-        path = os.path.join(self.cfg.media, clip.media_path)
+        path = inside(self.cfg.media, clip.media_path, clip.clip_id)  # a task folder or episode may be a symlink
         column = image_column(clip.meta["camera"])
         try:
             table = pq.read_table(path, columns=["frame_index", column])

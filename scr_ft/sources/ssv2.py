@@ -15,7 +15,7 @@ from collections.abc import Iterator
 from ..errors import ClipError
 from ..media import VideoReader, to_bgr
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError
+from .base import ChoosePositions, Source, SourceError, inside
 
 # Decoded frames may fall short of duration * fps by rounding; more than this is truncation.
 _TRUNCATION_SLACK = 2
@@ -53,7 +53,7 @@ class SSv2Source(Source):
         return clip
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
-        path = os.path.join(self.cfg.media, clip.media_path)
+        path = inside(self.cfg.media, clip.media_path, clip.meta.get("row", ""))  # the id names the file
         with VideoReader(path) as video:
             frames = video.decode_all()
             fps, expected = video.fps, video.reported_frames

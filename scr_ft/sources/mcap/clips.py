@@ -8,6 +8,7 @@ from collections.abc import Iterator
 
 from ...errors import ClipError, ClipSkipped
 from ...types import Clip
+from ..base import inside
 from .pixels import msg_field
 from .recording import Recording
 from .schemas import Decoders
@@ -22,10 +23,11 @@ def make_clip(rel: str, suffix: str, text: str, start: int | None, stop: int | N
     return clip
 
 
-def clips_of(cfg, path: str, rel: str) -> Iterator[Clip]:
-    """The clips of one recording, as the source config `cfg` cuts it."""
+def clips_of(cfg, path: str, rel: str, root: str) -> Iterator[Clip]:
+    """The clips of one recording (`path`, `rel` under the source's `root`), as the source config
+    `cfg` cuts it."""
     if cfg.clips == "sidecar":
-        yield from sidecar_clips(cfg, path, rel)
+        yield from sidecar_clips(cfg, path, rel, root)
         return
     if cfg.clips == "file" and cfg.text_metadata is None:
         yield make_clip(rel, "", cfg.text or "", None, None)  # nothing to read before sampling
@@ -95,9 +97,10 @@ def language_clips(cfg, rec: Recording, rel: str) -> Iterator[Clip]:
         yield make_clip(rel, f"#s{i:04d}", text, start, stop)
 
 
-def sidecar_clips(cfg, path: str, rel: str) -> Iterator[Clip]:
-    stem = os.path.splitext(os.path.basename(path))[0]
-    side = os.path.join(os.path.dirname(path), cfg.sidecar.format(stem=stem))
+def sidecar_clips(cfg, path: str, rel: str, root: str) -> Iterator[Clip]:
+    stem = os.path.splitext(os.path.basename(rel))[0]
+    side_rel = os.path.join(os.path.dirname(rel), cfg.sidecar.format(stem=stem))
+    side = inside(root, side_rel, rel)  # the sidecar may be a symlink
     try:
         with open(side, encoding="utf-8") as f:
             entries = json.load(f)

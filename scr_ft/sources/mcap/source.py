@@ -8,7 +8,7 @@ from collections.abc import Iterator
 
 from ...errors import ClipError, ClipSkipped
 from ...types import Clip, Frame
-from ..base import ChoosePositions, Source
+from ..base import ChoosePositions, Source, inside
 from .clips import KIND, clips_of
 from .decode import TopicIndex, decode_ranks, topic_index
 from .schemas import require_mcap
@@ -42,11 +42,16 @@ class McapSource(Source):
         root = self.cfg.media
         return os.path.dirname(root) if os.path.isfile(root) else root
 
+    def _path(self, rel: str, where: str) -> str:
+        if os.path.isfile(self.cfg.media):  # the recipe names the recording itself
+            return self.cfg.media
+        return inside(self.cfg.media, rel, where)  # a listed recording may be a symlink
+
     def list_clips(self) -> Iterator[Clip]:
         for path in self._files():
             rel = self._rel(path)
             try:
-                yield from clips_of(self.cfg, path, rel)
+                yield from clips_of(self.cfg, self._path(rel, rel), rel, self._root())
             except ClipError as e:  # the recording cannot even be cut into clips: one entry that says why
                 status = "skipped" if isinstance(e, ClipSkipped) else "failed"
                 yield Clip(self.kind, rel, rel, "", {"start_ns": None, "stop_ns": None},
@@ -61,7 +66,7 @@ class McapSource(Source):
         return self._index
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
-        path = os.path.join(self._root(), clip.media_path)
+        path = self._path(clip.media_path, clip.clip_id)
         if not os.path.isfile(path):
             raise ClipError("missing_media", f"{path}: no such file")
         index = self._topic_index(path)
