@@ -20,7 +20,7 @@ import pytest
 
 from scr_ft.config import load_recipe
 from scr_ft.manifest import Manifest
-from scr_ft.pipeline import build_dataset
+from scr_ft.pipeline import BuildError, build_dataset
 from scr_ft.sample_data import decode_index, write_video
 from tests.conftest import write_recipe
 
@@ -189,3 +189,37 @@ def test_datasets_written_by_lerobot_build_in_its_environment(tmp_path):
 
     assert "cannot read this dataset's metadata offline" in (facts["incomplete_root_error"] or "")
     check_v21_manifest(out / "v21", cameras=(WRIST,))  # the same v2.1 files, decoded by lerobot's pyav reader there
+
+
+def test_v21_paths_from_info_json_that_leave_the_root_are_refused(tmp_path):
+    root = write_v21(tmp_path / "ds", codec="libx264")
+    outside = tmp_path / "outside"
+    (root / "videos").rename(outside)  # readable there: only the check keeps it out
+    info = json.loads((root / "meta" / "info.json").read_text())
+    info["video_path"] = "../outside/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(BuildError, match="failed path_escape=2"):  # no clip is left: exit 2 (BuildError)
+        _build(tmp_path, root, cameras=[MAIN])
+    errors = {e["clip_id"]: (e["reason"], e["detail"]) for e in Manifest(tmp_path / "m").errors().to_pylist()}
+    assert {k: r for k, (r, _) in errors.items()} == {f"episode_00000{i}/{MAIN}": "path_escape" for i in (0, 1)} | \
+        {f"episode_000002/{MAIN}": "no_language"}
+    assert "outside the source root" in errors[f"episode_000000/{MAIN}"][1]
+
+    # an absolute data_path template, and videos linked to a folder inside the root (followed)
+    (root / "store").mkdir()
+    outside.rename(root / "store" / "videos")
+    (root / "videos").symlink_to("store/videos")
+    info["video_path"] = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    info["data_path"] = str(root / "data" / "chunk-{episode_chunk:03d}" / "episode_{episode_index:06d}.parquet")
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(BuildError, match="failed path_escape=2"):
+        _build(tmp_path, root, "absolute", cameras=[MAIN])
+    reasons = {e["clip_id"]: e["reason"] for e in Manifest(tmp_path / "absolute").errors().to_pylist()}
+    assert reasons == {f"episode_00000{i}/{MAIN}": "path_escape" for i in (0, 1)} | \
+        {f"episode_000002/{MAIN}": "no_language"}
+    info["data_path"] = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    _build(tmp_path, root, "linked", cameras=[MAIN])
+    rows = list(Manifest(tmp_path / "linked").rows())
+    assert {r["clip_id"] for r in rows} == {f"episode_00000{i}/{MAIN}" for i in (0, 1)}
+    assert all(_decoded(r) == r["frame_index"] for r in rows)

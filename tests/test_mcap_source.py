@@ -315,3 +315,25 @@ def test_recipe_rules_between_mcap_fields(tmp_path):
     ok = load_recipe(write_recipe(tmp_path / "ok.yaml", {"name": "ok", "sources": [
         {"kind": "mcap", "media": "a.mcap", "text": "open the drawer"}]}))
     assert ok.sources[0].embodiment == "Robot hand" and ok.sources[0].clips == "file"
+
+
+def test_recordings_and_sidecars_linked_out_of_the_folder_are_refused(tmp_path):
+    logs, outside = tmp_path / "logs", tmp_path / "outside"
+    logs.mkdir()
+    outside.mkdir()
+    times = write_ros2(outside / "away.mcap", 30)
+    (logs / "away.mcap").symlink_to(outside / "away.mcap")  # listed in the folder, lives elsewhere
+    (logs / "store").mkdir()
+    write_ros2(logs / "store" / "kept.mcap", 30)
+    (logs / "kept.mcap").symlink_to("store/kept.mcap")  # a link that stays in the folder: read
+    source = {"kind": "mcap", "media": "logs", "image_topic": TOPIC, "text": "wipe"}
+    summary, rows, errors = _build(tmp_path, [source], name="linked")
+    assert [(e["clip_id"], e["reason"]) for e in errors] == [("away.mcap", "path_escape")]
+    assert "outside the source root" in errors[0]["detail"]
+    assert {r["clip_id"] for r in rows} == {"kept.mcap", "store/kept.mcap"}
+    assert all(_decoded(r) == r["media_frame"] for r in rows)
+
+    (outside / "segments.json").write_text(json.dumps([{"start_ns": times[0], "stop_ns": times[9], "text": "x"}]))
+    (logs / "store" / "kept.segments.json").symlink_to(outside / "segments.json")
+    _, _, errors = _build(tmp_path, [{**source, "media": "logs/store", "clips": "sidecar"}], name="sidecar")
+    assert [(e["clip_id"], e["reason"]) for e in errors] == [("kept.mcap", "path_escape")]

@@ -38,3 +38,27 @@ def test_probe_demos_build_a_manifest_with_robot_captions_from_the_middle_third(
     img = cv2.imdecode(np.frombuffer(r["image"], np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
     demo = cv2.resize(eps[0].frames("left")[r["frame_index"]], (64, 64), interpolation=cv2.INTER_AREA)
     assert np.abs(img.astype(int) - demo.astype(int)).mean() < 8
+
+
+def test_episodes_linked_out_of_the_demos_folder_are_refused(light_demos, tmp_path):
+    import shutil
+
+    demos, outside = tmp_path / "demos", tmp_path / "outside"
+    shutil.copytree(light_demos, demos)
+    outside.mkdir()
+    task = demos / "light_on"
+    (task / "episode_00001.parquet").rename(outside / "episode_00001.parquet")
+    (task / "episode_00001.parquet").symlink_to(outside / "episode_00001.parquet")  # lives elsewhere
+    (demos / "store").mkdir()
+    (task / "episode_00002.parquet").rename(demos / "store" / "episode_00002.parquet")
+    (task / "episode_00002.parquet").symlink_to("../store/episode_00002.parquet")  # stays inside: read
+    recipe = tmp_path / "recipe.yaml"
+    recipe.write_text(f"name: kitchen\nframes_per_clip: 4\nimage_size: 64\n"
+                      f"sources:\n  - kind: probe_demos\n    media: {demos}\n    cameras: [left]\n")
+    summary = build_dataset(load_recipe(recipe), tmp_path / "m", workers=0, progress=False)
+    errors = Manifest(tmp_path / "m").errors().to_pylist()
+    assert [(e["clip_id"], e["reason"]) for e in errors] == [("light_on/episode_00001/left", "path_escape")]
+    clips = {r["clip_id"] for r in Manifest(tmp_path / "m").rows(["clip_id"])}
+    assert "light_on/episode_00002/left" in clips and len(clips) == len(DemoSet(light_demos).episodes(
+        "light_on", cameras=("left",))) - 1
+    assert summary["per_source"]["probe_demos"]["failed"] == {"path_escape": 1}
