@@ -223,3 +223,17 @@ def test_v21_paths_from_info_json_that_leave_the_root_are_refused(tmp_path):
     rows = list(Manifest(tmp_path / "linked").rows())
     assert {r["clip_id"] for r in rows} == {f"episode_00000{i}/{MAIN}" for i in (0, 1)}
     assert all(_decoded(r) == r["frame_index"] for r in rows)
+
+
+def test_v21_video_path_template_that_does_not_fill_in_fails_naming_info_json(tmp_path):
+    from scr_ft.pipeline.build import plan_clips
+    from scr_ft.sources import SourceError
+
+    root = write_v21(tmp_path / "ds", codec="libx264")
+    info = json.loads((root / "meta" / "info.json").read_text())
+    info["video_path"] = "videos/{camera}/episode_{episode_index:06d}.mp4"  # not a v2.1 field name
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    recipe = load_recipe(write_recipe(tmp_path / "r.yaml", {"name": "r", "sources": [
+        {"kind": "lerobot", "media": str(root)}]}))
+    with pytest.raises(SourceError, match=r"meta/info.json: video_path '.*' does not fill in .*KeyError: 'camera'"):
+        plan_clips(recipe)

@@ -584,3 +584,34 @@ def test_a_clip_id_listed_twice_is_counted_once_and_the_repeat_refused(sample_co
     assert _reasons(errors) == {"1002": "duplicate_clip_id"}
     assert "closing drawer" not in {r["caption"] for r in got}
     assert summary["per_source"]["ssv2"]["clips"] == 5 and summary["per_source"]["ssv2"]["clips_ok"] == 4
+
+
+def test_ssv2_labels_with_lone_surrogates_or_a_nul_in_the_id_get_errors_rows(sample_copy, tmp_path):
+    labels = json.loads((sample_copy / "labels" / "train.json").read_text())
+    labels[0]["label"] = "pushing cup \ud800 right"  # valid JSON (an escape), not encodable text
+    labels.append({"id": "10\u000005", "label": "opening drawer", "template": "", "placeholders": []})
+    labels.append({"id": "\ud801", "label": "opening drawer", "template": "", "placeholders": []})
+    (sample_copy / "labels" / "train.json").write_text(json.dumps(labels))  # ensure_ascii: escapes kept
+    summary, rows, errors = _build_one(tmp_path, {"kind": "ssv2", "media": str(sample_copy / "20bn-something-something-v2"),
+                                                  "annotations": str(sample_copy / "labels" / "train.json")})
+    assert _reasons(errors) == {"1001": "bad_caption", "10\x0005": "malformed_row", "\\ud801": "malformed_row"}
+    assert "U+D800" in {e["clip_id"]: e["detail"] for e in errors}["1001"]
+    assert len(rows) == 12 and summary["per_source"]["ssv2"]["failed"] == {"bad_caption": 1, "malformed_row": 2}
+
+
+def test_annotation_files_that_are_not_utf8_fail_naming_the_file(sample_copy, tmp_path, capsys):
+    csv_path = sample_copy / "EPIC_100_train.csv"
+    csv_path.write_bytes(csv_path.read_bytes().replace(b"take milk", b"take m\xefk"))  # Latin-1, not UTF-8
+    assert cli(["build-dataset", str(_epic_recipe(sample_copy, tmp_path)), "--out", str(tmp_path / "e"),
+                "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "EPIC_100_train.csv: not UTF-8" in err
+    labels = sample_copy / "labels" / "train.json"
+    labels.write_bytes(labels.read_bytes().replace(b"opening drawer", b"opening \xff drawer"))
+    data = demo_recipe_dict(sample_copy)
+    data["sources"] = data["sources"][1:2]
+    assert cli(["build-dataset", str(write_recipe(tmp_path / "s.yaml", data)), "--out", str(tmp_path / "s"),
+                "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "train.json: not UTF-8" in err
+    assert not (tmp_path / "e").exists() and not (tmp_path / "s").exists()  # nothing was started

@@ -29,7 +29,7 @@ from ..manifest import schema
 from ..manifest.writer import BUILD_FILE, PENDING_FILE, PostPass, finalize, read_shard_stats
 from ..sources import build_source
 from ..types import Clip
-from .shard import ShardTask, ShardWork
+from .shard import ShardTask, ShardWork, text_fault
 
 
 class BuildError(RuntimeError):
@@ -81,13 +81,19 @@ def _lock_build(out: Folder, sliced: bool, shard_index: int | None, num_jobs: in
     return held
 
 
-def mark_duplicate_ids(clips: list[Clip], first: dict[tuple[str, str], Clip]) -> None:
-    """Fail every clip whose (source, clip_id) an earlier clip already has (`first`, updated in place).
+def check_clip_ids(clips: list[Clip], first: dict[tuple[str, str], Clip]) -> None:
+    """Fail every clip whose (source, clip_id) an earlier clip already has (`first`, updated in
+    place), and every clip id holding a control character or a lone surrogate (`malformed_row`).
 
     Rows are keyed by `source:clip_id:frame`: a second clip of the same id would give rows that
     collide with the first's and be counted as the same clip. The first in plan order keeps the id.
     """
     for clip in clips:
+        fault = text_fault(clip.clip_id)
+        if fault is not None:
+            clip.reject = ("failed", "malformed_row",
+                           f"{clip.meta.get('row') or 'clip'}: clip id {clip.clip_id!r} has {fault}")
+            continue
         key = (clip.source, clip.clip_id)
         if key not in first:
             first[key] = clip
@@ -106,11 +112,12 @@ def plan_clips(recipe: DataRecipe) -> list[tuple[int, Clip]]:
         if cfg.max_clips is not None and len(clips) > cfg.max_clips:
             # A seeded subset that grows monotonically with max_clips; plan order is kept.
             def rank(c: Clip) -> bytes:
-                return hashlib.sha256(f"{recipe.seed}/subset/{c.source}/{c.clip_id}".encode()).digest()
+                return hashlib.sha256(f"{recipe.seed}/subset/{c.source}/{c.clip_id}".encode("utf-8", "surrogatepass")
+                                      ).digest()
 
             keep = {id(c) for c in sorted(clips, key=rank)[: cfg.max_clips]}
             clips = [c for c in clips if id(c) in keep]
-        mark_duplicate_ids(clips, first)
+        check_clip_ids(clips, first)
         plan.extend((i, c) for c in clips)
     return plan
 
@@ -118,7 +125,8 @@ def plan_clips(recipe: DataRecipe) -> list[tuple[int, Clip]]:
 def _plan_sha256(plan: list[tuple[int, Clip]]) -> str:
     h = hashlib.sha256()
     for i, clip in plan:
-        h.update(f"{i}\0{clip.clip_id}\0{clip.text}\n".encode())
+        # surrogatepass: a lone surrogate from a JSON escape is refused per clip later, not here
+        h.update(f"{i}\0{clip.clip_id}\0{clip.text}\n".encode("utf-8", "surrogatepass"))
     return h.hexdigest()
 
 

@@ -35,8 +35,8 @@ def positions_chooser(recipe: DataRecipe, cfg: SourceConfig, clip: Clip) -> Call
                                       recipe.short_clip)
 
 
-def _caption_fault(text: str) -> str | None:
-    """What makes `text` unfit for a caption: a control character (NUL, ESC, a tab or newline
+def text_fault(text: str) -> str | None:
+    """What makes `text` unfit for a caption or a clip id: a control character (NUL, ESC, a tab or newline
     inside it...), a lone surrogate, or U+FFFD (what a reader decoding with errors="replace", such
     as Bridge's lang.txt, makes of bytes that are not UTF-8)."""
     for i, ch in enumerate(text):
@@ -54,7 +54,7 @@ def check_caption(clip: Clip, caption: str) -> None:
         ClipError: `bad_caption`, naming the clip (and its annotation row) and the character.
     """
     for what, text in (("text", clip.text), ("caption", caption)):
-        fault = _caption_fault(text)
+        fault = text_fault(text)
         if fault is not None:
             where = clip.meta.get("row") or clip.clip_id
             shown = text if len(text) <= 80 else text[:77] + "..."
@@ -116,9 +116,15 @@ def clip_rows(recipe: DataRecipe, cfg: SourceConfig, source: Source, clip: Clip,
     return rows
 
 
+def _writable(text: str) -> str:
+    """`text` with lone surrogates (a JSON escape such as "\\ud800") spelled out, so that the
+    errors/ row of the clip they broke can still be written as UTF-8."""
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
 def error_row(clip: Clip, status: str, reason: str, detail: str) -> dict[str, str]:
-    return {"source": clip.source, "clip_id": clip.clip_id, "status": status, "reason": reason,
-            "detail": detail, "media_path": clip.media_path}
+    return {"source": clip.source, "clip_id": _writable(clip.clip_id), "status": status, "reason": reason,
+            "detail": _writable(detail), "media_path": _writable(clip.media_path)}
 
 
 def run_shard(

@@ -47,6 +47,8 @@ def inside(root: str, rel: str, where: str = "") -> str:
     starts the detail.
     """
     prefix = f"{where}: " if where else ""
+    if "\0" in rel:  # no file has such a name (and os calls raise ValueError on it)
+        raise ClipError("malformed_row", f"{prefix}path {rel!r} holds a NUL byte")
     try:
         resolve_inside(root, rel)
     except ValueError as e:

@@ -135,7 +135,11 @@ class EpicKitchensSource(Source):
         keep = set(self.cfg.participants) if self.cfg.participants else None
         clips = []
         for path in files:
-            clips.extend(self._read_csv(path, keep))
+            try:
+                clips.extend(self._read_csv(path, keep))
+            except UnicodeDecodeError as e:
+                raise SourceError(f"{path}: not UTF-8 (a byte {e.object[e.start:e.start + 1]!r}: {e.reason}); "
+                                  "save the CSV as UTF-8") from e
         clips.sort(key=lambda c: (c.meta.get("video_id", ""), c.meta.get("start_frame", 0), c.clip_id))
         return iter(clips)
 

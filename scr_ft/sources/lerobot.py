@@ -159,22 +159,30 @@ class LeRobotSource(Source):
     def _chunk(self, index: int) -> int:
         return index // int(self.info.get("chunks_size") or 1000)
 
+    def _fill(self, key: str, **fields) -> str:
+        """meta/info.json's `key` template (data_path, video_path) filled in; where the result
+        points is checked when it is read (see `inside`)."""
+        template = self.info.get(key)
+        if not isinstance(template, str) or not template:
+            raise SourceError(f"{self.root}/meta/info.json: no {key} template")
+        try:
+            return template.format(**fields)
+        except (KeyError, IndexError, ValueError, AttributeError) as e:
+            raise SourceError(f"{self.root}/meta/info.json: {key} {template!r} does not fill in from "
+                              f"{sorted(fields)} ({type(e).__name__}: {e})") from e
+
     def _data_path(self, ep: dict) -> str:
-        template = self.info["data_path"]
         if self.format == "v3":
-            return template.format(chunk_index=ep["data/chunk_index"], file_index=ep["data/file_index"])
+            return self._fill("data_path", chunk_index=ep["data/chunk_index"], file_index=ep["data/file_index"])
         index = int(ep["episode_index"])
-        return template.format(episode_chunk=self._chunk(index), episode_index=index)
+        return self._fill("data_path", episode_chunk=self._chunk(index), episode_index=index)
 
     def _video_path(self, ep: dict, camera: str) -> str:
-        template = self.info.get("video_path")
-        if not template:
-            raise SourceError(f"{self.root}/meta/info.json: no video_path template")
         if self.format == "v3":
-            return template.format(video_key=camera, chunk_index=ep[f"videos/{camera}/chunk_index"],
-                                   file_index=ep[f"videos/{camera}/file_index"])
+            return self._fill("video_path", video_key=camera, chunk_index=ep[f"videos/{camera}/chunk_index"],
+                              file_index=ep[f"videos/{camera}/file_index"])
         index = int(ep["episode_index"])
-        return template.format(episode_chunk=self._chunk(index), video_key=camera, episode_index=index)
+        return self._fill("video_path", episode_chunk=self._chunk(index), video_key=camera, episode_index=index)
 
     # ---- frames -------------------------------------------------------------------------------
 

@@ -33,6 +33,8 @@ class SSv2Source(Source):
                     entries = json.load(f)
             except json.JSONDecodeError as e:
                 raise SourceError(f"{path}: not valid JSON ({e})") from e
+            except UnicodeDecodeError as e:
+                raise SourceError(f"{path}: not UTF-8 (byte {e.start}: {e.reason})") from e
             if not isinstance(entries, list):
                 raise SourceError(f"{path}: expected a JSON list of {{id, label, template, placeholders}}")
             for i, entry in enumerate(entries):
