@@ -327,7 +327,7 @@ def test_recordings_and_sidecars_linked_out_of_the_folder_are_refused(tmp_path):
     write_ros2(logs / "store" / "kept.mcap", 30)
     (logs / "kept.mcap").symlink_to("store/kept.mcap")  # a link that stays in the folder: read
     source = {"kind": "mcap", "media": "logs", "image_topic": TOPIC, "text": "wipe"}
-    summary, rows, errors = _build(tmp_path, [source], name="linked")
+    _, rows, errors = _build(tmp_path, [source], name="linked")
     assert [(e["clip_id"], e["reason"]) for e in errors] == [("away.mcap", "path_escape")]
     assert "outside the source root" in errors[0]["detail"]
     assert {r["clip_id"] for r in rows} == {"kept.mcap", "store/kept.mcap"}

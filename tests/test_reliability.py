@@ -468,7 +468,7 @@ def test_ssv2_ids_that_leave_the_media_root_are_refused(sample_copy, tmp_path):
 
 def test_epic_paths_outside_the_root_are_refused_and_links_inside_it_followed(sample_copy, tmp_path):
     media = sample_copy / "EPIC-KITCHENS"
-    ref, ref_rows, _ = _build_one(tmp_path, {"kind": "epic_kitchens_100", "media": str(media),
+    _, ref_rows, _ = _build_one(tmp_path, {"kind": "epic_kitchens_100", "media": str(media),
                                              "annotations": str(sample_copy / "EPIC_100_train.csv")}, "ref")
     # inside the root: the MP4 and the frame folder's JPEGs are links to files elsewhere under it
     (media / "store").mkdir()
@@ -506,7 +506,7 @@ def test_epic_paths_outside_the_root_are_refused_and_links_inside_it_followed(sa
 def test_bridge_links_out_of_the_root_are_refused_and_links_inside_it_followed(sample_copy, tmp_path):
     raw = sample_copy / "bridge" / "raw"
     group = raw / Path(*TRAJS[:-1]) / "traj_group0"
-    ref, ref_rows, _ = _build_one(tmp_path, {"kind": "bridge_v2", "media": str(raw)}, "ref")
+    _, ref_rows, _ = _build_one(tmp_path, {"kind": "bridge_v2", "media": str(raw)}, "ref")
     outside = sample_copy / "outside"
     outside.mkdir()
     # inside: traj0's camera folder is a link to a folder elsewhere under the root
@@ -552,7 +552,7 @@ def test_captions_with_control_characters_or_undecodable_bytes_are_refused(sampl
                                       "bridge")
     reasons = {k.rsplit("/", 1)[-1]: v for k, v in _reasons(errors).items()}
     assert reasons == {"traj1": "bad_caption", "traj3": "no_language"}
-    assert "undecodable bytes" in [e for e in errors if e["reason"] == "bad_caption"][0]["detail"]
+    assert "undecodable bytes" in next(e for e in errors if e["reason"] == "bad_caption")["detail"]
     assert summary["per_source"]["bridge_v2"]["failed"] == {"bad_caption": 1}
 
 
@@ -595,7 +595,7 @@ def test_ssv2_labels_with_lone_surrogates_or_a_nul_in_the_id_get_errors_rows(sam
     summary, rows, errors = _build_one(tmp_path, {"kind": "ssv2", "media": str(sample_copy / "20bn-something-something-v2"),
                                                   "annotations": str(sample_copy / "labels" / "train.json")})
     assert _reasons(errors) == {"1001": "bad_caption", "10\x0005": "malformed_row", "\\ud801": "malformed_row"}
-    assert "U+D800" in {e["clip_id"]: e["detail"] for e in errors}["1001"]
+    assert "lone surrogate U+D800" in {e["clip_id"]: e["detail"] for e in errors}["1001"]
     assert len(rows) == 12 and summary["per_source"]["ssv2"]["failed"] == {"bad_caption": 1, "malformed_row": 2}
 
 

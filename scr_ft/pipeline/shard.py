@@ -36,14 +36,16 @@ def positions_chooser(recipe: DataRecipe, cfg: SourceConfig, clip: Clip) -> Call
 
 
 def text_fault(text: str) -> str | None:
-    """What makes `text` unfit for a caption or a clip id: a control character (NUL, ESC, a tab or newline
-    inside it...), a lone surrogate, or U+FFFD (what a reader decoding with errors="replace", such
-    as Bridge's lang.txt, makes of bytes that are not UTF-8)."""
+    """What makes `text` unfit for a caption or a clip id: a control character (NUL, ESC, a tab or
+    newline inside it...), a lone surrogate (a JSON escape; not writable as UTF-8), or U+FFFD (what
+    a reader decoding with errors="replace", such as Bridge's lang.txt, makes of bytes that are not
+    UTF-8)."""
     for i, ch in enumerate(text):
         if ch == "\ufffd":
             return f"undecodable bytes (U+FFFD) at character {i}"
-        if unicodedata.category(ch) in ("Cc", "Cs"):
-            return f"control character U+{ord(ch):04X} at character {i}"
+        kind = unicodedata.category(ch)
+        if kind in ("Cc", "Cs"):
+            return f"{'control character' if kind == 'Cc' else 'lone surrogate'} U+{ord(ch):04X} at character {i}"
     return None
 
 
