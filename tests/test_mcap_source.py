@@ -326,11 +326,13 @@ def test_recordings_and_sidecars_linked_out_of_the_folder_are_refused(tmp_path):
     (logs / "store").mkdir()
     write_ros2(logs / "store" / "kept.mcap", 30)
     (logs / "kept.mcap").symlink_to("store/kept.mcap")  # a link that stays in the folder: read
+    (logs / "more").symlink_to("store")  # a linked folder inside: walked like a folder
+    (logs / "mounted").symlink_to(outside)  # a linked folder outside: refused, not walked
     source = {"kind": "mcap", "media": "logs", "image_topic": TOPIC, "text": "wipe"}
     _, rows, errors = _build(tmp_path, [source], name="linked")
-    assert [(e["clip_id"], e["reason"]) for e in errors] == [("away.mcap", "path_escape")]
-    assert "outside the source root" in errors[0]["detail"]
-    assert {r["clip_id"] for r in rows} == {"kept.mcap", "store/kept.mcap"}
+    assert [(e["clip_id"], e["reason"]) for e in errors] == [("away.mcap", "path_escape"), ("mounted", "path_escape")]
+    assert all("outside the source root" in e["detail"] for e in errors)
+    assert {r["clip_id"] for r in rows} == {"kept.mcap", "more/kept.mcap", "store/kept.mcap"}
     assert all(_decoded(r) == r["media_frame"] for r in rows)
 
     (outside / "segments.json").write_text(json.dumps([{"start_ns": times[0], "stop_ns": times[9], "text": "x"}]))

@@ -523,13 +523,19 @@ def test_bridge_links_out_of_the_root_are_refused_and_links_inside_it_followed(s
     write_bridge_traj(group / "traj7", 12, None)
     (outside / "secret.txt").write_text("a line from outside the dataset\n")
     (group / "traj7" / "lang.txt").symlink_to(outside / "secret.txt")
+    # trajectory folders: one linked out of the root (refused), one linked to a folder in it (read)
+    write_bridge_traj(outside / "traj8", 12, "wipe the stove")
+    (group / "traj8").symlink_to(outside / "traj8")
+    (group / "traj1").rename(raw / "stored_traj1")
+    (group / "traj1").symlink_to(raw / "stored_traj1")
+    (group / "loop").symlink_to(group)  # a link back up: walked once, not forever
     summary, rows, errors = _build_one(tmp_path, {"kind": "bridge_v2", "media": str(raw)})
     reasons = {k.rsplit("/", 1)[-1]: v for k, v in _reasons(errors).items()}
     assert reasons == {"traj3": "no_language", "traj5": "path_escape", "traj6": "path_escape",
-                       "traj7": "path_escape"}
+                       "traj7": "path_escape", "traj8": "path_escape"}
     assert "a line from outside" not in json.dumps(errors) + json.dumps([r["caption"] for r in rows])
     assert {r["sample_id"]: r["image_sha256"] for r in rows} == {r["sample_id"]: r["image_sha256"] for r in ref_rows}
-    assert summary["per_source"]["bridge_v2"]["failed"] == {"path_escape": 3}
+    assert summary["per_source"]["bridge_v2"]["failed"] == {"path_escape": 4}
 
 
 def test_captions_with_control_characters_or_undecodable_bytes_are_refused(sample_copy, tmp_path):

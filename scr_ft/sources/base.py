@@ -60,6 +60,38 @@ def inside(root: str, rel: str, where: str = "") -> str:
     return os.path.join(root, rel)
 
 
+def walk_inside(root: str) -> Iterator[tuple[str, list[str] | None, list[str]]]:
+    """`os.walk(root)` top-down in sorted order that also enters linked folders, as long as their
+    target stays inside `root`; the caller may prune `dirnames` in place as with os.walk.
+
+    A linked folder that leads outside is yielded as `(its path, None, [])` and not entered (the
+    caller reports it, e.g. as a `path_escape` clip); a link back to a folder being walked (a
+    loop) is not entered again. `dirnames` includes linked folders, `filenames` linked files.
+    """
+    real_root = os.path.realpath(root)
+
+    def visit(path: str, ancestors: tuple[str, ...]) -> Iterator[tuple[str, list[str] | None, list[str]]]:
+        try:
+            with os.scandir(path) as it:
+                entries = sorted(it, key=lambda e: e.name)
+        except OSError:
+            return  # unreadable, as os.walk: what is in it is not listed
+        dirnames = [e.name for e in entries if e.is_dir()]
+        filenames = [e.name for e in entries if not e.is_dir()]
+        links = {e.name for e in entries if e.is_symlink()}
+        yield path, dirnames, filenames
+        for name in dirnames:
+            sub = os.path.join(path, name)
+            # a plain folder's real path is its parent's plus its name: only links need resolving
+            real = os.path.realpath(sub) if name in links else os.path.join(ancestors[-1], name)
+            if real != real_root and not real.startswith(real_root.rstrip(os.sep) + os.sep):
+                yield sub, None, []
+            elif real not in ancestors:
+                yield from visit(sub, (*ancestors, real))
+
+    yield from visit(root, (real_root,))
+
+
 class Source:
     kind: str = ""
     # When set (the recipe's image_size), a source may return frames already centre-cropped and

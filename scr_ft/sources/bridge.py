@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from ..errors import ClipError
 from ..media import read_image_file
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError, inside
+from .base import ChoosePositions, Source, SourceError, inside, walk_inside
 
 BRIDGE_FPS = 5.0  # the raw release is recorded at 5 Hz
 _IMAGE = re.compile(r"im_(\d+)\.(?:jpg|jpeg|png)$", re.IGNORECASE)
@@ -27,13 +27,17 @@ class BridgeSource(Source):
     def list_clips(self) -> Iterator[Clip]:
         root, camera = self.cfg.media, self.cfg.camera
         found, other_cameras = 0, set()
-        for dirpath, dirnames, filenames in os.walk(root):
-            dirnames.sort()
+        for dirpath, dirnames, filenames in walk_inside(root):
+            rel = os.path.relpath(dirpath, root)
+            if dirnames is None:  # a linked folder that leads out of the root
+                yield Clip(self.kind, rel, rel, "", {}, reject=(
+                    "failed", "path_escape", f"{rel}: a link to {os.path.realpath(dirpath)}, outside the source "
+                                             f"root {os.path.realpath(root)}; not read"))
+                continue
             dirnames[:] = [d for d in dirnames if "lmdb" not in d]
             if not os.path.basename(dirpath).startswith("traj"):
                 continue
             cameras = [d for d in dirnames if _CAMERA.match(d)]
-            rel = os.path.relpath(dirpath, root)
             if camera in dirnames:
                 dirnames.clear()  # a trajectory: do not descend into its image folders
                 found += 1

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 
 from ...errors import ClipError, ClipSkipped
 from ...types import Clip, Frame
-from ..base import ChoosePositions, Source, inside
+from ..base import ChoosePositions, Source, inside, walk_inside
 from .clips import KIND, clips_of
 from .decode import TopicIndex, decode_ranks, topic_index
 from .schemas import require_mcap
@@ -24,14 +24,18 @@ class McapSource(Source):
 
     # ---- listing ------------------------------------------------------------------------------
 
-    def _files(self) -> list[str]:
+    def _files(self) -> list[tuple[str, bool]]:
+        """(path, inside) of every recording, in order; `inside` False for a linked folder that
+        leads out of the root (not entered)."""
         root = self.cfg.media
         if os.path.isfile(root):
-            return [root]
+            return [(root, True)]
         found = []
-        for dirpath, dirnames, filenames in os.walk(root):
-            dirnames.sort()
-            found.extend(os.path.join(dirpath, f) for f in sorted(filenames) if f.endswith(".mcap"))
+        for dirpath, dirnames, filenames in walk_inside(root):
+            if dirnames is None:
+                found.append((dirpath, False))
+                continue
+            found.extend((os.path.join(dirpath, f), True) for f in filenames if f.endswith(".mcap"))
         return found
 
     def _rel(self, path: str) -> str:
@@ -48,9 +52,12 @@ class McapSource(Source):
         return inside(self.cfg.media, rel, where)  # a listed recording may be a symlink
 
     def list_clips(self) -> Iterator[Clip]:
-        for path in self._files():
+        for path, ok in self._files():
             rel = self._rel(path)
             try:
+                if not ok:
+                    raise ClipError("path_escape", f"{rel}: a link to {os.path.realpath(path)}, outside the source "
+                                                   f"root {os.path.realpath(self.cfg.media)}; not read")
                 yield from clips_of(self.cfg, self._path(rel, rel), rel, self._root())
             except ClipError as e:  # the recording cannot even be cut into clips: one entry that says why
                 status = "skipped" if isinstance(e, ClipSkipped) else "failed"
