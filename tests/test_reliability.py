@@ -529,6 +529,7 @@ def test_bridge_links_out_of_the_root_are_refused_and_links_inside_it_followed(s
     (group / "traj1").rename(raw / "stored_traj1")
     (group / "traj1").symlink_to(raw / "stored_traj1")
     (group / "loop").symlink_to(group)  # a link back up: walked once, not forever
+    (group / "self").symlink_to("self")  # a link to itself: not a folder at all
     summary, rows, errors = _build_one(tmp_path, {"kind": "bridge_v2", "media": str(raw)})
     reasons = {k.rsplit("/", 1)[-1]: v for k, v in _reasons(errors).items()}
     assert reasons == {"traj3": "no_language", "traj5": "path_escape", "traj6": "path_escape",

@@ -60,6 +60,13 @@ def inside(root: str, rel: str, where: str = "") -> str:
     return os.path.join(root, rel)
 
 
+def _is_dir(entry: os.DirEntry) -> bool:
+    try:
+        return entry.is_dir()
+    except OSError:  # a symlink loop: listed as a file, as os.walk does
+        return False
+
+
 def walk_inside(root: str) -> Iterator[tuple[str, list[str] | None, list[str]]]:
     """`os.walk(root)` top-down in sorted order that also enters linked folders, as long as their
     target stays inside `root`; the caller may prune `dirnames` in place as with os.walk.
@@ -76,8 +83,9 @@ def walk_inside(root: str) -> Iterator[tuple[str, list[str] | None, list[str]]]:
                 entries = sorted(it, key=lambda e: e.name)
         except OSError:
             return  # unreadable, as os.walk: what is in it is not listed
-        dirnames = [e.name for e in entries if e.is_dir()]
-        filenames = [e.name for e in entries if not e.is_dir()]
+        kinds = {e.name: _is_dir(e) for e in entries}
+        dirnames = [name for name, is_dir in kinds.items() if is_dir]
+        filenames = [name for name, is_dir in kinds.items() if not is_dir]
         links = {e.name for e in entries if e.is_symlink()}
         yield path, dirnames, filenames
         for name in dirnames:
