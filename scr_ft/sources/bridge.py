@@ -30,9 +30,8 @@ class BridgeSource(Source):
         for dirpath, dirnames, filenames in walk_inside(root):
             rel = os.path.relpath(dirpath, root)
             if dirnames is None:  # a linked folder that leads out of the root
-                yield Clip(self.kind, rel, rel, "", {}, reject=(
-                    "failed", "path_escape", f"{rel}: a link to {os.path.realpath(dirpath)}, outside the source "
-                                             f"root {os.path.realpath(root)}; not read"))
+                detail = f"{rel}: a link to {os.path.realpath(dirpath)}, outside the source root {os.path.realpath(root)}"
+                yield Clip(self.kind, rel, rel, "", {}, reject=("failed", "path_escape", f"{detail}; not read"))
                 continue
             dirnames[:] = [d for d in dirnames if "lmdb" not in d]
             if not os.path.basename(dirpath).startswith("traj"):
