@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable, Iterator
 from typing import Any
 
 from ..config.recipe import SourceConfig
+from ..errors import ClipError
+from ..io import resolve_inside
 from ..types import Clip, Frame
 
 # Given the clip's frame count, return the 0-based positions to read (see sampling.window).
@@ -31,6 +34,70 @@ def read_json(path: str, when_missing: str) -> Any:
         raise SourceError(f"{path}: {e.strerror}") from e
     except json.JSONDecodeError as e:
         raise SourceError(f"{path}: not valid JSON ({e})") from e
+
+
+def inside(root: str, rel: str, where: str = "") -> str:
+    """`root/rel` for a path a source took from its data (an annotation, a label file, metadata, a
+    folder listing that may hold symlinks), checked before anything is opened there.
+
+    Raises ClipError("path_escape") when `rel` is absolute or, once `..` and every symlink are
+    resolved, lands outside `root` (itself resolved, so a root reached through a link is fine):
+    a clip must never read, nor its row record, a file outside the folder the recipe names.
+    Symlinks that stay inside the root are followed as usual. `where` (a CSV line, a clip id)
+    starts the detail.
+    """
+    prefix = f"{where}: " if where else ""
+    if "\0" in rel:  # no file has such a name (and os calls raise ValueError on it)
+        raise ClipError("malformed_row", f"{prefix}path {rel!r} holds a NUL byte")
+    try:
+        resolve_inside(root, rel)
+    except ValueError as e:
+        target = rel if os.path.isabs(rel) else os.path.realpath(os.path.join(root, rel))
+        raise ClipError("path_escape", f"{prefix}{rel} leads to {target}, outside the source root "
+                                       f"{os.path.realpath(root)}") from e
+    except (OSError, RuntimeError) as e:  # a symlink loop: nothing there can be read
+        raise ClipError("missing_media", f"{prefix}{os.path.join(root, rel)}: {e}") from e
+    return os.path.join(root, rel)
+
+
+def _is_dir(entry: os.DirEntry) -> bool:
+    try:
+        return entry.is_dir()
+    except OSError:  # a symlink loop: listed as a file, as os.walk does
+        return False
+
+
+def walk_inside(root: str) -> Iterator[tuple[str, list[str] | None, list[str]]]:
+    """`os.walk(root)` top-down in sorted order that also enters linked folders, as long as their
+    target stays inside `root`; the caller may prune `dirnames` in place as with os.walk.
+
+    A linked folder that leads outside is yielded as `(its path, None, [])` and not entered (the
+    caller reports it, e.g. as a `path_escape` clip); a link back to a folder being walked (a
+    loop) is not entered again. `dirnames` includes linked folders, `filenames` linked files.
+    """
+    real_root = os.path.realpath(root)
+
+    def visit(path: str, ancestors: tuple[str, ...]) -> Iterator[tuple[str, list[str] | None, list[str]]]:
+        try:
+            with os.scandir(path) as it:
+                entries = sorted(it, key=lambda e: e.name)
+        except OSError:
+            return  # unreadable, as os.walk: what is in it is not listed
+        kinds = {e.name: _is_dir(e) for e in entries}
+        dirnames = [name for name, is_dir in kinds.items() if is_dir]
+        filenames = [name for name, is_dir in kinds.items() if not is_dir]
+        links = {e.name for e in entries if e.is_symlink()}
+        yield path, dirnames, filenames
+        for name in dirnames:
+            sub = os.path.join(path, name)
+            # a plain folder's real path is its parent's plus its name: only links need resolving
+            real = os.path.realpath(sub) if name in links else os.path.join(ancestors[-1], name)
+            if real != real_root and not real.startswith(real_root.rstrip(os.sep) + os.sep):
+                yield sub, None, []
+            elif real not in ancestors:
+                yield from visit(sub, (*ancestors, real))
+
+    yield from visit(root, (real_root,))
 
 
 class Source:

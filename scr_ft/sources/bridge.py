@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from ..errors import ClipError
 from ..media import read_image_file
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError
+from .base import ChoosePositions, Source, SourceError, inside, walk_inside
 
 BRIDGE_FPS = 5.0  # the raw release is recorded at 5 Hz
 _IMAGE = re.compile(r"im_(\d+)\.(?:jpg|jpeg|png)$", re.IGNORECASE)
@@ -27,13 +27,16 @@ class BridgeSource(Source):
     def list_clips(self) -> Iterator[Clip]:
         root, camera = self.cfg.media, self.cfg.camera
         found, other_cameras = 0, set()
-        for dirpath, dirnames, filenames in os.walk(root):
-            dirnames.sort()
+        for dirpath, dirnames, filenames in walk_inside(root):
+            rel = os.path.relpath(dirpath, root)
+            if dirnames is None:  # a linked folder that leads out of the root
+                detail = f"{rel}: a link to {os.path.realpath(dirpath)}, outside the source root {os.path.realpath(root)}"
+                yield Clip(self.kind, rel, rel, "", {}, reject=("failed", "path_escape", f"{detail}; not read"))
+                continue
             dirnames[:] = [d for d in dirnames if "lmdb" not in d]
             if not os.path.basename(dirpath).startswith("traj"):
                 continue
             cameras = [d for d in dirnames if _CAMERA.match(d)]
-            rel = os.path.relpath(dirpath, root)
             if camera in dirnames:
                 dirnames.clear()  # a trajectory: do not descend into its image folders
                 found += 1
@@ -52,7 +55,11 @@ class BridgeSource(Source):
 
     def _clip(self, traj_dir: str, rel: str) -> Clip:
         clip = Clip(self.kind, rel, f"{rel}/{self.cfg.camera}", "", {})
-        lang = os.path.join(traj_dir, "lang.txt")
+        try:  # lang.txt may be a symlink: its target must stay in the root like the images'
+            lang = inside(self.cfg.media, f"{rel}/lang.txt", rel)
+        except ClipError as e:
+            clip.reject = ("failed", e.reason, e.detail)
+            return clip
         text = ""
         if os.path.isfile(lang):
             with open(lang, encoding="utf-8", errors="replace") as f:
@@ -63,7 +70,7 @@ class BridgeSource(Source):
         return clip
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
-        folder = os.path.join(self.cfg.media, clip.media_path)
+        folder = inside(self.cfg.media, clip.media_path, clip.clip_id)  # the camera folder may be a symlink
         try:
             names = os.listdir(folder)
         except OSError as e:
@@ -74,6 +81,7 @@ class BridgeSource(Source):
         clip.meta["num_frames"] = len(numbered)
         return [
             Frame(position=p, frame_index=p, timestamp_s=p / BRIDGE_FPS, media_frame=numbered[p][0],
-                  image_bgr=read_image_file(os.path.join(folder, numbered[p][1])))
+                  image_bgr=read_image_file(inside(self.cfg.media, f"{clip.media_path}/{numbered[p][1]}",
+                                                   clip.clip_id)))
             for p in choose(len(numbered))
         ]

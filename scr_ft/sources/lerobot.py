@@ -31,7 +31,7 @@ import numpy as np
 
 from ..errors import ClipError
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError, read_json
+from .base import ChoosePositions, Source, SourceError, inside, read_json
 
 EXTRA = "pip install 'scr-ft[lerobot]'"
 TOLERANCE_S = 1e-4  # lerobot's own default: a frame must sit this close to its row's timestamp
@@ -159,22 +159,30 @@ class LeRobotSource(Source):
     def _chunk(self, index: int) -> int:
         return index // int(self.info.get("chunks_size") or 1000)
 
+    def _fill(self, key: str, **fields) -> str:
+        """meta/info.json's `key` template (data_path, video_path) filled in; where the result
+        points is checked when it is read (see `inside`)."""
+        template = self.info.get(key)
+        if not isinstance(template, str) or not template:
+            raise SourceError(f"{self.root}/meta/info.json: no {key} template")
+        try:
+            return template.format(**fields)
+        except (KeyError, IndexError, ValueError, AttributeError) as e:
+            raise SourceError(f"{self.root}/meta/info.json: {key} {template!r} does not fill in from "
+                              f"{sorted(fields)} ({type(e).__name__}: {e})") from e
+
     def _data_path(self, ep: dict) -> str:
-        template = self.info["data_path"]
         if self.format == "v3":
-            return template.format(chunk_index=ep["data/chunk_index"], file_index=ep["data/file_index"])
+            return self._fill("data_path", chunk_index=ep["data/chunk_index"], file_index=ep["data/file_index"])
         index = int(ep["episode_index"])
-        return template.format(episode_chunk=self._chunk(index), episode_index=index)
+        return self._fill("data_path", episode_chunk=self._chunk(index), episode_index=index)
 
     def _video_path(self, ep: dict, camera: str) -> str:
-        template = self.info.get("video_path")
-        if not template:
-            raise SourceError(f"{self.root}/meta/info.json: no video_path template")
         if self.format == "v3":
-            return template.format(video_key=camera, chunk_index=ep[f"videos/{camera}/chunk_index"],
-                                   file_index=ep[f"videos/{camera}/file_index"])
+            return self._fill("video_path", video_key=camera, chunk_index=ep[f"videos/{camera}/chunk_index"],
+                              file_index=ep[f"videos/{camera}/file_index"])
         index = int(ep["episode_index"])
-        return template.format(episode_chunk=self._chunk(index), video_key=camera, episode_index=index)
+        return self._fill("video_path", episode_chunk=self._chunk(index), video_key=camera, episode_index=index)
 
     # ---- frames -------------------------------------------------------------------------------
 
@@ -182,7 +190,8 @@ class LeRobotSource(Source):
         """(frame_index, timestamp) of the episode's rows in the data parquet, in frame order."""
         import pyarrow.parquet as pq
 
-        path = os.path.join(self.root, clip.meta["data_path"])
+        # data_path and video_path come from meta/info.json's templates: they must stay in the root
+        path = inside(self.root, clip.meta["data_path"], clip.clip_id)
         if self._rows_cache is None or self._rows_cache[0] != path:
             try:
                 table = pq.read_table(path, columns=["episode_index", "frame_index", "timestamp"])
@@ -205,7 +214,7 @@ class LeRobotSource(Source):
                                                f"{clip.meta['data_path']} holds {len(frame_numbers)}")
         clip.meta["num_frames"] = len(frame_numbers)
         positions = choose(len(frame_numbers))
-        video = os.path.join(self.root, clip.media_path)
+        video = inside(self.root, clip.media_path, clip.clip_id)
         if not os.path.isfile(video):
             raise ClipError("missing_media", f"{video}: no such file")
         offset = clip.meta["from_timestamp"]

@@ -15,7 +15,7 @@ from collections.abc import Iterator
 from ..errors import ClipError
 from ..media import VideoReader, to_bgr
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError
+from .base import ChoosePositions, Source, SourceError, inside
 
 # Decoded frames may fall short of duration * fps by rounding; more than this is truncation.
 _TRUNCATION_SLACK = 2
@@ -33,6 +33,8 @@ class SSv2Source(Source):
                     entries = json.load(f)
             except json.JSONDecodeError as e:
                 raise SourceError(f"{path}: not valid JSON ({e})") from e
+            except UnicodeDecodeError as e:
+                raise SourceError(f"{path}: not UTF-8 (byte {e.start}: {e.reason})") from e
             if not isinstance(entries, list):
                 raise SourceError(f"{path}: expected a JSON list of {{id, label, template, placeholders}}")
             for i, entry in enumerate(entries):
@@ -53,7 +55,7 @@ class SSv2Source(Source):
         return clip
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
-        path = os.path.join(self.cfg.media, clip.media_path)
+        path = inside(self.cfg.media, clip.media_path, clip.meta.get("row", ""))  # the id names the file
         with VideoReader(path) as video:
             frames = video.decode_all()
             fps, expected = video.fps, video.reported_frames
