@@ -3,9 +3,9 @@
     python bench/kill_sweep.py [--limit N]
 
 The build runs inline (`--workers 0`), so every write happens in one process; a sitecustomize
-on PYTHONPATH counts its renames/replaces/unlinks/rmdirs and SIGKILLs the process just before
-the N-th. For each N the folder is then finished with `--resume` and must hold exactly the
-shards (same sha256) of an uninterrupted build, pass `scr-ft inspect --verify`, and hold no
+on PYTHONPATH (scr_ft/killpoints.py) counts its renames/replaces/unlinks/rmdirs and SIGKILLs the
+process just before the N-th. For each N the folder is then finished with `--resume` and must
+hold exactly the shards (same sha256) of an uninterrupted build, pass `scr-ft inspect --verify`, and hold no
 temporary file. Prints how many kill points recovered exactly.
 """
 
@@ -24,27 +24,7 @@ from pathlib import Path
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
-
-HOOK = '''
-import os, signal
-_at = int(os.environ.get("SCR_FT_KILL_AT", "0"))
-_count_file = os.environ.get("SCR_FT_KILL_COUNT")
-_n = [0]
-def _wrap(name):
-    real = getattr(os, name)
-    def op(*a, **k):
-        _n[0] += 1
-        if _count_file:
-            with open(_count_file, "w") as f:
-                f.write(str(_n[0]))
-        if _n[0] == _at:
-            os.kill(os.getpid(), signal.SIGKILL)
-        return real(*a, **k)
-    setattr(os, name, op)
-if os.environ.get("SCR_FT_KILL_ARMED"):
-    for _name in ("replace", "rename", "unlink", "rmdir"):
-        _wrap(_name)
-'''
+sys.path.insert(0, str(REPO))  # this checkout's scr_ft, also in-process (the children get it on PYTHONPATH)
 
 
 def run(cmd, env=None):
@@ -56,6 +36,7 @@ def main() -> int:
     ap.add_argument("--limit", type=int, default=None, help="stop after this many kill points")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from scr_ft.killpoints import kill_env, steps_made, write_hook
     from scr_ft.manifest import Manifest
     from scr_ft.sample_data import make_sample_data
 
@@ -68,23 +49,20 @@ def main() -> int:
             {"kind": "epic_kitchens_100", "annotations": str(data / "EPIC_100_train.csv"),
              "media": str(data / "EPIC-KITCHENS"), "max_clips": 4},
             {"kind": "bridge_v2", "media": str(data / "bridge" / "raw")}]}))
-        hook = tmp / "hook"
-        hook.mkdir()
-        (hook / "sitecustomize.py").write_text(HOOK)
+        hook = write_hook(tmp / "hook")
         build = [sys.executable, "-m", "scr_ft.cli", "build-dataset", str(recipe), "--workers", "0", "--quiet"]
         ref = tmp / "ref"
         assert run(build + ["--out", str(ref)]).returncode == 0
         want = [s["sha256"] for s in Manifest(ref).summary["shards"]]
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(hook), str(REPO)]), "SCR_FT_KILL_ARMED": "1"}
         count = tmp / "count"
-        assert run(build + ["--out", str(tmp / "count_run")], {**env, "SCR_FT_KILL_COUNT": str(count)}).returncode == 0
-        total = int(count.read_text())
+        assert run(build + ["--out", str(tmp / "count_run")], kill_env(hook, count_file=count)).returncode == 0
+        total = steps_made(count)
         points = list(range(1, total + 1))[: args.limit]
         ok, bad = 0, []
         t0 = time.perf_counter()
         for n in points:
             out = tmp / f"k{n}"
-            killed = run(build + ["--out", str(out)], {**env, "SCR_FT_KILL_AT": str(n)})
+            killed = run(build + ["--out", str(out)], kill_env(hook, at=n))
             if killed.returncode != -9:
                 bad.append((n, f"not killed (exit {killed.returncode})"))
                 continue

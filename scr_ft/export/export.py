@@ -67,7 +67,12 @@ def resolve_checkpoint(run: str | Path, checkpoint: int | None = None) -> tuple[
     Raises:
         ExportError: no complete checkpoint, or the asked step is not there.
     """
-    from ..train.checkpoint import checkpoint_problems, list_checkpoints
+    from ..train.checkpoint import (
+        CheckpointError,
+        checkpoint_problems,
+        list_checkpoints,
+        read_checkpoint_file,
+    )
 
     run = Path(run)
     if not run.is_dir():
@@ -76,7 +81,10 @@ def resolve_checkpoint(run: str | Path, checkpoint: int | None = None) -> tuple[
         problems = checkpoint_problems(run)
         if problems:
             raise ExportError(f"{run} is not a complete checkpoint: {'; '.join(problems[:5])}")
-        state = json.loads((run / STATE_FILE).read_text())
+        try:
+            state = read_checkpoint_file(run / STATE_FILE, lambda p: json.loads(p.read_text()))
+        except CheckpointError as e:
+            raise ExportError(str(e)) from e
         return run.parent, run, int(state["step"])
     ckpts = list_checkpoints(run)
     if not ckpts:
@@ -88,6 +96,21 @@ def resolve_checkpoint(run: str | Path, checkpoint: int | None = None) -> tuple[
         if step == checkpoint:
             return run, path, step
     raise ExportError(f"--checkpoint {checkpoint}: not in {run} (has {', '.join(str(s) for s, _ in ckpts)})")
+
+
+def _intact_hint(run: str | Path, checkpoint: int | None, damaged: Path) -> str:
+    """For a damaged newest checkpoint of a run folder: which older one is intact (hashes them).
+
+    An export of RUN does not fall back by itself as `--resume latest` does: it publishes, so
+    the user should see the damage and choose the older step knowingly."""
+    from ..train.checkpoint import newest_intact
+
+    if checkpoint is not None or Path(run).resolve() == damaged.resolve():
+        return ""
+    intact, _ = newest_intact(Path(run))
+    if intact is None:
+        return f"; no checkpoint of {run} is intact"
+    return f"; the newest intact one is {intact.name}: pass --checkpoint {intact.name.rsplit('-', 1)[1]} to export it"
 
 
 def _run_info(run_dir: Path, ckpt: Path) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -265,15 +288,17 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
     if not template.is_file():
         raise ExportError(f"model card template {template} not found (pass --card-template)")
     run_dir, ckpt, step = resolve_checkpoint(run, checkpoint)
-    from ..train.checkpoint import checkpoint_problems
+    from ..train.checkpoint import CheckpointError, checkpoint_problems, read_checkpoint_file
 
     unet_source = unet_dir(ema)
     if not (ckpt / unet_source / "config.json").is_file():
         hint = " (the run was trained without --ema)" if ema else ""
         raise ExportError(f"{ckpt}: no {unet_source}/ folder{hint}")
-    problems = checkpoint_problems(ckpt, hashes=True)  # every byte, before it is published
+    # every byte export reads, before it is published: the U-Net (3.4 GB at SD-1.5 size, hashed
+    # once per export) and trainer_state.json; the optimizer is not read, so not hashed
+    problems = checkpoint_problems(ckpt, hashes=True, only=(f"{unet_source}/", STATE_FILE))
     if problems:
-        raise ExportError(f"{ckpt} is damaged: {'; '.join(problems[:5])}")
+        raise ExportError(f"{ckpt} is damaged: {'; '.join(problems[:5])}{_intact_hint(run, checkpoint, ckpt)}")
     config, derived = _run_info(run_dir, ckpt)
     base = base or config.get("pretrained") or PAPER_BASE_MODEL
     try:
@@ -298,7 +323,9 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
         from diffusers import UNet2DConditionModel
 
         copied = copy_frozen(base_path, tmp)
-        unet = UNet2DConditionModel.from_pretrained(str(ckpt), subfolder=unet_source, use_safetensors=True)
+        unet = read_checkpoint_file(ckpt / unet_source / "diffusion_pytorch_model.safetensors", lambda p:
+                                    UNet2DConditionModel.from_pretrained(str(ckpt), subfolder=unet_source,
+                                                                         use_safetensors=True))
         # save_pretrained(variant=...) would only rename: the cast is explicit
         unet.to(DTYPES[dtype]).save_pretrained(str(tmp / "unet"), safe_serialization=True, max_shard_size="20GB")
         unet_config = dict(unet.config)
@@ -317,7 +344,7 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
         write_checksums(tmp)
     except Exception as e:
         shutil.rmtree(tmp, ignore_errors=True)
-        if isinstance(e, ExportError):
+        if isinstance(e, (ExportError, CheckpointError)):
             raise ExportError(f"{e} (nothing was written to {out})") from e
         raise
     if out.exists():  # --overwrite: swap only now that the new export is complete and checked

@@ -29,6 +29,8 @@ SHARD_DIR = "shards"
 ERROR_DIR = "errors"
 STATS_DIR = "stats"
 REJECTED_DIR = "rejected"
+# every folder a build writes into (overwrite empties them; a resumed build removes dead writers' temp files there)
+DATA_DIRS = (SHARD_DIR, ERROR_DIR, REJECTED_DIR, STATS_DIR)
 SHARD_PATTERN = "shard-{index:05d}.parquet"
 STATS_PATTERN = "shard-{index:05d}.json"
 

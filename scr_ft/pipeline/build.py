@@ -76,7 +76,7 @@ def _lock_build(out: Folder, sliced: bool, shard_index: int | None, num_jobs: in
             lock.release()
         raise
     # under the exclusive lock nobody else lives, so every temporary file is stale
-    for rel in ("", schema.SHARD_DIR, schema.ERROR_DIR, schema.STATS_DIR):
+    for rel in ("", *schema.DATA_DIRS):
         remove_leftovers(Path(out.root) / rel, all_dead=not sliced)
     return held
 
@@ -107,7 +107,7 @@ def _prepare_folder(out: Folder, overwrite: bool, resume: bool) -> None:
     if not [n for n in out.list("") if not _is_bookkeeping(n)]:
         return  # empty, or only a lock and the leftovers of a build killed before build.json
     if overwrite:
-        for name in (schema.SHARD_DIR, schema.ERROR_DIR, schema.REJECTED_DIR, schema.STATS_DIR):
+        for name in schema.DATA_DIRS:
             out.delete_dir(name)
         for name in (schema.SUMMARY_FILE, schema.RECIPE_FILE, schema.CARD_FILE, PENDING_FILE, BUILD_FILE):
             out.delete(name)

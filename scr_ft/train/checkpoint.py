@@ -16,9 +16,11 @@
 A checkpoint counts only when COMPLETE.json is there and every file it lists has its size. It
 is written into `.checkpoint-<step>.tmp/` and renamed when every rank has finished. Replacing a
 checkpoint of the same step renames the old one aside, renames the new one in, then deletes the
-old; pruning deletes the marker first. So a kill -9 at any moment leaves each checkpoint-<step>/
-complete or not counted, and never deletes the last complete one before its successor is in
-place. Only rank 0 writes shared files; each rank writes only its own RNG files. Every file is JSON or
+old; pruning renames it to `.checkpoint-<step>.pruning` first, then deletes that. So a kill -9 at
+any moment leaves each checkpoint-<step>/ complete or not counted, every partial folder has a name
+the next start removes, and the last complete checkpoint is never deleted before its successor is
+in place. Listing checks sizes only (cheap, done at every save); resuming hashes the checkpoint it
+picks against COMPLETE.json first, so a file changed in place (same size) is never trained on. Only rank 0 writes shared files; each rank writes only its own RNG files. Every file is JSON or
 safetensors except optimizer.pt, a `torch.save` of the optimizer's state dict (tensors and plain
 values), read back with `torch.load(weights_only=True)`, which refuses anything else.
 """
@@ -30,13 +32,14 @@ import json
 import logging
 import random
 import shutil
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 
 from ..io import sha256_file, write_json_atomic
-from .errors import ReplicaMismatch
+from .errors import CheckpointError, ReplicaMismatch
 from .run_layout import (
     CKPT_PREFIX,
     CKPT_RE,
@@ -53,8 +56,11 @@ from .run_layout import (
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CKPT_PREFIX", "COMPLETE_FILE", "STATE_FILE", "Checkpointer", "checkpoint_problems", "list_checkpoints",
-           "resolve_resume", "write_complete_marker"]
+__all__ = ["CKPT_PREFIX", "COMPLETE_FILE", "STATE_FILE", "CheckpointError", "Checkpointer", "checkpoint_problems",
+           "list_checkpoints", "newest_intact", "read_checkpoint_file", "resolve_resume", "write_complete_marker"]
+
+PRUNING_SUFFIX = ".pruning"  # .checkpoint-<step>.pruning: a checkpoint whose deletion began
+_T = TypeVar("_T")
 
 
 def write_complete_marker(ckpt: Path) -> None:
@@ -66,8 +72,9 @@ def write_complete_marker(ckpt: Path) -> None:
     write_json_atomic(ckpt / COMPLETE_FILE, {"files": files})
 
 
-def checkpoint_problems(ckpt: str | Path, hashes: bool = False) -> list[str]:
-    """Why `ckpt` is not a complete checkpoint (empty list: it is). Sizes always; sha256 with `hashes`."""
+def checkpoint_problems(ckpt: str | Path, hashes: bool = False, only: tuple[str, ...] | None = None) -> list[str]:
+    """Why `ckpt` is not a complete checkpoint (empty list: it is). Sizes always; sha256 with `hashes`
+    (of the files whose relative path starts with one of `only`, when given)."""
     ckpt = Path(ckpt)
     marker = ckpt / COMPLETE_FILE
     if not marker.is_file():
@@ -83,7 +90,7 @@ def checkpoint_problems(ckpt: str | Path, hashes: bool = False) -> list[str]:
             problems.append(f"{rel} is missing")
         elif p.stat().st_size != entry["size"]:
             problems.append(f"{rel} has {p.stat().st_size} bytes, {COMPLETE_FILE} says {entry['size']}")
-        elif hashes and sha256_file(p) != entry["sha256"]:
+        elif hashes and (only is None or rel.startswith(only)) and sha256_file(p) != entry["sha256"]:
             problems.append(f"{rel}: sha256 differs from {COMPLETE_FILE}")
     return problems
 
@@ -104,22 +111,70 @@ def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
+def newest_intact(run_dir: str | Path) -> tuple[Path | None, list[tuple[Path, list[str]]]]:
+    """(newest complete checkpoint whose every sha256 matches COMPLETE.json or None, the newer
+    damaged ones with their problems). Hashes each candidate, newest first, until one is intact."""
+    damaged = []
+    for _, path in reversed(list_checkpoints(run_dir)):
+        problems = checkpoint_problems(path, hashes=True)
+        if not problems:
+            return path, damaged
+        damaged.append((path, problems))
+    return None, damaged
+
+
+def _damaged(path: Path, problems: list[str]) -> str:
+    return f"{path} is damaged: " + "; ".join(problems[:5])
+
+
 def resolve_resume(run_dir: str | Path, resume: str | None) -> Path | None:
-    """`latest` -> the newest complete checkpoint (None if there is none); a path is kept whole.
+    """`latest` -> the newest intact checkpoint (None if there is none); a step number N ->
+    RUN/checkpoint-N; a path is kept whole. The chosen checkpoint is hashed against COMPLETE.json
+    (for SD-1.5 that reads ~10-14 GB once per resume, seconds to a minute: cheap next to the run,
+    and a file changed in place is otherwise trained on and saved again under a fresh marker).
 
     Raises:
-        FileNotFoundError: the given path is not a complete checkpoint.
+        FileNotFoundError: the given checkpoint is missing or incomplete.
+        CheckpointError: the given checkpoint is damaged (naming the file), or with `latest` every
+            complete checkpoint is.
     """
     if not resume:
         return None
     if resume == "latest":
-        ckpts = list_checkpoints(run_dir)
-        return ckpts[-1][1] if ckpts else None
-    path = Path(resume).expanduser().resolve()
+        path, damaged = newest_intact(run_dir)
+        for bad, problems in damaged:
+            log.warning("--resume latest: skipping %s (kept for inspection)%s", _damaged(bad, problems),
+                        f"; resuming from {path.name}" if path else "")
+        if path is None and damaged:
+            raise CheckpointError(f"--resume latest: every checkpoint in {run_dir} is damaged; "
+                                  + "; ".join(_damaged(b, p) for b, p in damaged[:3])
+                                  + " (restore them, or move them away to start from step 0)")
+        return path
+    path = (Path(run_dir) / f"{CKPT_PREFIX}{int(resume)}" if resume.isdigit()
+            else Path(resume).expanduser()).resolve()
     problems = checkpoint_problems(path) if path.is_dir() else ["no such folder"]
     if problems:
         raise FileNotFoundError(f"--resume {resume}: {path} is not a complete checkpoint: {'; '.join(problems[:5])}")
+    problems = checkpoint_problems(path, hashes=True)
+    if problems:
+        raise CheckpointError(f"--resume {resume}: {_damaged(path, problems)}")
     return path
+
+
+def read_checkpoint_file(path: str | Path, load: Callable[[Path], _T]) -> _T:
+    """`load(path)`, with whatever the deserialiser raises for bad bytes (a pickle that
+    weights_only refuses, a safetensors header of 2**40 bytes, torn JSON) as one CheckpointError
+    naming the file."""
+    path = Path(path)
+    try:
+        return load(path)
+    except Exception as e:  # each loader has its own error types (UnpicklingError, SafetensorError, ...)
+        detail = (str(e).strip().splitlines() or [""])[0][:300]
+        raise CheckpointError(f"{path}: not a readable checkpoint file ({type(e).__name__}: {detail})") from e
+
+
+def _read_json(path: Path) -> Any:
+    return read_checkpoint_file(path, lambda p: json.loads(p.read_text()))
 
 
 def state_dict_digest(tensors: dict[str, torch.Tensor]) -> str:
@@ -215,7 +270,7 @@ class Checkpointer:
         """Undo what a kill during a save or prune left (main process only).
 
         A checkpoint set aside for its replacement comes back when the replacement is not in
-        place; half-written `.tmp` folders and checkpoints whose prune began are removed.
+        place; half-written `.tmp` folders and checkpoints whose prune began (`.pruning`) are removed.
         """
         if not (self.acc.is_main_process and self.run_dir.is_dir()):
             return
@@ -230,8 +285,13 @@ class Checkpointer:
         for p in self.run_dir.glob(f".{CKPT_PREFIX}*.tmp"):
             shutil.rmtree(p, ignore_errors=True)
             log.warning("removed the incomplete checkpoint %s", p)
+        for p in self.run_dir.glob(f".{CKPT_PREFIX}*{PRUNING_SUFFIX}"):
+            shutil.rmtree(p, ignore_errors=True)
+            log.warning("removed %s: its removal (pruning) was interrupted", p)
         for p in self.run_dir.glob(f"{CKPT_PREFIX}*"):
-            # legacy checkpoints (no marker, from before COMPLETE.json) keep their trainer_state.json
+            # legacy checkpoints (no marker, from before COMPLETE.json) keep their trainer_state.json;
+            # so did one pruned by older versions (marker deleted first) when a kill hit between its
+            # first two deletions: indistinguishable, so it is kept (list_checkpoints ignores it)
             if CKPT_RE.match(p.name) and p.is_dir() and not (p / COMPLETE_FILE).is_file() \
                     and not (p / STATE_FILE).is_file():
                 shutil.rmtree(p, ignore_errors=True)
@@ -242,9 +302,12 @@ class Checkpointer:
             return
         ckpts = list_checkpoints(self.run_dir)
         for _, path in ckpts[: max(0, len(ckpts) - self.total_limit)]:
-            (path / COMPLETE_FILE).unlink()  # first: from here on it is not counted, whatever remains
-            (path / STATE_FILE).unlink(missing_ok=True)  # then clean_partial knows it for a half-pruned one
-            shutil.rmtree(path, ignore_errors=True)
+            # one atomic rename first: from then on the folder is neither counted nor mistaken for a
+            # checkpoint from before COMPLETE.json, whatever part of it a kill leaves
+            doomed = path.with_name(f".{path.name}{PRUNING_SUFFIX}")
+            shutil.rmtree(doomed, ignore_errors=True)
+            path.rename(doomed)
+            shutil.rmtree(doomed, ignore_errors=True)
             log.info("removed old checkpoint %s (--checkpoints-total-limit %d)", path, self.total_limit)
 
     def _restore_rng(self, path: Path, state: dict[str, Any], seed: int) -> None:
@@ -261,7 +324,7 @@ class Checkpointer:
         if saved_world == world and rng_t.is_file() and rng_j.is_file():
             from safetensors.torch import load_file
 
-            _set_rng_state(load_file(str(rng_t)), json.loads(rng_j.read_text()))
+            _set_rng_state(read_checkpoint_file(rng_t, lambda p: load_file(str(p))), _read_json(rng_j))
             return
         step = int(state["step"])
         digest = hashlib.sha256(f"scr-ft-global:{seed}:{rank}:{step}".encode()).digest()
@@ -280,13 +343,14 @@ class Checkpointer:
 
     @staticmethod
     def read_state(path: str | Path) -> dict[str, Any]:
-        return json.loads((Path(path) / STATE_FILE).read_text())
+        return _read_json(Path(path) / STATE_FILE)
 
     @staticmethod
     def load_unet_weights(path: str | Path, unet) -> None:
         from safetensors.torch import load_file
 
-        unet.load_state_dict(load_file(str(Path(path) / UNET_DIR / "diffusion_pytorch_model.safetensors")), strict=True)
+        weights = Path(path) / UNET_DIR / "diffusion_pytorch_model.safetensors"
+        read_checkpoint_file(weights, lambda p: unet.load_state_dict(load_file(str(p)), strict=True))
 
     def load(self, path: str | Path, optimizer, lr_scheduler, ema, seed: int) -> dict[str, Any]:
         """Restore optimizer, scheduler, EMA and this rank's RNG; returns trainer_state.json.
@@ -296,13 +360,16 @@ class Checkpointer:
 
         path = Path(path)
         state = self.read_state(path)
-        optimizer.load_state_dict(torch.load(path / OPTIMIZER_FILE, map_location="cpu", weights_only=True))
-        lr_scheduler.load_state_dict(json.loads((path / SCHEDULER_FILE).read_text()))
+        # weights_only: a pickle of anything but tensors and plain values is refused, not run
+        read_checkpoint_file(path / OPTIMIZER_FILE, lambda p: optimizer.load_state_dict(
+            torch.load(p, map_location="cpu", weights_only=True)))
+        lr_scheduler.load_state_dict(_read_json(path / SCHEDULER_FILE))
         if self.acc.scaler is not None and (path / GRAD_SCALER_FILE).is_file():
-            self.acc.scaler.load_state_dict(json.loads((path / GRAD_SCALER_FILE).read_text()))
+            self.acc.scaler.load_state_dict(_read_json(path / GRAD_SCALER_FILE))
         if ema is not None:
             if (path / EMA_UNET_DIR).is_dir():
-                ema.load_pretrained(path / EMA_UNET_DIR, self.acc.device)
+                read_checkpoint_file(path / EMA_UNET_DIR / "diffusion_pytorch_model.safetensors",
+                                     lambda p: ema.load_pretrained(p.parent, self.acc.device))
             else:
                 log.warning("%s has no unet_ema/: the EMA restarts from the current weights", path)
         self._restore_rng(path, state, seed)

@@ -19,3 +19,9 @@ class ReplicaMismatch(RuntimeError):
     """DDP ranks hold different weights at a checkpoint: they did not train as one group."""
 
     exit_code = EXIT_BAD_INPUT  # a launch that did not form one group
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file is damaged (sha256 differs from COMPLETE.json) or cannot be deserialised."""
+
+    exit_code = EXIT_BAD_INPUT

@@ -77,7 +77,7 @@ class FinetuneRecipe:
         self.checkpointer = Checkpointer(self.run_dir, self.acc, cfg.checkpoints_total_limit)
         self.checkpointer.clean_partial()
         self.acc.wait_for_everyone()
-        self.resume_path = resolve_resume(self.run_dir, cfg.resume)
+        self.resume_path = self._resolve_resume()
         self.resume_state = Checkpointer.read_state(self.resume_path) if self.resume_path else None
         if cfg.resume and self.resume_path is None:
             log.warning("--resume latest: no checkpoint in %s yet, starting from step 0", self.run_dir)
@@ -104,6 +104,30 @@ class FinetuneRecipe:
                 for hook in self.on_checkpoint:
                     hook.prepare()
             self.acc.wait_for_everyone()
+
+    def _resolve_resume(self) -> Path | None:
+        """resolve_resume on the main process only (it hashes the checkpoint: once, not once per
+        rank); the other ranks take its answer, so all resume from one checkpoint or all stop."""
+        from accelerate.utils import broadcast_object_list
+
+        from .errors import CheckpointError
+
+        answer: list[Any] = [None]
+        error: Exception | None = None
+        if self.acc.is_main_process:
+            try:
+                path = resolve_resume(self.run_dir, self.cfg.resume)
+                answer = [("ok", str(path) if path else None)]
+            except (FileNotFoundError, CheckpointError) as e:
+                error, answer = e, [("error", str(e))]
+        if self.world > 1:
+            broadcast_object_list(answer)
+        if error is not None:
+            raise error
+        kind, value = answer[0]
+        if kind == "error":
+            raise CheckpointError(value)
+        return Path(value) if value else None
 
     def _setup_accelerator(self):
         from accelerate import Accelerator, InitProcessGroupKwargs
