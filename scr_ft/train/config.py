@@ -71,7 +71,8 @@ class TrainConfig:
     # --- checkpoints and logging ---------------------------------------------------------------
     checkpoint_every: int = _f(500, "save RUN/checkpoint-<step>/ every this many steps (and at the end)")
     checkpoints_total_limit: int | None = _f(3, "keep only the newest this many checkpoints (none: keep all)")
-    resume: str | None = _f(None, "latest (newest complete checkpoint in output_dir) or a checkpoint folder path")
+    resume: str | None = _f(None, "latest (newest intact checkpoint in output_dir), a step N (output_dir/"
+                                  "checkpoint-N) or a checkpoint folder path; its sha256s are checked first")
     log_every: int = _f(10, "write a metrics.jsonl line (and TensorBoard scalars) every this many steps")
     report_to: str = _f("tensorboard", "tensorboard (RUN/tensorboard, through accelerate) or none", choices=TRACKERS)
     # --- encoder probe proxy (needs the probe extra) ------------------------------------------
