@@ -209,7 +209,9 @@ def test_leftovers_of_dead_writers_are_removed_on_the_next_run(sample_root, tmp_
     dead = _dead_pid()
     leftovers = [out / f".recipe.yaml.tmp-{dead}", out / f".build.json.tmp-{HOST}-{dead}",
                  out / f".manifest.json.tmp-{HOST}-{dead}", out / "shards" / f".shard-00000.parquet.tmp-{dead}",
-                 out / "stats" / f".shard-00000.json.tmp-otherhost-{dead}"]
+                 out / "stats" / f".shard-00000.json.tmp-otherhost-{dead}",
+                 out / "errors" / f".shard-00000.parquet.tmp-{HOST}-{dead}",
+                 out / "rejected" / f".shard-00000.parquet.tmp-{HOST}-{dead}"]
     for p in leftovers:
         p.write_bytes(b"partial")
     live = tmp_path / f".x.tmp-{HOST}-{os.getpid()}"
