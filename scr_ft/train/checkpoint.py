@@ -20,7 +20,8 @@ old; pruning renames it to `.checkpoint-<step>.pruning` first, then deletes that
 any moment leaves each checkpoint-<step>/ complete or not counted, every partial folder has a name
 the next start removes, and the last complete checkpoint is never deleted before its successor is
 in place. Listing checks sizes only (cheap, done at every save); resuming hashes the checkpoint it
-picks against COMPLETE.json first, so a file changed in place (same size) is never trained on. Only rank 0 writes shared files; each rank writes only its own RNG files. Every file is JSON or
+picks against COMPLETE.json first, so a file changed in place (same size) is never trained on.
+Only rank 0 writes shared files; each rank writes only its own RNG files. Every file is JSON or
 safetensors except optimizer.pt, a `torch.save` of the optimizer's state dict (tensors and plain
 values), read back with `torch.load(weights_only=True)`, which refuses anything else.
 """
