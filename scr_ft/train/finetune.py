@@ -118,7 +118,7 @@ class FinetuneRecipe:
             try:
                 path = resolve_resume(self.run_dir, self.cfg.resume)
                 answer = [("ok", str(path) if path else None)]
-            except (FileNotFoundError, CheckpointError) as e:
+            except (OSError, ValueError, CheckpointError) as e:  # the other ranks learn of it too: none waits
                 error, answer = e, [("error", str(e))]
         if self.world > 1:
             broadcast_object_list(answer)
