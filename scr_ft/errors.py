@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import reprlib
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -44,6 +45,19 @@ def reported(func: Callable[[Any], int]) -> Callable[[Any], int]:
         return run_command(func, args)
 
     return command
+
+
+_QUOTE = reprlib.Repr()
+_QUOTE.maxlevel, _QUOTE.maxlist, _QUOTE.maxtuple, _QUOTE.maxdict, _QUOTE.maxset = 2, 4, 4, 4, 4
+_QUOTE.maxstring = _QUOTE.maxother = _QUOTE.maxlong = 80
+QUOTE_MAX_CHARS = 160
+
+
+def quote_value(value: Any) -> str:
+    """`repr(value)` for an error message, bounded: a huge or deeply nested value (a YAML file can
+    hold one) would otherwise make the message, and the work of building it, as large as the value."""
+    text = _QUOTE.repr(value)  # reprlib stops at the limits instead of rendering everything first
+    return text if len(text) <= QUOTE_MAX_CHARS else text[: QUOTE_MAX_CHARS - 3] + "..."
 
 
 class ConfigError(ValueError):

@@ -34,10 +34,75 @@ from typing import Any, Literal, get_args, get_origin
 
 import yaml
 
-from ..errors import ConfigError
+from ..errors import ConfigError, quote_value
 
 _YAML11_FLOAT = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")
 _OVERRIDE = re.compile(r"^[A-Za-z_][\w.]*=")  # a.b=value, sources.0.max_clips=5
+# The largest config file read. Recipes and configs are a few KB; a bigger file is not one, and
+# reading it whole (then building its objects) is what a cap keeps bounded.
+MAX_CONFIG_BYTES = 4 * 2**20
+
+
+class _NoAliasLoader(yaml.SafeLoader):
+    """safe_load without anchors/aliases: nine nested aliases of ten ("billion laughs") load as a
+    small graph but expand to 10^9 items in anything that walks it (a message quoting the value, the
+    recipe's JSON hash). No scr-ft config needs them, so an alias is refused where it appears."""
+
+    def compose_node(self, parent, index):  # noqa: ANN001, ANN201 - PyYAML's signature
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.composer.ComposerError(None, None, f"alias *{event.anchor}: YAML aliases are not "
+                                              "accepted in scr-ft configs; write the value out", event.start_mark)
+        return super().compose_node(parent, index)
+
+
+def load_yaml(text: str) -> Any:
+    """`yaml.safe_load(text)` with aliases refused (see `_NoAliasLoader`). Raises yaml.YAMLError."""
+    loader = _NoAliasLoader(text)
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()
+
+
+def read_config_data(path: str | Path, error: type[ConfigError] = ConfigError) -> Any:
+    """The data a YAML (safe, no aliases) or JSON (`.json`) config file holds: what every scr-ft
+    config file is read through.
+
+    Raises:
+        ConfigError: (or `error`) a missing, unreadable, oversized, non-UTF-8 or unparsable file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise error(str(path), ["file not found"])
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+    except OSError as e:
+        raise error(str(path), [f"cannot read: {e.strerror or e}"]) from e
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise error(str(path), [f"larger than {MAX_CONFIG_BYTES // 2**20} MiB: not a config file"])
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise error(str(path), [f"not UTF-8 text (byte {e.start}: {raw[e.start:e.start + 1]!r}); "
+                                "is it a binary file?"]) from e
+    kind = "JSON" if path.suffix == ".json" else "YAML"
+    try:
+        return json.loads(text) if kind == "JSON" else load_yaml(text)
+    except (yaml.YAMLError, json.JSONDecodeError) as e:
+        raise error(str(path), [f"not valid {kind}: {_parse_problem(e)}"]) from e
+
+
+def _parse_problem(e: Exception) -> str:
+    """One line for a YAML/JSON parse error: where, then what (PyYAML's own text spans lines and
+    quotes the source)."""
+    mark = getattr(e, "problem_mark", None)
+    if isinstance(e, yaml.MarkedYAMLError) and mark is not None:
+        text = f"line {mark.line + 1}, column {mark.column + 1}: {e.problem}"
+    else:
+        text = " ".join(str(e).split())
+    return text if len(text) <= 300 else text[:297] + "..."
 
 
 def config_field(default: Any = dataclasses.MISSING, help: str = "", **metadata: Any) -> Any:
@@ -75,11 +140,11 @@ def _convert(value: Any, tp: Any, key: str, problems: list[str], source: str) ->
             out = _convert(value, arg, key, trial, source)
             if not trial:
                 return out
-        problems.append(f"{key}: expected {' or '.join(_type_name(a) for a in args)}, got {value!r}")
+        problems.append(f"{key}: expected {' or '.join(_type_name(a) for a in args)}, got {quote_value(value)}")
         return None
     if origin is Literal:
         if value not in get_args(tp):
-            problems.append(f"{key}: must be one of {_type_name(tp)}, got {value!r}")
+            problems.append(f"{key}: must be one of {_type_name(tp)}, got {quote_value(value)}")
         return value
     if origin in (list, tuple):
         # JSON and YAML have lists only: a tuple field reads one back (scr_encoder.json's layers)
@@ -98,22 +163,22 @@ def _convert(value: Any, tp: Any, key: str, problems: list[str], source: str) ->
         return from_dict(tp, value, key, problems, source=source)
     if tp is bool:
         if not isinstance(value, bool):
-            problems.append(f"{key}: expected true/false, got {value!r}")
+            problems.append(f"{key}: expected true/false, got {quote_value(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            problems.append(f"{key}: expected an integer, got {value!r}")
+            problems.append(f"{key}: expected an integer, got {quote_value(value)}")
         return value
     if tp is float:
         if isinstance(value, str) and _YAML11_FLOAT.match(value.strip()):
             return float(value)  # `1e-4`: YAML 1.1 (PyYAML) reads a float without a dot as a string
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            problems.append(f"{key}: expected a number, got {value!r}")
+            problems.append(f"{key}: expected a number, got {quote_value(value)}")
             return value
         return float(value)
     if tp is str:
         if not isinstance(value, str):
-            problems.append(f"{key}: expected a string, got {value!r}")
+            problems.append(f"{key}: expected a string, got {quote_value(value)}")
         return value
     return value
 
@@ -184,19 +249,12 @@ def parse_config(cls: type, data: Any, source: str) -> Any:
 
 
 def load_config_file(path: str | Path) -> dict[str, Any]:
-    """The mapping a YAML (safe_load) or JSON config file holds.
+    """The mapping a YAML (safe_load, no aliases) or JSON config file holds.
 
     Raises:
         ConfigError: missing file, unparsable text, or a top level that is not a mapping.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(str(path), ["file not found"])
-    text = path.read_text()
-    try:
-        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
-    except (yaml.YAMLError, json.JSONDecodeError) as e:
-        raise ConfigError(str(path), [f"not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {e}"]) from e
+    data = read_config_data(path)
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -250,7 +308,10 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
         if "=" not in item:
             raise ValueError(f"override {item!r}: expected key=value")
         dotted, raw = item.split("=", 1)
-        value = yaml.safe_load(raw) if raw else ""
+        try:
+            value = load_yaml(raw) if raw else ""
+        except yaml.YAMLError as e:
+            raise ValueError(f"override {quote_value(item)}: value is not valid YAML ({_parse_problem(e)})") from e
         parts = dotted.split(".")
         node: Any = data
         for i, part in enumerate(parts):

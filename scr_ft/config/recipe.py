@@ -11,10 +11,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-import yaml
-
-from ..errors import RecipeError
-from .parse import from_dict, with_overrides
+from ..errors import RecipeError, quote_value
+from .parse import from_dict, read_config_data, with_overrides
 
 
 @dataclass(kw_only=True)
@@ -97,14 +95,14 @@ class McapConfig(SourceConfig):
                 problems.append(f"{key}: clips: {self.clips} takes its caption from exactly one of text "
                                 f"(a fixed string) or text_metadata (name/key of a metadata record), got {given or 'neither'}")
         if self.text_metadata is not None and "/" not in self.text_metadata:
-            problems.append(f"{key}.text_metadata: expected name/key, got {self.text_metadata!r}")
+            problems.append(f"{key}.text_metadata: expected name/key, got {quote_value(self.text_metadata)}")
         if isinstance(self.window_s, float) and self.window_s <= 0:
             problems.append(f"{key}.window_s: must be > 0, got {self.window_s}")
         if isinstance(self.sidecar, str):
             try:
                 self.sidecar.format(stem="x")
             except (KeyError, IndexError, ValueError) as e:
-                problems.append(f"{key}.sidecar: bad name template {self.sidecar!r} ({e}); its one field is {{stem}}")
+                problems.append(f"{key}.sidecar: bad name template {quote_value(self.sidecar)} ({e}); its one field is {{stem}}")
 
 
 @dataclass(kw_only=True)
@@ -244,7 +242,7 @@ def parse_recipe(data: Any, origin: str, base_dir: Path, check_paths: bool = Tru
         key = f"sources[{i}]"
         kind = raw.get("kind") if isinstance(raw, dict) else None
         if kind not in SOURCE_CONFIGS:
-            problems.append(f"{key}.kind: must be one of {', '.join(SOURCE_CONFIGS)}, got {kind!r}")
+            problems.append(f"{key}.kind: must be one of {', '.join(SOURCE_CONFIGS)}, got {quote_value(kind)}")
             continue
         cfg = from_dict(SOURCE_CONFIGS[kind], raw, key, problems)
         if cfg is None:
@@ -288,7 +286,7 @@ def parse_recipe(data: Any, origin: str, base_dir: Path, check_paths: bool = Tru
         else:
             recipe.filters = Filters()  # `filters:` given empty, or already reported
         if isinstance(recipe.name, str) and not re.fullmatch(r"[A-Za-z0-9_.-]+", recipe.name):
-            problems.append(f"name: use letters, digits, '_', '.', '-' only, got {recipe.name!r}")
+            problems.append(f"name: use letters, digits, '_', '.', '-' only, got {quote_value(recipe.name)}")
     if problems:
         raise RecipeError(origin, problems)
     return recipe
@@ -310,21 +308,16 @@ def _check_template(template: str, key: str, problems: list[str]) -> None:
     try:
         template.format(embodiment="", text="", source="", clip_id="")
     except (KeyError, IndexError, ValueError) as e:
-        problems.append(f"{key}: bad template {template!r} ({e}); fields: embodiment, text, source, clip_id")
+        problems.append(f"{key}: bad template {quote_value(template)} ({e}); fields: embodiment, text, source, clip_id")
         return
     if "{text}" not in template:
-        problems.append(f"{key}: template {template!r} must contain {{text}}")
+        problems.append(f"{key}: template {quote_value(template)} must contain {{text}}")
 
 
 def load_recipe(path: str | os.PathLike, overrides: list[str] | None = None, check_paths: bool = True) -> DataRecipe:
-    """Read a recipe YAML (safe_load), apply `key=value` overrides, validate, resolve paths."""
+    """Read a recipe YAML (safe, no aliases: `read_config_data`), apply `key=value` overrides, validate, resolve paths."""
     path = Path(path)
-    if not path.is_file():
-        raise RecipeError(str(path), ["file not found"])
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise RecipeError(str(path), [f"not valid YAML: {e}"]) from e
+    data = read_config_data(path, error=RecipeError)
     data = with_overrides(data, overrides, str(path), error=RecipeError)
     # relative to the recipe as named, not to a symlink's target (data_recipes/demo.yaml links into the package)
     return parse_recipe(data, str(path), Path(os.path.abspath(path)).parent, check_paths=check_paths)
