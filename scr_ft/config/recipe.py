@@ -176,6 +176,12 @@ class Filters:
         _check_range(self.max_frames_tried, "filters.max_frames_tried", 1, 10**6, problems)
 
 
+# `max_image_pixels` default. 8K video frames are 33 MP and full-frame camera stills about 60 MP, so
+# real media passes; a decoded 100 MP frame is 300 MB of BGR, which one worker per core can hold,
+# while a few hundred bytes of JPEG can claim 20000 x 20000 (1.2 GB and ~40 s to decode).
+DEFAULT_MAX_IMAGE_PIXELS = 100_000_000
+
+
 @dataclass(kw_only=True)
 class DataRecipe:
     name: str  # names the manifest
@@ -189,6 +195,9 @@ class DataRecipe:
     caption_template: str = "{embodiment} {text}"  # fields: embodiment, text, source, clip_id
     clips_per_shard: int = 256  # ~1000 rows / ~20 MB per shard at the defaults
     clip_timeout_s: float = 300.0  # a clip taking longer is killed and recorded as failed
+    # an image or video frame whose header declares more pixels fails its clip (image_too_large),
+    # before decoding
+    max_image_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
     filters: Filters = field(default_factory=Filters)  # quality filters and near-duplicate removal (off)
 
     def to_dict(self) -> dict[str, Any]:
@@ -202,7 +211,10 @@ class DataRecipe:
         return clean(self)
 
     def sha256(self) -> str:
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+        data = self.to_dict()
+        if data["max_image_pixels"] == DEFAULT_MAX_IMAGE_PIXELS:
+            del data["max_image_pixels"]  # at its default: the hash of recipes written before the field
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
     def frames_for(self, source: SourceConfig) -> int:
         return source.frames_per_clip or self.frames_per_clip
@@ -277,6 +289,7 @@ def parse_recipe(data: Any, origin: str, base_dir: Path, check_paths: bool = Tru
         _check_range(recipe.image_size, "image_size", 16, 4096, problems)
         _check_range(recipe.jpeg_quality, "jpeg_quality", 1, 100, problems)
         _check_range(recipe.clips_per_shard, "clips_per_shard", 1, 10**7, problems)
+        _check_range(recipe.max_image_pixels, "max_image_pixels", 1, 10**11, problems)
         if isinstance(recipe.clip_timeout_s, float) and recipe.clip_timeout_s <= 0:
             problems.append(f"clip_timeout_s: must be > 0, got {recipe.clip_timeout_s}")
         if isinstance(recipe.caption_template, str):

@@ -2,16 +2,103 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import cv2
 import numpy as np
 
+from ..config.recipe import DEFAULT_MAX_IMAGE_PIXELS
 from ..errors import ClipError
 
 _EOI = b"\xff\xd9"
 
+_max_pixels = DEFAULT_MAX_IMAGE_PIXELS  # until run_shard sets the recipe's
+
+
+@contextlib.contextmanager
+def max_image_pixels(limit: int) -> Iterator[None]:
+    """The pixel limit of every decode in this process (`decode_image`, `VideoReader`) while inside.
+
+    A process builds one recipe at a time: `run_shard` applies the recipe's limit while it reads a
+    shard's clips, as it sets a source's `output_size`, so no decode call has to carry it.
+    """
+    global _max_pixels
+    previous, _max_pixels = _max_pixels, int(limit)
+    try:
+        yield
+    finally:
+        _max_pixels = previous
+
+
+def check_pixels(width: int, height: int, what: str) -> None:
+    """Raises ClipError('image_too_large') when `width` x `height`, read from a header, exceeds the
+    limit: checked before decoding, since the decode is what costs the memory."""
+    if width * height > _max_pixels:
+        raise ClipError("image_too_large", f"{what}: {width}x{height} pixels is above max_image_pixels "
+                                           f"({_max_pixels:_}); raise it in the recipe if the media is real")
+
+
+# JPEG start-of-frame markers (they hold the frame size): C0-CF except DHT (C4), JPG (C8), DAC (CC)
+_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def image_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG, PNG or WebP header without decoding; None for another format or
+    a header too damaged to say (the decoder then reports it)."""
+    if data[:2] == b"\xff\xd8":
+        return _jpeg_size(data)
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and len(data) >= 24:
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return _webp_size(data)
+    return None
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return None  # not at a marker: damaged
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # TEM, RSTn: no length field
+            i += 2
+            continue
+        if marker in (0xD9, 0xDA):  # end of image, or start of scan before any frame header
+            return None
+        length = int.from_bytes(data[i + 2 : i + 4], "big")
+        if marker in _SOF:
+            if i + 9 > n:
+                return None
+            height, width = int.from_bytes(data[i + 5 : i + 7], "big"), int.from_bytes(data[i + 7 : i + 9], "big")
+            return width, height
+        if length < 2:
+            return None
+        i += 2 + length
+    return None
+
+
+def _webp_size(data: bytes) -> tuple[int, int] | None:
+    chunk, body = data[12:16], data[20:]
+    if chunk == b"VP8X" and len(body) >= 10:  # extended: 24-bit canvas width-1, height-1
+        return int.from_bytes(body[4:7], "little") + 1, int.from_bytes(body[7:10], "little") + 1
+    if chunk == b"VP8L" and len(body) >= 5 and body[0] == 0x2F:  # lossless: 14-bit width-1, height-1
+        bits = int.from_bytes(body[1:5], "little")
+        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+    if chunk == b"VP8 " and len(body) >= 10 and body[3:6] == b"\x9d\x01\x2a":  # lossy key frame
+        return int.from_bytes(body[6:8], "little") & 0x3FFF, int.from_bytes(body[8:10], "little") & 0x3FFF
+    return None
+
 
 def decode_image(data: bytes, what: str) -> np.ndarray:
-    """Decode image bytes; a corrupt or truncated file raises ClipError('corrupt_image')."""
+    """Decode image bytes; a corrupt or truncated file raises ClipError('corrupt_image'), one whose
+    header claims more pixels than the limit ClipError('image_too_large') before any decoding."""
+    size = image_size(data)
+    if size is not None:
+        check_pixels(*size, what)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise ClipError("corrupt_image", f"{what}: not a decodable image")

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from ..errors import ClipError
+from .image import check_pixels
 
 _AV_ERRORS = (av.error.FFmpegError, OSError, ValueError)
 
@@ -69,6 +70,20 @@ def square_bgr(frame: av.VideoFrame, size: int) -> np.ndarray:
     return cv2.cvtColor(i420, code)
 
 
+def check_video_pixels(path: str) -> None:
+    """ClipError('image_too_large') when the first video stream's declared frame size exceeds the
+    pixel limit; for readers other than `VideoReader` (which checks on open). A file that does not
+    open is left for the decoder to report."""
+    try:
+        container = av.open(path)
+    except _AV_ERRORS:
+        return
+    with container:
+        if container.streams.video:
+            ctx = container.streams.video[0].codec_context
+            check_pixels(ctx.width, ctx.height, path)
+
+
 class VideoReader:
     """One open video; reuse it for every clip of that video (reads may come in any order)."""
 
@@ -83,6 +98,11 @@ class VideoReader:
             raise ClipError("unreadable_video", f"{path}: cannot open (truncated or not a video): {e}") from e
         self._stream.codec_context.thread_count = threads
         stream = self._stream
+        try:  # the size the stream header declares, before any frame is decoded
+            check_pixels(stream.codec_context.width, stream.codec_context.height, path)
+        except ClipError:
+            self._container.close()
+            raise
         rate = stream.average_rate or stream.guessed_rate or stream.base_rate
         self.fps = float(rate) if rate else 0.0
         self._tb = float(stream.time_base)

@@ -12,6 +12,7 @@ from ..errors import ClipError, ClipSkipped
 from ..manifest.schema import PROVENANCE_COLUMNS
 from ..manifest.writer import write_shard
 from ..media import encode_jpeg
+from ..media.image import max_image_pixels
 from ..sampling import clip_rng, sample_positions
 from ..sources import Source, build_source
 from ..types import Clip
@@ -101,7 +102,12 @@ def run_shard(
     sources: dict[int, Source] | None = None,
 ) -> dict[str, Any]:
     """Process every clip of a shard and write it; `on_clip(position)` is called before each clip."""
-    sources = sources if sources is not None else {}
+    with max_image_pixels(recipe.max_image_pixels):
+        return _run_shard(recipe, out_dir, task, on_clip, sources if sources is not None else {})
+
+
+def _run_shard(recipe: DataRecipe, out_dir: str, task: ShardTask, on_clip: Callable[[int], None] | None,
+               sources: dict[int, Source]) -> dict[str, Any]:
     rows, errors, rejected = [], [], RejectLog()
     planned: dict[int, list] = {}
     for pos, (src_index, clip) in enumerate(task.clips):

@@ -223,6 +223,9 @@ class LeRobotSource(Source):
             import torch
             from lerobot.datasets.video_utils import decode_video_frames
 
+            from ..media.video import check_video_pixels
+
+            check_video_pixels(video)  # lerobot decodes whatever size the header declares
             try:
                 frames = decode_video_frames(video, at, TOLERANCE_S, backend="pyav")
             except AssertionError as e:  # lerobot's check that every timestamp found its frame

@@ -9,6 +9,7 @@ import numpy as np
 
 from ...errors import ClipError
 from ...media import decode_image
+from ...media.image import check_pixels
 
 _COMPRESSED_FORMATS = ("jpeg", "jpg", "png", "webp")
 _MAGIC = ((b"\xff\xd8", "jpeg"), (b"\x89PNG", "png"), (b"RIFF", "webp"))
@@ -42,6 +43,7 @@ def message_image(kind: str, msg: Any, where: str) -> np.ndarray:
     if channels is None:
         raise ClipError("unsupported_encoding", f"{where}: raw image encoding {encoding!r} "
                                                 "(supported: rgb8, bgr8, rgba8, bgra8, mono8, mono16)")
+    check_pixels(width, height, where)
     row = width * channels
     step = int(msg_field(msg, "step", 0) or row)
     if height <= 0 or width <= 0 or step < row or len(data) < step * (height - 1) + row:
