@@ -35,6 +35,12 @@ class LockHeld(RuntimeError):
     exit_code = 2  # bad input (scr_ft.errors.EXIT_BAD_INPUT)
 
 
+class FolderUnwritable(OSError):
+    """The folder to lock is not a folder, or its lock file cannot be created (read-only, no permission)."""
+
+    exit_code = 2  # bad input (scr_ft.errors.EXIT_BAD_INPUT)
+
+
 def pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -79,8 +85,14 @@ class FolderLock:
     def acquire(self) -> FolderLock:
         import fcntl
 
-        self.folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        if self.folder.exists() and not self.folder.is_dir():
+            raise FolderUnwritable(f"{self.folder}: exists and is not a folder; {self.what} needs a folder there")
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:  # a read-only mount, no permission, a file where a parent folder should be
+            raise FolderUnwritable(f"{e.filename or self.path}: {e.strerror or e}; {self.what} needs to write "
+                                   f"{self.folder}") from e
         try:
             fcntl.flock(fd, (fcntl.LOCK_SH if self.shared else fcntl.LOCK_EX) | (0 if self.wait else fcntl.LOCK_NB))
         except OSError as e:

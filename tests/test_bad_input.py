@@ -184,3 +184,155 @@ def test_mcap_raw_and_compressed_images_and_lerobot_videos_obey_the_limit(sample
             with pytest.raises(ClipError, match="image_too_large"):
                 refused()
     check_video_pixels(video)  # the limit is back to the default: no error
+
+
+# --- files that used to end in a traceback: each is an exit 2 naming the file ----------------------
+
+def _epic_only(root: Path, tmp: Path) -> Path:
+    return write_recipe(tmp / "epic.yaml", {"name": "e", "sources": [
+        {"kind": "epic_kitchens_100", "annotations": str(root / "EPIC_100_train.csv"),
+         "media": str(root / "EPIC-KITCHENS")}]})
+
+
+def _build_rows(recipe: Path, out: Path) -> list[dict]:
+    from scr_ft.config import load_recipe
+    from scr_ft.manifest import Manifest
+    from scr_ft.pipeline import build_dataset
+
+    build_dataset(load_recipe(recipe), out, workers=0, progress=False)
+    return Manifest(out).table(["sample_id", "caption", "image_sha256"]).to_pylist()
+
+
+def test_a_latin1_epic_csv_exits_2_naming_the_file_and_line(sample_copy, tmp_path, capsys):
+    from scr_ft.sample_data import EPIC_SAMPLE, epic_row, write_epic_csv
+
+    csv_path = sample_copy / "EPIC_100_train.csv"
+    rows = [epic_row(*r) for r in EPIC_SAMPLE]
+    rows[2]["narration"] = "open the caf\u00e9 drawer"
+    write_epic_csv(csv_path, rows)
+    csv_path.write_bytes(csv_path.read_text(encoding="utf-8").encode("latin-1"))
+    assert cli(["build-dataset", _epic_only(sample_copy, tmp_path), "--out", tmp_path / "m", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"{csv_path}: line 4 (byte " in err and "not UTF-8" in err and "Traceback" not in err
+
+
+def test_a_utf16_epic_csv_is_read_like_the_utf8_one(sample_copy, tmp_path):
+    from scr_ft.sample_data import EPIC_SAMPLE, epic_row, write_epic_csv
+
+    csv_path = sample_copy / "EPIC_100_train.csv"
+    write_epic_csv(csv_path, [epic_row(*r) for r in EPIC_SAMPLE])
+    recipe = _epic_only(sample_copy, tmp_path)
+    plain = _build_rows(recipe, tmp_path / "plain")
+    csv_path.write_bytes(csv_path.read_text(encoding="utf-8").encode("utf-16"))  # BOM + UTF-16-LE
+    assert csv_path.read_bytes()[:2] == b"\xff\xfe"
+    assert _build_rows(recipe, tmp_path / "utf16") == plain and plain
+
+
+def test_a_narration_over_the_csv_field_limit_exits_2_naming_the_file(sample_copy, tmp_path, capsys):
+    from scr_ft.sample_data import EPIC_SAMPLE, epic_row, write_epic_csv
+
+    rows = [epic_row(*r) for r in EPIC_SAMPLE]
+    rows[1]["narration"] = "take " + "x" * 140_000
+    write_epic_csv(sample_copy / "EPIC_100_train.csv", rows)
+    assert cli(["build-dataset", _epic_only(sample_copy, tmp_path), "--out", tmp_path / "m", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"{sample_copy / 'EPIC_100_train.csv'}: line 3" in err and "field limit" in err
+    assert len(err) < 500
+
+
+def test_an_ssv2_label_that_is_a_dict_is_a_malformed_row(sample_copy, tmp_path):
+    import json
+
+    from scr_ft.manifest import Manifest
+
+    labels_path = sample_copy / "labels" / "train.json"
+    labels = json.loads(labels_path.read_text())
+    labels[0]["label"] = {"text": "Pushing something"}
+    labels_path.write_text(json.dumps(labels))
+    recipe = write_recipe(tmp_path / "s.yaml", {"name": "s", "sources": [
+        {"kind": "ssv2", "annotations": str(labels_path), "media": str(sample_copy / "20bn-something-something-v2")}]})
+    assert cli(["build-dataset", recipe, "--out", tmp_path / "m", "--quiet"]) == 0
+    (row,) = [e for e in Manifest(tmp_path / "m").errors().to_pylist() if e["clip_id"] == str(labels[0]["id"])]
+    assert row["status"] == "failed" and row["reason"] == "malformed_row" and "label is a JSON dict" in row["detail"]
+
+
+def _bridge_manifest(root: Path, tmp: Path) -> Path:
+    recipe = write_recipe(tmp / "b.yaml", {"name": "b", "clips_per_shard": 2, "sources": [
+        {"kind": "bridge_v2", "media": str(root / "bridge" / "raw")}]})
+    assert cli(["build-dataset", recipe, "--out", tmp / "m", "--quiet", "--workers", "0"]) == 0
+    return tmp / "m"
+
+
+def test_a_truncated_shard_with_a_matching_sha256_is_refused_by_train(sample_root, tmp_path, capsys):
+    import json
+
+    from scr_ft.io import sha256_file
+
+    m = _bridge_manifest(sample_root, tmp_path)
+    summary = json.loads((m / "manifest.json").read_text())
+    shard = m / summary["shards"][1]["file"]
+    shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
+    summary["shards"][1]["sha256"] = sha256_file(shard)  # the checksum updated along with it
+    (m / "manifest.json").write_text(json.dumps(summary))
+    capsys.readouterr()
+    assert cli(["train", "--data", m, "--pretrained", tmp_path / "no-model", "--output-dir", tmp_path / "run",
+                "--cpu", "--report-to", "none"]) == 2
+    err = capsys.readouterr().err
+    assert f"shard {shard} is not a readable Parquet file" in err and "Traceback" not in err
+
+
+def test_a_shard_that_is_a_symlink_out_of_the_manifest_exits_2(sample_root, tmp_path, capsys):
+    import json
+
+    m = _bridge_manifest(sample_root, tmp_path)
+    shard = m / json.loads((m / "manifest.json").read_text())["shards"][0]["file"]
+    outside = tmp_path / "outside.parquet"
+    shard.rename(outside)
+    shard.symlink_to(outside)
+    capsys.readouterr()
+    assert cli(["inspect", m, "--out", tmp_path / "inspect"]) == 2
+    err = capsys.readouterr().err
+    assert "shards/shard-00000.parquet" in err and "not a link out of it" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("command", ["build-dataset", "train"])
+def test_an_output_folder_that_is_a_file_exits_2(sample_root, tmp_path, capsys, command, request):
+    out = tmp_path / "out"
+    out.write_text("keep me\n")
+    if command == "build-dataset":
+        argv = ["build-dataset", write_recipe(tmp_path / "r.yaml", demo_recipe_dict(sample_root)), "--out", out,
+                "--quiet"]
+    else:
+        from tests.synthetic import write_synthetic_manifest
+
+        data = write_synthetic_manifest(tmp_path / "m", [4])
+        argv = ["train", "--data", data, "--pretrained", request.getfixturevalue("tiny_model"), "--output-dir", out,
+                "--cpu", "--report-to", "none", "--resolution", "64", "--max-steps", "1", "--batch-size", "2"]
+    assert cli(argv) == 2
+    err = capsys.readouterr().err
+    assert f"{out}: exists and is not a folder" in err
+    assert out.read_text() == "keep me\n"
+
+
+def test_resume_on_a_read_only_folder_exits_2_naming_the_lock_file(sample_root, tmp_path, capsys, monkeypatch):
+    """Read-only is simulated in-process: tests may run as root, whom a chmod does not stop."""
+    import errno
+    import os
+
+    m = _bridge_manifest(sample_root, tmp_path)
+    (m / ".scr-ft.lock").unlink(missing_ok=True)
+    before = {p.relative_to(m): p.read_bytes() for p in m.rglob("*") if p.is_file()}
+    real_open = os.open
+
+    def read_only_open(path, flags, *args, **kwargs):
+        if flags & (os.O_CREAT | os.O_WRONLY | os.O_RDWR):
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
+        return real_open(path, flags, *args, **kwargs)
+
+    monkeypatch.setattr(os, "open", read_only_open)
+    recipe = tmp_path / "b.yaml"
+    assert cli(["build-dataset", recipe, "--out", m, "--quiet", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert f"{m / '.scr-ft.lock'}: Read-only file system" in err and "Traceback" not in err
+    monkeypatch.undo()
+    assert {p.relative_to(m): p.read_bytes() for p in m.rglob("*") if p.is_file()} == before

@@ -44,8 +44,12 @@ class Manifest:
         except ValueError as e:
             raise ManifestError(f"{where}/{schema.SUMMARY_FILE}: {e}") from e
         # Local manifests expose plain paths (what file-based readers such as the trainer open).
-        self.shard_paths = ([resolve_inside(self.root, rel) for rel in self._shards] if self.folder.is_local
-                            else [self.folder.uri(rel) for rel in self._shards])
+        try:
+            self.shard_paths = ([resolve_inside(self.root, rel) for rel in self._shards] if self.folder.is_local
+                                else [self.folder.uri(rel) for rel in self._shards])
+        except ValueError as e:  # a shard that is a symlink out of the manifest resolves outside it
+            raise ManifestError(f"{where}: {e} (a shard must be a file inside the manifest, not a link out "
+                                "of it)") from e
 
     @property
     def num_rows(self) -> int:

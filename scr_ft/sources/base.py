@@ -31,6 +31,8 @@ def read_json(path: str, when_missing: str) -> Any:
         raise SourceError(f"{path}: {e.strerror}") from e
     except json.JSONDecodeError as e:
         raise SourceError(f"{path}: not valid JSON ({e})") from e
+    except UnicodeDecodeError as e:
+        raise SourceError(f"{path}: byte {e.start}: not UTF-8 text ({e.reason})") from e
 
 
 class Source:

@@ -12,7 +12,9 @@ planned clip of that video are decoded in ascending order in shared forward pass
 
 from __future__ import annotations
 
+import codecs
 import csv
+import io
 import os
 import tarfile
 from collections import Counter
@@ -28,6 +30,27 @@ COLUMNS = [
     "start_frame", "stop_frame", "narration", "verb", "verb_class", "noun", "noun_class", "all_nouns",
     "all_noun_classes",
 ]
+
+
+def _csv_text(path: str) -> str:
+    """The annotation CSV's text: UTF-8, with or without the BOM Excel writes (it would glue onto
+    `narration_id`), or UTF-16 when it starts with a UTF-16 BOM (Excel's "Unicode text").
+
+    Raises:
+        SourceError: not readable, or not UTF-8 (naming the line and byte offset of the first bad byte).
+    """
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except OSError as e:
+        raise SourceError(f"{path}: {e.strerror or e}") from e
+    encoding = "utf-16" if raw[:2] in (codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE) else "utf-8-sig"
+    try:
+        return raw.decode(encoding)
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise SourceError(f"{path}: line {line} (byte {e.start}): not {encoding.removesuffix('-sig').upper()} text "
+                          f"({e.reason}); save the CSV as UTF-8") from e
 
 
 def grid_fps(video_id: str) -> int:
@@ -140,9 +163,8 @@ class EpicKitchensSource(Source):
         return iter(clips)
 
     def _read_csv(self, path: str, keep: set[str] | None) -> list[Clip]:
-        # utf-8-sig: a CSV saved by Excel starts with a BOM that would glue onto `narration_id`
-        with open(path, newline="", encoding="utf-8-sig") as f:
-            reader = csv.DictReader(f)
+        reader = csv.DictReader(io.StringIO(_csv_text(path), newline=""))
+        try:
             header = reader.fieldnames or []
             missing = [c for c in COLUMNS if c not in header]
             if missing:
@@ -156,9 +178,11 @@ class EpicKitchensSource(Source):
                 if keep is not None and row["participant_id"] not in keep:
                     continue
                 clips.append(self._clip_from_row(row, f"{os.path.basename(path)}:{line}"))
-            if reader.line_num <= 1:
-                raise SourceError(f"{path}: the CSV has a header and no annotation rows")
-            return clips
+        except csv.Error as e:  # e.g. a field over csv's 128 KiB limit: no narration is that long
+            raise SourceError(f"{path}: line {reader.line_num + 1}: not a readable CSV row ({e})") from e
+        if reader.line_num <= 1:
+            raise SourceError(f"{path}: the CSV has a header and no annotation rows")
+        return clips
 
     def _clip_from_row(self, row: dict, where: str) -> Clip:
         pid, vid = row.get("participant_id") or "", row.get("video_id") or ""

@@ -8,14 +8,13 @@ duration implies fails the clip as `truncated_video` instead of passing for a sh
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterator
 
 from ..errors import ClipError
 from ..media import VideoReader, to_bgr
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError
+from .base import ChoosePositions, Source, SourceError, read_json
 
 # Decoded frames may fall short of duration * fps by rounding; more than this is truncation.
 _TRUNCATION_SLACK = 2
@@ -28,11 +27,7 @@ class SSv2Source(Source):
         files = self.cfg.annotations if isinstance(self.cfg.annotations, list) else [self.cfg.annotations]
         clips = []
         for path in files:
-            try:
-                with open(path, encoding="utf-8") as f:
-                    entries = json.load(f)
-            except json.JSONDecodeError as e:
-                raise SourceError(f"{path}: not valid JSON ({e})") from e
+            entries = read_json(path, "the recipe's annotations must name an SS-v2 labels file")
             if not isinstance(entries, list):
                 raise SourceError(f"{path}: expected a JSON list of {{id, label, template, placeholders}}")
             for i, entry in enumerate(entries):
@@ -46,8 +41,12 @@ class SSv2Source(Source):
                         reject=("failed", "malformed_row", f"{where}: entry without an id"))
         clip_id = str(entry["id"])
         label = entry.get("label")
-        clip = Clip(self.kind, clip_id, f"{clip_id}.webm", (label or "").strip(), {"row": where})
-        if not isinstance(label, str) or not label.strip():
+        text = label.strip() if isinstance(label, str) else ""
+        clip = Clip(self.kind, clip_id, f"{clip_id}.webm", text, {"row": where})
+        if label is not None and not isinstance(label, str):
+            clip.reject = ("failed", "malformed_row", f"{where}: id {clip_id}: label is a JSON "
+                                                      f"{type(label).__name__}, not a string")
+        elif not text:
             # test.json lists ids only: there is no caption to train on
             clip.reject = ("skipped", "no_language", f"{where}: id {clip_id} has no label")
         return clip

@@ -38,9 +38,17 @@ def open_training_manifest(path: str | Path, resolution: int | None = None) -> M
     manifest = Manifest(root)
     if manifest.num_rows == 0 or not manifest.shard_paths:
         raise ManifestError(f"--data {root}: the manifest has 0 rows; nothing to train on")
-    for shard in manifest.shard_paths:
+    for shard, entry in zip(manifest.shard_paths, manifest.summary["shards"]):
         if not shard.is_file():
             raise ManifestError(f"--data {root}: shard {shard} is listed in manifest.json but missing")
+        try:  # the footer only: a truncated or overwritten shard fails here, not mid-run in a loader
+            rows = pq.read_metadata(shard).num_rows
+        except (OSError, pa.ArrowException) as e:
+            raise ManifestError(f"--data {root}: shard {shard} is not a readable Parquet file ({e}); "
+                                "rebuild the manifest") from e
+        if rows != entry.get("rows"):
+            raise ManifestError(f"--data {root}: shard {shard} holds {rows} rows, manifest.json says "
+                                f"{entry.get('rows')}")
     schema = pq.read_schema(manifest.shard_paths[0])
     problems = []
     for name, typ in TRAIN_COLUMNS.items():
