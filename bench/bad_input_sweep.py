@@ -497,9 +497,9 @@ def _output_dir_is_a_file(base: Base, folder: Path) -> list[str]:
     return train(base, folder, base.manifest)
 
 
-def _export_out_is_a_file(base: Base, folder: Path) -> list[str]:
+def _export_out_is_a_file(base: Base, folder: Path, *extra: str) -> list[str]:
     (folder / "export").write_text("a file\n")
-    return ["export", str(base.run), "--out", str(folder / "export")]
+    return ["export", str(base.run), "--out", str(folder / "export"), *extra]
 
 
 CASES = [
@@ -539,6 +539,8 @@ CASES = [
          lambda b, f: train(b, f, _zero_row_manifest(b, f)), timeout=240),
     Case("train_output_dir_is_a_file", "exit 2 naming --output-dir", _output_dir_is_a_file, timeout=240),
     Case("export_out_is_a_file", "exit 2 naming --out", _export_out_is_a_file, timeout=240),
+    Case("export_overwrite_onto_a_file", "exit 2 naming --out, the file left as it was",
+         lambda b, f: _export_out_is_a_file(b, f, "--overwrite"), timeout=240),
     Case("resume_tampered_checkpoint_byte", "exit 2 naming the checkpoint file", _tamper_checkpoint, timeout=240),
     Case("resume_pickle_optimizer_pt", "exit 2 naming optimizer.pt; never unpickled", _pickle_optimizer,
          _judge_unpickled, timeout=240),

@@ -336,3 +336,11 @@ def test_resume_on_a_read_only_folder_exits_2_naming_the_lock_file(sample_root, 
     assert f"{m / '.scr-ft.lock'}: Read-only file system" in err and "Traceback" not in err
     monkeypatch.undo()
     assert {p.relative_to(m): p.read_bytes() for p in m.rglob("*") if p.is_file()} == before
+
+
+def test_export_overwrite_onto_a_file_exits_2_and_leaves_it(trained_run, tmp_path, capsys):
+    out = tmp_path / "export"
+    out.write_text("keep me\n")
+    assert cli(["export", trained_run, "--out", out, "--overwrite"]) == 2
+    assert f"--out {out}: exists and is not a folder" in capsys.readouterr().err
+    assert out.read_text() == "keep me\n" and sorted(p.name for p in tmp_path.iterdir()) == ["export"]

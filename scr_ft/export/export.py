@@ -258,6 +258,8 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
     if preset is not None and preset not in PRESETS:
         raise ExportError(f"--preset {preset!r}: choose one of {', '.join(PRESETS)}")
     out = Path(out)
+    if out.exists() and not out.is_dir():  # --overwrite replaces an earlier export, never another file
+        raise ExportError(f"--out {out}: exists and is not a folder; an export is a folder")
     if out.exists() and not overwrite:
         raise ExportError(f"{out} exists: choose another --out or pass --overwrite (it is replaced only "
                           "after the new export passed its checks)")
