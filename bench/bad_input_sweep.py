@@ -1,6 +1,6 @@
 """Feed scr-ft commands bad inputs and classify how each one ends.
 
-    python bench/bad_input_sweep.py [--only NAME[,NAME]] [--keep]
+    python bench/bad_input_sweep.py [--only NAME[,NAME]] [--keep] [--repo CHECKOUT]
 
 Every case writes its own damaged copy of a valid base (the sample data of `make-sample-data`,
 a synthetic manifest, a 1-step run of the tiny model) into a temp folder and runs one `scr-ft`
@@ -34,8 +34,9 @@ from pathlib import Path
 
 import yaml
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[1]  # the fixtures' helpers come from here
 sys.path.insert(0, str(REPO))
+TARGET = REPO  # the checkout whose scr-ft the commands run (--repo)
 
 # build failures that mean the code crashed or hung on the input, not that it judged it
 _CATCH_ALL = {"unexpected_error", "timeout", "worker_crashed"}
@@ -71,9 +72,9 @@ class Case:
 
 
 def scr_ft(argv: list[str], timeout: float, env: dict[str, str] | None = None) -> tuple[int | None, str]:
-    full_env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", **(env or {})}
+    full_env = {**os.environ, "PYTHONPATH": str(TARGET), "OMP_NUM_THREADS": "1", **(env or {})}
     try:
-        p = subprocess.run([sys.executable, "-m", "scr_ft.cli", *argv], cwd=REPO, env=full_env,
+        p = subprocess.run([sys.executable, "-m", "scr_ft.cli", *argv], cwd=TARGET, env=full_env,
                            capture_output=True, text=True, errors="replace", timeout=timeout, check=False)
     except subprocess.TimeoutExpired as e:
         err = e.stderr.decode(errors="replace") if isinstance(e.stderr, bytes) else (e.stderr or "")
@@ -476,7 +477,8 @@ def _tamper_checkpoint(base: Base, folder: Path) -> list[str]:
     raw = bytearray(weights.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     weights.write_bytes(bytes(raw))
-    return train(base, folder, base.manifest, "--resume", str(run / "checkpoint-1"), output=run)
+    # one more step, so training goes on from the tampered weights
+    return train(base, folder, base.manifest, "--resume", str(run / "checkpoint-1"), "--max-steps", "2", output=run)
 
 
 def _pickle_optimizer(base: Base, folder: Path) -> list[str]:
@@ -570,9 +572,11 @@ def make_base(tmp: Path) -> Base:
 
 
 def first_line(text: str) -> str:
-    lines = [x for x in text.splitlines() if x.strip() and not x.startswith(("INFO", "WARNING", "train:"))]
-    errs = [x for x in lines if x.startswith("error:") or "Error" in x]
-    line = (errs or lines or [""])[-1 if not any(x.startswith("error:") for x in errs) else 0]
+    """What ended the command: its `error:` line, else a traceback's exception line, else the last line."""
+    lines = [x for x in text.splitlines() if x.strip()]
+    line = next((x for x in lines if x.startswith("error: ")), None)
+    if line is None:
+        line = next((x for x in reversed(lines) if not x.startswith(" ") and "Error" in x), lines[-1] if lines else "")
     return line if len(line) <= 110 else line[:107] + "..."
 
 
@@ -580,7 +584,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", help="comma-separated case names")
     ap.add_argument("--keep", action="store_true", help="keep the temp folder (printed)")
+    ap.add_argument("--repo", type=Path, help="run another checkout's scr-ft (e.g. an older commit's worktree)")
     args = ap.parse_args()
+    global TARGET
+    TARGET = (args.repo or REPO).resolve()
     cases = CASES
     if args.only:
         wanted = set(args.only.split(","))
@@ -600,7 +607,7 @@ def main() -> int:
             argv = case.prepare(base, folder)
             env = dict(case.env or {})
             if (folder / "hook").is_dir():
-                env["PYTHONPATH"] = os.pathsep.join([str(folder / "hook"), str(REPO)])
+                env["PYTHONPATH"] = os.pathsep.join([str(folder / "hook"), str(TARGET)])
             rc, err = scr_ft(argv, case.timeout, env)
             out = Outcome(rc, err, folder)
             try:
@@ -608,9 +615,9 @@ def main() -> int:
             except Exception as e:  # noqa: BLE001 - a judge that cannot read the output: the command misbehaved
                 kind, err = "crash", f"judge: {type(e).__name__}: {e}\n{err}"
             seconds = time.monotonic() - t0
-            results.append((case, rc, kind, seconds, first_line(err)))
-            print(f"{case.name:<38} {'-' if rc is None else rc:>4}  {kind:<6} {seconds:5.1f}s  {first_line(err)}",
-                  flush=True)
+            said = first_line(err) if rc != 0 else ""  # a run that went through has only logs to show
+            results.append((case, rc, kind, seconds, said))
+            print(f"{case.name:<38} {'-' if rc is None else rc:>4}  {kind:<6} {seconds:5.1f}s  {said}", flush=True)
         print()
         print(f"{'case':<38} {'rc':>4}  {'class':<6}  clean means")
         for case, rc, kind, _, _ in results:

@@ -99,11 +99,28 @@ def test_image_size_reads_the_header(ext, params):
 
 
 def test_a_jpeg_with_an_exif_segment_before_the_frame_header():
-    from scr_ft.media.image import image_size
+    from scr_ft.media.image import decode_image, image_size
 
     jpeg = _small_jpeg(40, 30)
     app1 = b"\xff\xe1" + (2 + 300).to_bytes(2, "big") + b"Exif\x00\x00" + b"\xff" * 294
     assert image_size(jpeg[:2] + app1 + jpeg[2:]) == (40, 30)
+    # stray bytes before a marker: libjpeg skips them (with a warning), so the size is still read
+    app0_end = 4 + int.from_bytes(jpeg[4:6], "big")
+    stray = jpeg[:app0_end] + b"\x00\x13\x37" + jpeg[app0_end:]
+    assert image_size(stray) == (40, 30) and decode_image(stray, "x").shape == (30, 40, 3)
+
+
+def test_a_format_whose_size_cannot_be_read_first_is_not_decoded():
+    import cv2
+    import numpy as np
+
+    from scr_ft.errors import ClipError
+    from scr_ft.media.image import decode_image
+
+    bmp = cv2.imencode(".bmp", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
+    with pytest.raises(ClipError) as e:
+        decode_image(bmp, "frame.bmp")
+    assert e.value.reason == "corrupt_image" and "not a JPEG, PNG or WebP" in e.value.detail
 
 
 def test_a_decompression_bomb_jpeg_is_refused_before_decoding(monkeypatch):

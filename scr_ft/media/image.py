@@ -45,7 +45,7 @@ _SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 
 def image_size(data: bytes) -> tuple[int, int] | None:
     """(width, height) from a JPEG, PNG or WebP header without decoding; None for another format or
-    a header too damaged to say (the decoder then reports it)."""
+    a header too damaged to say."""
     if data[:2] == b"\xff\xd8":
         return _jpeg_size(data)
     if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and len(data) >= 24:
@@ -58,8 +58,11 @@ def image_size(data: bytes) -> tuple[int, int] | None:
 def _jpeg_size(data: bytes) -> tuple[int, int] | None:
     i, n = 2, len(data)
     while i + 4 <= n:
-        if data[i] != 0xFF:
-            return None  # not at a marker: damaged
+        if data[i] != 0xFF:  # stray bytes between segments: libjpeg skips to the next marker, so do we
+            i = data.find(b"\xff", i)
+            if i < 0:
+                return None
+            continue
         marker = data[i + 1]
         if marker == 0xFF:  # fill byte before a marker
             i += 1
@@ -97,8 +100,9 @@ def decode_image(data: bytes, what: str) -> np.ndarray:
     """Decode image bytes; a corrupt or truncated file raises ClipError('corrupt_image'), one whose
     header claims more pixels than the limit ClipError('image_too_large') before any decoding."""
     size = image_size(data)
-    if size is not None:
-        check_pixels(*size, what)
+    if size is None:  # a format whose size we cannot read first could be a bomb: not decoded
+        raise ClipError("corrupt_image", f"{what}: not a JPEG, PNG or WebP image (or its header is damaged)")
+    check_pixels(*size, what)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise ClipError("corrupt_image", f"{what}: not a decodable image")
