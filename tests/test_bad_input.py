@@ -361,3 +361,11 @@ def test_export_overwrite_onto_a_file_exits_2_and_leaves_it(trained_run, tmp_pat
     assert cli(["export", trained_run, "--out", out, "--overwrite"]) == 2
     assert f"--out {out}: exists and is not a folder" in capsys.readouterr().err
     assert out.read_text() == "keep me\n" and sorted(p.name for p in tmp_path.iterdir()) == ["export"]
+
+
+def test_a_huge_template_field_is_quoted_short(sample_root, tmp_path, capsys):
+    template = "{" + "k" * 100_000 + "} {text}"
+    recipe = write_recipe(tmp_path / "r.yaml", demo_recipe_dict(sample_root, caption_template=template))
+    assert cli(["build-dataset", recipe, "--out", tmp_path / "out"]) == 2
+    err = capsys.readouterr().err
+    assert "caption_template: bad template" in err and len(err) < 1000

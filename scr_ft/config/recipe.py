@@ -102,7 +102,7 @@ class McapConfig(SourceConfig):
             try:
                 self.sidecar.format(stem="x")
             except (KeyError, IndexError, ValueError) as e:
-                problems.append(f"{key}.sidecar: bad name template {quote_value(self.sidecar)} ({e}); its one field is {{stem}}")
+                problems.append(f"{key}.sidecar: bad name template {quote_value(self.sidecar)} ({quote_value(str(e))}); its one field is {{stem}}")
 
 
 @dataclass(kw_only=True)
@@ -321,7 +321,7 @@ def _check_template(template: str, key: str, problems: list[str]) -> None:
     try:
         template.format(embodiment="", text="", source="", clip_id="")
     except (KeyError, IndexError, ValueError) as e:
-        problems.append(f"{key}: bad template {quote_value(template)} ({e}); fields: embodiment, text, source, clip_id")
+        problems.append(f"{key}: bad template {quote_value(template)} ({quote_value(str(e))}); fields: embodiment, text, source, clip_id")
         return
     if "{text}" not in template:
         problems.append(f"{key}: template {quote_value(template)} must contain {{text}}")
