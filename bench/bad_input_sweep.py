@@ -202,7 +202,7 @@ def refresh_complete(ckpt: Path, rel: str) -> None:
 
     complete = ckpt / "COMPLETE.json"
     doc = json.loads(complete.read_text())
-    files = doc["files"] if "files" in doc else doc
+    files = doc.get("files", doc)
     files[rel] = {"size": (ckpt / rel).stat().st_size, "sha256": sha256_file(ckpt / rel)}
     complete.write_text(json.dumps(doc))
 
@@ -322,7 +322,7 @@ def _rows_from(text: str) -> Callable[[Outcome], str]:
     """exit 0: silent when rows were made from media whose path holds `text`, else clean if an
     errors/ row names it."""
     def judge(out: Outcome) -> str:
-        rows, errors = built(out)
+        rows, _ = built(out)
         if any(text in (r["media_path"] or "") or text in r["clip_id"] for r in rows):
             return "silent"
         return error_row_for(mentions(text))(out)

@@ -48,7 +48,7 @@ class _NoAliasLoader(yaml.SafeLoader):
     small graph but expand to 10^9 items in anything that walks it (a message quoting the value, the
     recipe's JSON hash). No scr-ft config needs them, so an alias is refused where it appears."""
 
-    def compose_node(self, parent, index):  # noqa: ANN001, ANN201 - PyYAML's signature
+    def compose_node(self, parent, index):
         if self.check_event(yaml.AliasEvent):
             event = self.peek_event()
             raise yaml.composer.ComposerError(None, None, f"alias *{event.anchor}: YAML aliases are not "
@@ -85,8 +85,8 @@ def read_config_data(path: str | Path, error: type[ConfigError] = ConfigError) -
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
-        raise error(str(path), [f"not UTF-8 text (byte {e.start}: {raw[e.start:e.start + 1]!r}); "
-                                "is it a binary file?"]) from e
+        problem = f"not UTF-8 text (byte {e.start}: {raw[e.start:e.start + 1]!r}); is it a binary file?"
+        raise error(str(path), [problem]) from e
     kind = "JSON" if path.suffix == ".json" else "YAML"
     try:
         return json.loads(text) if kind == "JSON" else load_yaml(text)

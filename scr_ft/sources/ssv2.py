@@ -44,8 +44,8 @@ class SSv2Source(Source):
         text = label.strip() if isinstance(label, str) else ""
         clip = Clip(self.kind, clip_id, f"{clip_id}.webm", text, {"row": where})
         if label is not None and not isinstance(label, str):
-            clip.reject = ("failed", "malformed_row", f"{where}: id {clip_id}: label is a JSON "
-                                                      f"{type(label).__name__}, not a string")
+            why = f"{where}: id {clip_id}: label is a JSON {type(label).__name__}, not a string"
+            clip.reject = ("failed", "malformed_row", why)
         elif not text:
             # test.json lists ids only: there is no caption to train on
             clip.reject = ("skipped", "no_language", f"{where}: id {clip_id} has no label")
