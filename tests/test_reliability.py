@@ -614,7 +614,7 @@ def test_annotation_files_that_are_not_utf8_fail_naming_the_file(sample_copy, tm
     assert cli(["build-dataset", str(_epic_recipe(sample_copy, tmp_path)), "--out", str(tmp_path / "e"),
                 "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "EPIC_100_train.csv: not UTF-8" in err
+    assert err.count("\n") == 1 and "EPIC_100_train.csv: line 3 (byte " in err and "not UTF-8" in err
     labels = sample_copy / "labels" / "train.json"
     labels.write_bytes(labels.read_bytes().replace(b"opening drawer", b"opening \xff drawer"))
     data = demo_recipe_dict(sample_copy)
@@ -622,5 +622,5 @@ def test_annotation_files_that_are_not_utf8_fail_naming_the_file(sample_copy, tm
     assert cli(["build-dataset", str(write_recipe(tmp_path / "s.yaml", data)), "--out", str(tmp_path / "s"),
                 "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "train.json: not UTF-8" in err
+    assert err.count("\n") == 1 and "train.json: byte " in err and "not UTF-8" in err
     assert not (tmp_path / "e").exists() and not (tmp_path / "s").exists()  # nothing was started

@@ -11,10 +11,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-import yaml
-
-from ..errors import RecipeError
-from .parse import from_dict, with_overrides
+from ..errors import RecipeError, quote_value
+from .parse import from_dict, read_config_data, with_overrides
 
 
 @dataclass(kw_only=True)
@@ -97,14 +95,14 @@ class McapConfig(SourceConfig):
                 problems.append(f"{key}: clips: {self.clips} takes its caption from exactly one of text "
                                 f"(a fixed string) or text_metadata (name/key of a metadata record), got {given or 'neither'}")
         if self.text_metadata is not None and "/" not in self.text_metadata:
-            problems.append(f"{key}.text_metadata: expected name/key, got {self.text_metadata!r}")
+            problems.append(f"{key}.text_metadata: expected name/key, got {quote_value(self.text_metadata)}")
         if isinstance(self.window_s, float) and self.window_s <= 0:
             problems.append(f"{key}.window_s: must be > 0, got {self.window_s}")
         if isinstance(self.sidecar, str):
             try:
                 self.sidecar.format(stem="x")
             except (KeyError, IndexError, ValueError) as e:
-                problems.append(f"{key}.sidecar: bad name template {self.sidecar!r} ({e}); its one field is {{stem}}")
+                problems.append(f"{key}.sidecar: bad name template {quote_value(self.sidecar)} ({quote_value(str(e))}); its one field is {{stem}}")
 
 
 @dataclass(kw_only=True)
@@ -178,6 +176,12 @@ class Filters:
         _check_range(self.max_frames_tried, "filters.max_frames_tried", 1, 10**6, problems)
 
 
+# `max_image_pixels` default. 8K video frames are 33 MP and full-frame camera stills about 60 MP, so
+# real media passes; a decoded 100 MP frame is 300 MB of BGR, which one worker per core can hold,
+# while a few hundred bytes of JPEG can claim 20000 x 20000 (1.2 GB and ~40 s to decode).
+DEFAULT_MAX_IMAGE_PIXELS = 100_000_000
+
+
 @dataclass(kw_only=True)
 class DataRecipe:
     name: str  # names the manifest
@@ -191,6 +195,9 @@ class DataRecipe:
     caption_template: str = "{embodiment} {text}"  # fields: embodiment, text, source, clip_id
     clips_per_shard: int = 256  # ~1000 rows / ~20 MB per shard at the defaults
     clip_timeout_s: float = 300.0  # a clip taking longer is killed and recorded as failed
+    # an image or video frame whose header declares more pixels fails its clip (image_too_large),
+    # before decoding
+    max_image_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
     filters: Filters = field(default_factory=Filters)  # quality filters and near-duplicate removal (off)
 
     def to_dict(self) -> dict[str, Any]:
@@ -204,7 +211,10 @@ class DataRecipe:
         return clean(self)
 
     def sha256(self) -> str:
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+        data = self.to_dict()
+        if data["max_image_pixels"] == DEFAULT_MAX_IMAGE_PIXELS:
+            del data["max_image_pixels"]  # at its default: the hash of recipes written before the field
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
     def frames_for(self, source: SourceConfig) -> int:
         return source.frames_per_clip or self.frames_per_clip
@@ -244,7 +254,7 @@ def parse_recipe(data: Any, origin: str, base_dir: Path, check_paths: bool = Tru
         key = f"sources[{i}]"
         kind = raw.get("kind") if isinstance(raw, dict) else None
         if kind not in SOURCE_CONFIGS:
-            problems.append(f"{key}.kind: must be one of {', '.join(SOURCE_CONFIGS)}, got {kind!r}")
+            problems.append(f"{key}.kind: must be one of {', '.join(SOURCE_CONFIGS)}, got {quote_value(kind)}")
             continue
         cfg = from_dict(SOURCE_CONFIGS[kind], raw, key, problems)
         if cfg is None:
@@ -279,6 +289,7 @@ def parse_recipe(data: Any, origin: str, base_dir: Path, check_paths: bool = Tru
         _check_range(recipe.image_size, "image_size", 16, 4096, problems)
         _check_range(recipe.jpeg_quality, "jpeg_quality", 1, 100, problems)
         _check_range(recipe.clips_per_shard, "clips_per_shard", 1, 10**7, problems)
+        _check_range(recipe.max_image_pixels, "max_image_pixels", 1, 10**11, problems)
         if isinstance(recipe.clip_timeout_s, float) and recipe.clip_timeout_s <= 0:
             problems.append(f"clip_timeout_s: must be > 0, got {recipe.clip_timeout_s}")
         if isinstance(recipe.caption_template, str):
@@ -288,7 +299,7 @@ def parse_recipe(data: Any, origin: str, base_dir: Path, check_paths: bool = Tru
         else:
             recipe.filters = Filters()  # `filters:` given empty, or already reported
         if isinstance(recipe.name, str) and not re.fullmatch(r"[A-Za-z0-9_.-]+", recipe.name):
-            problems.append(f"name: use letters, digits, '_', '.', '-' only, got {recipe.name!r}")
+            problems.append(f"name: use letters, digits, '_', '.', '-' only, got {quote_value(recipe.name)}")
     if problems:
         raise RecipeError(origin, problems)
     return recipe
@@ -310,21 +321,16 @@ def _check_template(template: str, key: str, problems: list[str]) -> None:
     try:
         template.format(embodiment="", text="", source="", clip_id="")
     except (KeyError, IndexError, ValueError) as e:
-        problems.append(f"{key}: bad template {template!r} ({e}); fields: embodiment, text, source, clip_id")
+        problems.append(f"{key}: bad template {quote_value(template)} ({quote_value(str(e))}); fields: embodiment, text, source, clip_id")
         return
     if "{text}" not in template:
-        problems.append(f"{key}: template {template!r} must contain {{text}}")
+        problems.append(f"{key}: template {quote_value(template)} must contain {{text}}")
 
 
 def load_recipe(path: str | os.PathLike, overrides: list[str] | None = None, check_paths: bool = True) -> DataRecipe:
-    """Read a recipe YAML (safe_load), apply `key=value` overrides, validate, resolve paths."""
+    """Read a recipe YAML (safe, no aliases: `read_config_data`), apply `key=value` overrides, validate, resolve paths."""
     path = Path(path)
-    if not path.is_file():
-        raise RecipeError(str(path), ["file not found"])
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise RecipeError(str(path), [f"not valid YAML: {e}"]) from e
+    data = read_config_data(path, error=RecipeError)
     data = with_overrides(data, overrides, str(path), error=RecipeError)
     # relative to the recipe as named, not to a symlink's target (data_recipes/demo.yaml links into the package)
     return parse_recipe(data, str(path), Path(os.path.abspath(path)).parent, check_paths=check_paths)
