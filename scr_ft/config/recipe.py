@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 from ..errors import RecipeError, quote_value
+from ..media.image import DEFAULT_MAX_IMAGE_PIXELS
 from .parse import from_dict, read_config_data, with_overrides
 
 
@@ -174,12 +175,6 @@ class Filters:
         if self.caption is not None:
             _check_range(self.caption.min_words, "filters.caption.min_words", 1, 1000, problems)
         _check_range(self.max_frames_tried, "filters.max_frames_tried", 1, 10**6, problems)
-
-
-# `max_image_pixels` default. 8K video frames are 33 MP and full-frame camera stills about 60 MP, so
-# real media passes; a decoded 100 MP frame is 300 MB of BGR, which one worker per core can hold,
-# while a few hundred bytes of JPEG can claim 20000 x 20000 (1.2 GB and ~40 s to decode).
-DEFAULT_MAX_IMAGE_PIXELS = 100_000_000
 
 
 @dataclass(kw_only=True)

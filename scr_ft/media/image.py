@@ -8,10 +8,14 @@ from collections.abc import Iterator
 import cv2
 import numpy as np
 
-from ..config.recipe import DEFAULT_MAX_IMAGE_PIXELS
 from ..errors import ClipError
 
 _EOI = b"\xff\xd9"
+
+# `max_image_pixels` default. 8K video frames are 33 MP and full-frame camera stills about 60 MP, so
+# real media passes; a decoded 100 MP frame is 300 MB of BGR, which one worker per core can hold,
+# while a few hundred bytes of JPEG can claim 20000 x 20000 (1.2 GB and ~40 s to decode).
+DEFAULT_MAX_IMAGE_PIXELS = 100_000_000
 
 _max_pixels = DEFAULT_MAX_IMAGE_PIXELS  # until run_shard sets the recipe's
 

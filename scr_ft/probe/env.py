@@ -30,6 +30,7 @@ angles of the `end_effector` site, rad).
 from __future__ import annotations
 
 import importlib.util
+import logging
 import os
 import sys
 from dataclasses import dataclass
@@ -80,8 +81,8 @@ def load_triton_before_gl() -> None:
         return
     try:
         import triton  # noqa: F401
-    except Exception:  # noqa: BLE001 - a broken triton is torch's concern; torch copes without it
-        pass
+    except Exception as e:  # noqa: BLE001 - a broken triton is torch's concern; torch copes without it
+        logging.getLogger(__name__).debug("triton is installed but does not import: %s", e)
 
 
 def require_sim():

@@ -33,7 +33,7 @@ def _render_with_stand_in(tmp_path: Path, script: str) -> dict | None:
     env = {**os.environ, "PYTHONPATH": f"{pkg.parent}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
            "TRITON_RECORD": str(record), "MUJOCO_GL": "egl"}
     proc = subprocess.run([sys.executable, "-c", textwrap.dedent(script)], env=env, capture_output=True,
-                          text=True, timeout=300)
+                          text=True, timeout=300, check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "rendered" in proc.stdout
     return json.loads(record.read_text()) if record.exists() else None
