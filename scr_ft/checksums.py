@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .io import sha256_file
+from .io import resolve_inside, sha256_file
 
 CHECKSUM_FILE = "checksums.sha256"
 
@@ -37,7 +37,11 @@ def verify_checksums(folder: str | Path) -> list[str]:
         expected[rel] = digest
     problems = []
     for rel, digest in expected.items():
-        path = folder / rel
+        try:
+            path = resolve_inside(folder, rel)  # a listing is data: it never names a file outside the folder
+        except ValueError as e:
+            problems.append(f"{CHECKSUM_FILE}: {e}")
+            continue
         if not path.is_file():
             problems.append(f"{rel}: missing")
         elif sha256_file(path) != digest:

@@ -39,7 +39,7 @@ from typing import Any, TypeVar
 
 import torch
 
-from ..io import sha256_file, write_json_atomic
+from ..io import resolve_inside, sha256_file, write_json_atomic
 from .errors import CheckpointError, ReplicaMismatch
 from .run_layout import (
     CKPT_PREFIX,
@@ -86,7 +86,11 @@ def checkpoint_problems(ckpt: str | Path, hashes: bool = False, only: tuple[str,
         return [f"{COMPLETE_FILE} is unreadable ({e})"]
     problems = []
     for rel, entry in files.items():
-        p = ckpt / rel
+        try:
+            p = resolve_inside(ckpt, rel)  # a listing is data: it never names a file outside the checkpoint
+        except ValueError as e:
+            problems.append(f"{COMPLETE_FILE}: {e}")
+            continue
         if not p.is_file():
             problems.append(f"{rel} is missing")
         elif p.stat().st_size != entry["size"]:

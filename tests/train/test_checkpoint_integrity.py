@@ -171,3 +171,25 @@ def test_kill_at_every_step_of_a_prune_leaves_nothing_the_next_start_keeps(tmp_p
         if done:
             break
     assert n > 5  # the rename and each deletion of the prune were kill points
+
+
+def test_listings_that_name_a_file_outside_their_folder_are_refused(run_copy, tmp_path):
+    from scr_ft.checksums import verify_checksums, write_checksums
+
+    outside = tmp_path / "outside.bin"
+    outside.write_bytes(b"not part of any checkpoint")
+    ckpt = run_copy / "checkpoint-2"
+    marker = json.loads((ckpt / "COMPLETE.json").read_text())
+    marker["files"]["../../outside.bin"] = {"size": outside.stat().st_size, "sha256": "0" * 64}
+    (ckpt / "COMPLETE.json").write_text(json.dumps(marker))
+    problems = checkpoint_problems(ckpt, hashes=True)
+    assert len(problems) == 1 and "escapes its root" in problems[0], problems
+    assert [s for s, _ in list_checkpoints(run_copy)] == [1]
+    folder = tmp_path / "export"
+    folder.mkdir()
+    (folder / "model.bin").write_bytes(b"weights")
+    write_checksums(folder)
+    with open(folder / "checksums.sha256", "a") as f:
+        f.write(f"{'0' * 64}  ../outside.bin\n")
+    problems = verify_checksums(folder)
+    assert len(problems) == 1 and "escapes its root" in problems[0], problems
