@@ -97,7 +97,7 @@ def test_manifest_pixels_is_media_decode_and_crop():
     assert centre[0].mean() > 0.9 and centre[2].mean() < -0.9  # only the red centre square is kept
     with pytest.raises(ManifestError, match="manifest image: (truncated JPEG|not a decodable image)"):
         manifest_pixels(jpeg[: len(jpeg) // 2], 64)
-    with pytest.raises(ManifestError, match="manifest image: not a decodable image"):
+    with pytest.raises(ManifestError, match="manifest image: not a JPEG, PNG or WebP image"):
         manifest_pixels(b"not an image", 64)
 
 
