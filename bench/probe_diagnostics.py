@@ -2,12 +2,15 @@
 
 For the random, base, fine-tuned and control tiny U-Nets (and any NAME=PATH model given), at several encoder
 settings, and for the pixels / state / blind references, prints:
-  shift R^2   a ridge regression from the raw frozen features to the kitchen's (x, y) shift, fitted
-              on the first episodes and scored on the held-out ones (the best of a few ridge
-              strengths on the held-out split, so an upper bound): does the representation carry
-              where the kitchen is, which the moving-kitchen probe needs?
+  shift R^2   a ridge regression from the frozen features to the kitchen's (x, y) shift, fitted on the
+              first episodes and scored on the held-out ones (the best of a few ridge strengths on the
+              held-out split, so an upper bound): does the representation carry where the kitchen is,
+              which the moving-kitchen probe needs? Twice: on the features as BC's head receives them
+              (raw), and z-scored per feature. A large gap says the information is there but in
+              dimensions whose scale a head without per-feature normalisation (`--head-norm group`)
+              may not reach; the `batch` head standardises per channel.
   action MSE  held-out action error of a 50-epoch BC fit (`scr_ft.probe.offline_action_error`,
-              normalised action units; lower is better).
+              normalised action units; lower is better), once per head normalisation (group, batch).
 
     python bench/probe_diagnostics.py mini                      # OUT of `scr-ft reproduce --mini OUT`
     python bench/probe_diagnostics.py mini long=runs/export1000 # also another export
@@ -31,10 +34,18 @@ from scr_ft.probe.features import EncoderSpec, FeatureEncoder, demo_features
 RIDGE = (1e0, 1e1, 1e2, 1e3, 1e4)
 
 
-def shift_r2(features: torch.Tensor, shift: np.ndarray, n_fit: int) -> float:
-    """Held-out R^2 of kernel (dual) ridge from flattened features to the shift; rows [:n_fit] fit."""
+HEADS = ("group", "batch")
+
+
+def shift_r2(features: torch.Tensor, shift: np.ndarray, n_fit: int, standardise: bool) -> float:
+    """Held-out R^2 of kernel (dual) ridge from flattened features to the shift; rows [:n_fit] fit.
+
+    Centred on the fit rows either way (ridge has no intercept); `standardise` also divides each
+    feature by its fit-row std, which a head without per-feature normalisation never does."""
     x = features.reshape(len(features), -1).double().numpy()
-    x = (x - x[:n_fit].mean(0)) / (x[:n_fit].std(0) + 1e-6)
+    x = x - x[:n_fit].mean(0)
+    if standardise:
+        x = x / (x[:n_fit].std(0) + 1e-6)
     y = shift - shift[:n_fit].mean(0)
     gram, cross = x[:n_fit] @ x[:n_fit].T, x[n_fit:] @ x[:n_fit].T
     total = ((y[n_fit:] - y[n_fit:].mean(0)) ** 2).sum()
@@ -70,11 +81,13 @@ def main() -> None:
     def measure(label: str, setting: str, enc: FeatureEncoder) -> dict:
         t0 = time.perf_counter()
         feats = demo_features(enc, ds, args.task, camera, None, limit=args.episodes).features
-        r2 = shift_r2(feats, shift, n_fit) if feats.reshape(len(feats), -1).shape[1] else float("nan")
-        mse = offline_action_error(None, demos, tasks=(args.task,), episodes=args.episodes, held_out=args.held_out,
-                                   encoder=enc)["action_mse"]
-        row = {"encoder": label, "setting": setting, "shift_r2": r2, "action_mse": mse,
-               "seconds": round(time.perf_counter() - t0, 1)}
+        has = feats.reshape(len(feats), -1).shape[1] > 0
+        r2 = {f"shift_r2_{kind}": shift_r2(feats, shift, n_fit, kind == "z") if has else float("nan")
+              for kind in ("raw", "z")}
+        mse = {f"action_mse_{head}": offline_action_error(None, demos, tasks=(args.task,), episodes=args.episodes,
+                                                          held_out=args.held_out, encoder=enc,
+                                                          head_norm=head)["action_mse"] for head in HEADS}
+        row = {"encoder": label, "setting": setting, **r2, **mse, "seconds": round(time.perf_counter() - t0, 1)}
         print(json.dumps(row), flush=True)
         return row
 
@@ -92,13 +105,18 @@ def main() -> None:
             rows.append(measure(name, setting, enc))
     print(f"\n{args.task}, {len(eps)} episodes ({args.held_out} held out), camera {camera}\n")
     names = list(models)
-    print("| setting | " + " | ".join(f"{n}: shift R² / action MSE" for n in names) + " |")
+    print("cells: shift R² raw / z-scored; action MSE group head / batch head\n")
+
+    def cell(r: dict) -> str:
+        return (f"{r['shift_r2_raw']:.2f} / {r['shift_r2_z']:.2f}; "
+                f"{r['action_mse_group']:.3f} / {r['action_mse_batch']:.3f}")
+
+    print("| setting | " + " | ".join(names) + " |")
     print("|---|" + "---|" * len(names))
     for setting in settings:
         cells = [next(r for r in rows if r["encoder"] == n and r["setting"] == setting) for n in names]
-        print(f"| {setting} | " + " | ".join(f"{c['shift_r2']:.2f} / {c['action_mse']:.3f}" for c in cells) + " |")
-    refs = ", ".join(f"{r['encoder']} {r['shift_r2']:.2f} / {r['action_mse']:.3f}" for r in rows[:3])
-    print(f"| references (shift R² / action MSE) | {refs} |")
+        print(f"| {setting} | " + " | ".join(cell(c) for c in cells) + " |")
+    print("| references | " + ", ".join(f"{r['encoder']} {cell(r)}" for r in rows[:3]) + " |")
 
 
 if __name__ == "__main__":

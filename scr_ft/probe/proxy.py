@@ -44,7 +44,7 @@ def offline_action_error(model: str | Path, demos: str | Path, *, unet: str | Pa
                          tasks: tuple[str, ...] | None = None, camera: str | None = None, episodes: int = 5,
                          held_out: int = 1, epochs: int = 50, lr: float = 1e-3, seed: int = 0,
                          device: str | None = None, encoder: FeatureEncoder | None = None,
-                         encoder_overrides: dict | None = None) -> dict:
+                         encoder_overrides: dict | None = None, head_norm: str = "group") -> dict:
     """Held-out action MSE (in normalised action units) of BC on frozen features.
 
     Args:
@@ -55,6 +55,7 @@ def offline_action_error(model: str | Path, demos: str | Path, *, unet: str | Pa
         episodes: demo episodes used per task, of which the last `held_out` are held out.
         encoder: an already built FeatureEncoder (then model/unet are not loaded).
         encoder_overrides: EncoderConfig fields, e.g. {"resolution": 128} for a cheaper proxy.
+        head_norm: the BC head's normalisation, `group` or `batch` (ProbeConfig.head_norm).
 
     Returns:
         {"action_mse": mean over tasks, "per_task": {task: mse}, "frames_encoded", "seconds"}.
@@ -84,7 +85,8 @@ def offline_action_error(model: str | Path, demos: str | Path, *, unet: str | Pa
             raise ValueError(f"{demos}: task {task} has {len(data.lengths)} episodes, need > {held_out}")
         train, test = _split(data, held_out)
         res = train_bc(train, epochs, 128, lr, 256, enc.compression_dim or 2048, seed, device=device or "cpu",
-                       hidden_layers=protocol.hidden_layers, activation=protocol.activation, history=protocol.history)
+                       hidden_layers=protocol.hidden_layers, activation=protocol.activation, history=protocol.history,
+                       head_norm=head_norm)
         policy = res.policy.eval()
         with torch.no_grad():
             dev = policy.p_mean.device

@@ -20,6 +20,10 @@ def test_offline_action_error_on_tiny_checkpoint(tiny_model, light_demos):
     assert out["action_mse"] == out["per_task"]["light_on"]  # one task: its mean is itself
     # every frame of the 2 episodes used is encoded once (the hook keeps no feature cache)
     assert out["frames_encoded"] == sum(len(e.action) for e in DemoSet(light_demos).episodes("light_on", limit=2))
+    # the head normalisation reaches the BC fit: the authors' BatchNorm head is another function
+    batch = offline_action_error(tiny_model, light_demos, unet=tiny_model / "unet", episodes=2, held_out=1, epochs=3,
+                                 encoder_overrides={"resolution": 128}, head_norm="batch")
+    assert math.isfinite(batch["action_mse"]) and batch["action_mse"] != out["action_mse"]
 
 
 def test_config_spec_and_validation():
