@@ -262,9 +262,9 @@ def part_c(args, device, work: Path, results) -> None:
 def part_d(args, device, work: Path, results) -> None:
     """(d) the closed-loop probe stage; its costs per stage and the full protocol's hours they imply."""
     from scr_ft.probe import ProbeConfig
+    from scr_ft.probe.envs.suites import get_suite
     from scr_ft.probe.features import EncoderSpec
     from scr_ft.probe.run import run_probe
-    from scr_ft.probe.envs.suites import get_suite
 
     suite = get_suite("metaworld")
     missing = suite.sim_available()
@@ -341,7 +341,7 @@ def main(argv=None) -> int:
     part_c(args, device, work, results)
     try:
         part_d(args, device, work, results)
-    except Exception as e:  # noqa: BLE001 - e.g. no EGL on the card's machine: the other parts still count
+    except Exception as e:
         if args.dry_run:
             raise
         emit(results, {"part": "d", "error": f"{type(e).__name__}: {e}"})

@@ -118,16 +118,20 @@ def write_csv(result: ProbeResult, path: Path) -> None:
     write_bytes_atomic(path, buf.getvalue().encode())
 
 
-_COLOURS = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148), (75, 86, 140)]  # BGR
+# BGR; ten colours, so a probe of up to ten encoders (reproduce --mini has seven) never repeats one
+_COLOURS = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148), (75, 86, 140),
+            (194, 119, 227), (127, 127, 127), (34, 189, 188), (207, 190, 23)]
 
 
 def bar_chart(result: ProbeResult, path: Path, width: int = 900, height: int = 420,
               groups: list[str] | None = None) -> None:
     """Tasks (plus the mean) x encoders, success % with standard-error bars; drawn with OpenCV.
-    `groups`: which of them (default: every task, then the mean)."""
+    `groups`: which of them (default: every task, then the mean; one task alone: it is its own mean).
+    Every encoder has its own colour and legend entry."""
     import cv2
 
-    groups, encs = groups or [*result.tasks, "mean"], result.encoder_names
+    encs = result.encoder_names
+    groups = groups or ([*result.tasks, "mean"] if len(result.tasks) > 1 else list(result.tasks))
     img = np.full((height, width, 3), 255, np.uint8)
     left, right, top, bottom = 60, 20, 40, 70
     ph, pw = height - top - bottom, width - left - right
@@ -153,10 +157,11 @@ def bar_chart(result: ProbeResult, path: Path, width: int = 900, height: int = 4
             cv2.line(img, (xc - 4, y_hi), (xc + 4, y_hi), (0, 0, 0), 1)
             cv2.line(img, (xc - 4, y_lo), (xc + 4, y_lo), (0, 0, 0), 1)
         cv2.putText(img, g, (int(left + gi * gw + 4), top + ph + 18), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    step = min(150, pw // max(1, len(encs)))  # the legend fits the width, however many encoders
     for ei, e in enumerate(encs):
-        x = left + ei * 150
+        x = left + ei * step
         cv2.rectangle(img, (x, height - 28), (x + 14, height - 14), _COLOURS[ei % len(_COLOURS)], -1)
-        cv2.putText(img, e[:18], (x + 20, height - 16), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, e[:max(3, (step - 24) // 7)], (x + 20, height - 16), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
     ok, buf = cv2.imencode(".png", img)
     assert ok
     write_bytes_atomic(path, buf.tobytes())

@@ -29,8 +29,8 @@ from .config import TrainConfig, plan_batch, resolve_pretrained
 from .data import TrainStream, make_loader
 from .distributed import check_process_group, resolve_precision
 from .ema import EMA
-from .heldout import HeldOutLoss, split_validation
 from .errors import TrainingDiverged
+from .heldout import HeldOutLoss, split_validation
 from .hooks import CheckpointHook
 from .metrics import MetricsLog, plot_loss
 from .objective import denoising_loss, lr_lambda, step_generator

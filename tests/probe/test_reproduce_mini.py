@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from scr_ft.commands.reproduce import LABELS, GateFailed, MiniConfig, reproduce_mini
+from scr_ft.commands.reproduce import LABELS, GateFailed, MiniConfig, reproduce_mini, verdict
 
 
 @pytest.mark.slow
@@ -43,6 +43,7 @@ def test_reproduce_mini_gates_then_probes_base_finetuned_and_control(tmp_path):
     for name in ("results.png", "loss_base.png", "loss_fine-tuned.png", "loss_control.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
     assert "| fine-tuned-base |" in (out / "results.md").read_text()
+    assert doc["verdict"] == verdict(doc["paired"]["fine-tuned-base"]) and doc["verdict"] in (out / "results.md").read_text()
     # the fine-tuning frames hold neither the probe's task nor its camera; broad captions are templated
     from scr_ft.manifest import Manifest
 
@@ -61,3 +62,11 @@ def test_reproduce_mini_gates_then_probes_base_finetuned_and_control(tmp_path):
 def test_fine_tuning_data_may_not_hold_the_probes_task_or_camera(tmp_path):
     with pytest.raises(ValueError, match="knob_on"):
         reproduce_mini(tmp_path, MiniConfig(train_tasks=("knob_on",)), progress=False)
+
+
+@pytest.mark.parametrize(("mean", "se", "reading"), [(0.05, 0.02, "fine-tuning helps"), (-0.05, 0.02, "fine-tuning hurts"),
+                                                   (0.039, 0.02, "no difference detected"),
+                                                   (-0.108, 0.070, "no difference detected"),
+                                                   (0.0, 0.0, "no difference detected")])
+def test_the_pre_registered_rule_reads_two_paired_standard_errors(mean, se, reading):
+    assert verdict({"mean": mean, "se": se}) == reading
