@@ -27,6 +27,17 @@ def sample_copy(sample_root, tmp_path) -> Path:
     return dst
 
 
+def load_script(relative: str):
+    """A repository script (bench/, scripts/) as a module, for tests of its functions."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / relative
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def cli(argv: list) -> int:
     """`scr-ft ARGV` run in this process through the console script's entry point; returns the exit code.
 

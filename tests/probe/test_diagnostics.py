@@ -2,19 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import torch
 
+from tests.conftest import load_script
+
 
 def _bench():
-    path = Path(__file__).resolve().parents[2] / "bench" / "probe_diagnostics.py"
-    spec = importlib.util.spec_from_file_location("probe_diagnostics", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("bench/probe_diagnostics.py")
 
 
 def test_shift_readout_sees_a_scale_problem_only_without_z_scoring():

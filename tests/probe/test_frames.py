@@ -4,15 +4,13 @@ read no image (state, blind) render nothing."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
 
 from scr_ft.probe.bc import BCPolicy, rollout_many
 from scr_ft.probe.envs.pool import EnvPool
 from scr_ft.probe.features import EncoderSpec, FeatureEncoder
+from tests.conftest import load_script
 
 # `python bench/frame_hashes.py --repo <checkout of 62858b0>` printed these (mujoco 3.3.0, Mesa 22.3.6
 # llvmpipe); the same command on this tree must print them too
@@ -21,11 +19,7 @@ REFERENCE_62858B0 = {"frames": "af40458ffd1edf74e180f167722f902c6b5aaca742d0754c
 
 
 def _bench():
-    path = Path(__file__).resolve().parents[2] / "bench" / "frame_hashes.py"
-    spec = importlib.util.spec_from_file_location("frame_hashes", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("bench/frame_hashes.py")
 
 
 @pytest.mark.parametrize("workers", [0, 2])
