@@ -34,6 +34,7 @@ def load_script(relative: str):
     path = Path(__file__).resolve().parents[1] / relative
     spec = importlib.util.spec_from_file_location(path.stem, path)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[path.stem] = mod  # dataclasses defined in it look their module up there
     spec.loader.exec_module(mod)
     return mod
 

@@ -1,17 +1,15 @@
 """The import graph of scr_ft flows one way (scripts/check_imports.py), and the checker catches what it should."""
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from tests.conftest import load_script
+
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("check_imports", ROOT / "scripts" / "check_imports.py")
-check_imports = importlib.util.module_from_spec(_spec)
-sys.modules["check_imports"] = check_imports  # dataclasses look their module up there
-_spec.loader.exec_module(check_imports)
+check_imports = load_script("scripts/check_imports.py")
 
 LAYERS = [("low", ["pkg", "pkg.base"]), ("mid", ["pkg.mid"]), ("top", ["pkg.*.cli"])]
 

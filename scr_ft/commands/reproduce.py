@@ -38,6 +38,8 @@ TRAIN_DEMO_SEED_BASE = 500_000  # probe demos use 0.., evaluation 1_000_000..
 LABELS = ("base", "fine-tuned", "control", "random", "pixels", "blind", "state")
 PAIRED = (("fine-tuned", "base"), ("control", "base"))
 DECISION_Z = 2.0  # docs/miniature.md, fixed before the first run: a direction is shown beyond 2 paired s.e.
+GATE_RATIO = 0.9  # held-out loss must be at least 10 % below the content-free floor
+CONTROL_IMAGE_OFFSET = 1_000_000  # the control's broad images: indices the base never saw
 
 
 def verdict(paired: dict[str, float]) -> str:
@@ -48,8 +50,6 @@ def verdict(paired: dict[str, float]) -> str:
     if se > 0 and mean < -DECISION_Z * se:
         return "fine-tuning hurts"
     return "no difference detected"
-GATE_RATIO = 0.9  # held-out loss must be at least 10 % below the content-free floor
-CONTROL_IMAGE_OFFSET = 1_000_000  # the control's broad images: indices the base never saw
 
 
 class GateFailed(RuntimeError):
@@ -166,7 +166,8 @@ def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: boo
               for a, b in PAIRED}
     for v in paired.values():
         v["mean"] = v.pop("diff")
-    doc = {"summary": summ, "paired": paired, "verdict": verdict(paired["fine-tuned-base"]), "gate": gate, "loss": {arm: r["loss"] for arm, r in runs.items()},
+    doc = {"summary": summ, "paired": paired, "verdict": verdict(paired["fine-tuned-base"]), "gate": gate,
+           "loss": {arm: r["loss"] for arm, r in runs.items()},
            "seconds": {k: round(v, 1) for k, v in seconds.items()}, "wall_seconds": round(seconds["total"], 1),
            "config": cfg.to_dict(), "probe_config": probe_doc["config"], "probe_seconds": probe_doc["seconds"],
            "manifest_rows": rows, "runs": probe_doc["runs"]}
@@ -306,7 +307,7 @@ def _markdown(doc: dict[str, Any]) -> str:
         lines.append(f"| {k} | {100 * v['mean']:+.1f} | {100 * v['se']:.1f} | {z} | {'yes' if v['paired'] else 'no'} |")
     ft = doc["paired"]["fine-tuned-base"]
     lines += ["", f"pre-registered rule (|fine-tuned - base| > {DECISION_Z:g} paired s.e.): **{doc['verdict']}**",
-              f"smallest effect this run detects (2 x paired s.e.): {200 * ft['se']:.1f} points "
+              f"smallest effect this run detects ({DECISION_Z:g} x paired s.e.): {100 * DECISION_Z * ft['se']:.1f} points "
               "(the paper's SCR-FT - SCR on Franka-Kitchen: +4.9)", _gate_text(doc["gate"])]
     lines.append(f"wall time: {doc['wall_seconds'] / 60:.1f} min ("
                  + ", ".join(f"{k} {v:.0f} s" for k, v in doc["seconds"].items() if k != "total") + ")")
