@@ -87,7 +87,9 @@ def cmd_probe(args: argparse.Namespace) -> int:
     print(f"probe: {', '.join(kinds)} on {args.model} -> {cfg.out} ({len(cfg.tasks)} task(s) x "
           f"{len(cfg.cameras)} camera(s) x {len(cfg.seeds)} seed(s), {cfg.demos_per_task} demos/task, "
           f"{cfg.epochs} epochs, device {cfg.device})")
-    result = run_probe(specs, cfg)
+    result = run_probe(specs, cfg, resume=args.resume)
+    if result.resumed:
+        print(f"resumed: {result.resumed['units']} finished unit(s) kept from {cfg.out}/units")
     print(results_markdown(result))
     print("seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in result.seconds.items()))
     print(f"outputs: {cfg.out}/results.json, results.csv, results.png, results.md, videos/")
@@ -201,6 +203,8 @@ def register(subparsers) -> None:
     p.add_argument("--quick", action="store_true", help="= --protocol quick: 1 task, 1 camera, 4 demos, 40 epochs, 4 evaluation episodes, 128 px (minutes on a CPU)")
     ProbeConfig.add_arguments(p, help_of=_probe_help(defaults, mw))
     p.add_argument("--lr", type=float, help=argparse.SUPPRESS)  # the old name of --learning-rate
+    p.add_argument("--resume", action="store_true", help="keep what a killed probe into the same --out finished: "
+                   "each encoder x task x chunk of --seed-chunk seeds whose settings, weights and demos are unchanged")
     p.set_defaults(func=_reported(cmd_probe))
 
     p = subparsers.add_parser("probe-demos", help="write scripted demos of a probe suite (Parquet + JPEG)",

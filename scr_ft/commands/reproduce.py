@@ -12,7 +12,11 @@
                 command stops here (OUT/gate.json says by how much): an instrument that has not learnt
                 the images cannot say anything about SCR-FT
     5 probe     `--protocol small` on base, fine-tuned, control, random (the tiny model itself), pixels,
-                blind, state: the same demos and evaluation episodes for every arm, several BC seeds
+                blind, state: the same demos and evaluation episodes for every arm. The compared arms
+                (base, fine-tuned, control) get BC seeds a chunk at a time until the paired s.e. of
+                fine-tuned - base is at most `target_se` (or `seeds` are spent); the references get
+                `reference_seeds`. Each finished chunk is kept (probe units), so `--resume` goes on
+                after a kill
 The primary result is the paired difference fine-tuned - base over BC seeds (scr_ft/probe/compare.py);
 docs/miniature.md states the decision rule and the smallest detectable effect.
 Outputs under OUT: results.json (`summary`: label -> mean, se; `paired`; `gate`), results.csv,
@@ -21,6 +25,7 @@ results.md, results.png, loss_<arm>.png, gate.json and every stage's folder.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import time
@@ -40,6 +45,8 @@ PAIRED = (("fine-tuned", "base"), ("control", "base"))
 DECISION_Z = 2.0  # docs/miniature.md, fixed before the first run: a direction is shown beyond 2 paired s.e.
 GATE_RATIO = 0.9  # held-out loss must be at least 10 % below the content-free floor
 CONTROL_IMAGE_OFFSET = 1_000_000  # the control's broad images: indices the base never saw
+ARMS = ("base", "fine-tuned", "control")  # the compared arms; the other labels are references
+MIN_CHUNKS = 2  # the s.e. rule is read from the second chunk on: one chunk's s.e. is itself too noisy
 
 
 def verdict(paired: dict[str, float]) -> str:
@@ -76,20 +83,33 @@ class MiniConfig(TypedConfig):
     train_cameras: tuple[str, ...] = _f(("right", "top"), "fine-tuning cameras, comma list (never the probe's)")
     train_demos_per_task: int = _f(15, "fine-tuning demos per task (x cameras x 4 frames = robot manifest rows)",
                                    aliases=("--train-demos",))
-    seeds: int = _f(6, "BC seeds (x 20 evaluation episodes): chosen for a paired s.e. <= 4 points (docs/miniature.md)")
+    seeds: int = _f(24, "BC seeds of base, fine-tuned and control at most (x 20 evaluation episodes each)")
+    seed_chunk: int = _f(6, "BC seeds probed together; the s.e. is read after each chunk, and a chunk is what "
+                            "--resume keeps")
+    target_se: float = _f(0.04, "stop adding seed chunks once the paired s.e. of fine-tuned - base is at most this "
+                                "(success fraction; 0: probe all `seeds`)")
+    reference_seeds: int = _f(6, "BC seeds of random, pixels, blind and state (they calibrate; they are not compared)")
     probe_overrides: dict[str, Any] = field(default_factory=dict, metadata={
         "help": "ProbeConfig fields over the small protocol (--tasks sets tasks)", "cli": False})
     gate: str = _f("enforce", "enforce: stop before the probe when the gate fails; report: record it and go on",
                    choices=("enforce", "report"))
     workers: int = _f(1, "build-dataset worker processes")
-    resume: bool = _f(False, "keep OUT's finished training runs instead of training again")
+    resume: bool = _f(False, "keep OUT's finished training runs and probe chunks instead of computing them again")
+
+    def problems(self) -> list[str]:
+        p = [f"{name}: must be >= 1, got {getattr(self, name)}" for name in ("seeds", "seed_chunk", "reference_seeds")
+             if getattr(self, name) < 1]
+        if self.target_se < 0:
+            p.append(f"target_se: must be >= 0 (0: all seeds), got {self.target_se}")
+        return p
 
     @classmethod
     def quick(cls, **overrides: Any) -> MiniConfig:
         """Minutes instead of half an hour: too few steps and seeds to detect the paper's effect; the
         gate is reported, not enforced. Its detection limit is printed with the results (2 x paired s.e.)."""
         base = {"broad_images": 192, "base_steps": 60, "finetune_steps": 20, "batch_size": 8,
-                "train_tasks": ("light_on",), "train_demos_per_task": 2, "seeds": 2, "gate": "report",
+                "train_tasks": ("light_on",), "train_demos_per_task": 2, "seeds": 2, "seed_chunk": 2,
+                "target_se": 0.0, "reference_seeds": 2, "gate": "report",
                 "validation_rows": 16,
                 "probe_overrides": {"demos_per_task": 4, "epochs": 10, "eval_every": 10, "eval_episodes": 4,
                                     "horizon": 60, "video_episodes": 0}}
@@ -104,17 +124,18 @@ def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: boo
             GATE_RATIO x its content-free floor (OUT/gate.json holds the numbers).
     """
     from ..models import build_tiny_pipeline
-    from ..probe.compare import difference, load_entries
     from ..probe.config import ProbeConfig
     from ..probe.features import EncoderSpec
     from ..probe.report import results_markdown
-    from ..probe.run import run_probe
+    from ..probe.run import UNITS_DIR, run_probe, seed_chunks
 
     cfg = cfg or MiniConfig()
+    cfg.validate()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     probe_cfg = ProbeConfig.small(**{"out": str(out / "probe"), "seeds": tuple(range(cfg.seeds)),
-                                     "encoder_resolution": cfg.image_size, **cfg.probe_overrides})
+                                     "seed_chunk": cfg.seed_chunk, "encoder_resolution": cfg.image_size,
+                                     **cfg.probe_overrides})
     leaked = sorted(set(cfg.train_tasks) & set(probe_cfg.tasks)) + sorted(set(cfg.train_cameras) & set(probe_cfg.cameras))
     if leaked:
         raise ValueError(f"fine-tuning data would hold the probe's own tasks/cameras {leaked}: the paper uses none")
@@ -151,22 +172,38 @@ def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: boo
     if not gate["passed"] and cfg.gate == "enforce":
         raise GateFailed(f"{out / 'gate.json'}: {_gate_text(gate)}; nothing to probe (train longer: --base-steps)")
 
-    t0 = stage(5, f"probe --protocol small x {cfg.seeds} seeds: {', '.join(LABELS)} -> {probe_cfg.out}")
-    specs = [EncoderSpec("scr", str(out / "exports" / arm), name=arm) for arm in ("base", "fine-tuned", "control")]
+    target = f"paired s.e. <= {100 * cfg.target_se:g} points" if cfg.target_se else "every seed"
+    t0 = stage(5, f"probe --protocol small: {', '.join(ARMS)} {cfg.seed_chunk} seeds at a time up to {cfg.seeds} "
+                  f"({target}); references {cfg.reference_seeds} seeds -> {probe_cfg.out}")
+    specs = [EncoderSpec("scr", str(out / "exports" / arm), name=arm) for arm in ARMS]
     specs += [EncoderSpec("scr", str(out / "tiny_model"), name="random"), EncoderSpec("pixels", name="pixels"),
               EncoderSpec("blind", name="blind"), EncoderSpec("state", name="state")]
-    result = run_probe(specs, probe_cfg, progress=progress)
+    units = Path(probe_cfg.out) / UNITS_DIR
+    if not cfg.resume:
+        shutil.rmtree(units, ignore_errors=True)
+    earlier = {u.name for u in units.glob("*.json")}  # units of an earlier (killed) run, kept by --resume
+    reference_seeds = {label: tuple(range(cfg.reference_seeds)) for label in LABELS if label not in ARMS}
+    chunks = seed_chunks(probe_cfg.seeds, cfg.seed_chunk)
+    sequence = []  # the paired difference after each chunk: how the s.e. came down
+    for k in range(1, len(chunks) + 1):
+        seeds = tuple(s for c in chunks[:k] for s in c)
+        result = run_probe(specs, dataclasses.replace(probe_cfg, seeds=seeds), progress=progress, resume=True,
+                           seeds=reference_seeds)
+        paired = _paired(Path(probe_cfg.out) / "results.json")
+        ft = paired["fine-tuned-base"]
+        sequence.append({"seeds": len(seeds), "mean": ft["mean"], "se": ft["se"]})
+        print(f"after {len(seeds)} seeds: fine-tuned - base {100 * ft['mean']:+.1f} ± {100 * ft['se']:.1f} points",
+              flush=True)
+        if cfg.target_se and k >= MIN_CHUNKS and ft["se"] <= cfg.target_se:
+            break
     seconds["probe"] = time.perf_counter() - t0
     seconds["total"] = time.perf_counter() - t_all
 
     probe_doc = result.to_dict()
     summ = {k: {"mean": probe_doc["summary"][k]["mean"], "se": probe_doc["summary"][k]["se"]} for k in LABELS}
-    entries = {e.label: e for e in load_entries([Path(probe_cfg.out) / "results.json"])}
-    paired = {f"{a}-{b}": {k: difference(entries[a], entries[b])[k] for k in ("diff", "se", "paired")}
-              for a, b in PAIRED}
-    for v in paired.values():
-        v["mean"] = v.pop("diff")
+    episodes = {k: len([r for r in probe_doc["runs"] if r["encoder"] == k]) * probe_cfg.eval_episodes for k in LABELS}
     doc = {"summary": summ, "paired": paired, "verdict": verdict(paired["fine-tuned-base"]), "gate": gate,
+           "sequence": sequence, "episodes": episodes, "resumed": _earlier_units(units, earlier, result),
            "loss": {arm: r["loss"] for arm, r in runs.items()},
            "seconds": {k: round(v, 1) for k, v in seconds.items()}, "wall_seconds": round(seconds["total"], 1),
            "config": cfg.to_dict(), "probe_config": probe_doc["config"], "probe_seconds": probe_doc["seconds"],
@@ -180,6 +217,26 @@ def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: boo
     print(f"wall time {seconds['total'] / 60:.1f} min; outputs: {out}/results.json, results.csv, results.md, "
           f"results.png, loss_<arm>.png, gate.json")
     return doc
+
+
+def _earlier_units(units: Path, earlier: set[str], result) -> dict[str, Any]:
+    """The probe units an earlier run finished that this one kept, and what they cost then."""
+    kept = [name for name in result.resumed.get("kept", []) if name in earlier]
+    costs = [json.loads((units / name).read_text()).get("seconds") or {} for name in kept]
+    spent = round(sum(sum(c.values()) for c in costs), 1) if all(costs) else None  # None: not recorded
+    return {"units": len(kept), "seconds": spent} if kept else {}
+
+
+def _paired(results_json: Path) -> dict[str, dict[str, Any]]:
+    """`PAIRED` differences ({"mean", "se", "paired"}) of a probe's results.json."""
+    from ..probe.compare import difference, load_entries
+
+    entries = {e.label: e for e in load_entries([results_json])}
+    paired = {}
+    for a, b in PAIRED:
+        d = difference(entries[a], entries[b])
+        paired[f"{a}-{b}"] = {"mean": d["diff"], "se": d["se"], "paired": d["paired"]}
+    return paired
 
 
 def write_broad_images(root: Path, count: int, side: int, start: int = 0) -> Path:
@@ -298,9 +355,9 @@ def _gate_text(gate: dict[str, Any]) -> str:
 
 
 def _markdown(doc: dict[str, Any]) -> str:
-    lines = ["| encoder | success % (mean ± s.e.) |", "|---|---|"]
+    lines = ["| encoder | success % (mean ± s.e.) | evaluation episodes |", "|---|---|---|"]
     for k, v in doc["summary"].items():
-        lines.append(f"| {k} | {100 * v['mean']:.1f} ± {100 * v['se']:.1f} |")
+        lines.append(f"| {k} | {100 * v['mean']:.1f} ± {100 * v['se']:.1f} | {doc['episodes'][k]} |")
     lines += ["", "| paired difference | points | s.e. | z | paired |", "|---|---|---|---|---|"]
     for k, v in doc["paired"].items():
         z = f"{v['mean'] / v['se']:.1f}" if v["se"] else "n/a"
@@ -309,6 +366,13 @@ def _markdown(doc: dict[str, Any]) -> str:
     lines += ["", f"pre-registered rule (|fine-tuned - base| > {DECISION_Z:g} paired s.e.): **{doc['verdict']}**",
               f"smallest effect this run detects ({DECISION_Z:g} x paired s.e.): {100 * DECISION_Z * ft['se']:.1f} points "
               "(the paper's SCR-FT - SCR on Franka-Kitchen: +4.9)", _gate_text(doc["gate"])]
+    lines.append("fine-tuned - base after each seed chunk: " + ", ".join(
+        f"{q['seeds']} seeds {100 * q['mean']:+.1f} ± {100 * q['se']:.1f}" for q in doc["sequence"]))
+    if doc["resumed"]:
+        spent = doc["resumed"]["seconds"]
+        lines.append(f"resumed: {doc['resumed']['units']} probe units kept from an earlier run (their BC and "
+                     + (f"evaluation took {spent:.0f} s then" if spent is not None else "evaluation time was not recorded")
+                     + ", not in the wall time)")
     lines.append(f"wall time: {doc['wall_seconds'] / 60:.1f} min ("
                  + ", ".join(f"{k} {v:.0f} s" for k, v in doc["seconds"].items() if k != "total") + ")")
     return "\n".join(lines) + "\n"

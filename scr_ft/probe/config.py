@@ -53,6 +53,8 @@ class ProbeConfig(TypedConfig):
                                  "so where to reach is seen, not felt; 0: fixed kitchen (the paper's)")
     seeds: tuple[int, ...] = _f((0, 1, 2), "training seeds; results are mean +- standard error over them",
                                 cli=_seed_count, metavar="N")
+    seed_chunk: int = _f(0, "seeds trained and evaluated together; each chunk's rows are kept in <out>/units, so a "
+                            "killed probe resumes (--resume) after its last finished chunk; 0: all of an encoder's seeds")
     parallel_envs: int = _f(0, "evaluation episodes run in lockstep (over cameras, seeds and episodes), so the encoder "
                                "sees batches; 0: 75 on CUDA (3 seeds x 25 episodes), 8 on CPU")
     env_workers: int = _f(-1, "processes that step (and render, for image encoders) the evaluation envs (rendering is the "
@@ -146,6 +148,8 @@ class ProbeConfig(TypedConfig):
             p.append(f"lr_schedule: {self.lr_schedule!r} unknown; choose constant or cosine")
         if self.head_norm not in ("group", "batch"):
             p.append(f"head_norm: {self.head_norm!r} unknown; choose group or batch")
+        if self.seed_chunk < 0:
+            p.append(f"seed_chunk: must be >= 0 (0: all seeds at once), got {self.seed_chunk}")
         if self.bc_threads < 0:
             p.append(f"bc_threads: must be >= 0 (0: one per core), got {self.bc_threads}")
         if self.activation not in ("tanh", "relu"):

@@ -38,6 +38,7 @@ class ProbeResult:
     seconds: dict[str, float]  # stage -> wall seconds
     features_computed: int = 0  # frames encoded this run (0 when everything came from the cache)
     out: str = ""
+    resumed: dict[str, Any] = field(default_factory=dict)  # {"units", "seconds"} kept from an earlier run
 
     def mean_se(self, encoder: str, task: str | None = None) -> tuple[float, float]:
         """Mean +- standard error over seeds of the success averaged over tasks (or one task) and cameras."""
@@ -64,7 +65,7 @@ class ProbeResult:
         """Read back a results.json written by `to_dict` (e.g. for a model card)."""
         return cls(config=doc["config"], encoders=doc["encoders"], rows=[RunRow(**r) for r in doc["runs"]],
                    expert=doc.get("expert_success", {}), seconds=doc.get("seconds", {}),
-                   features_computed=doc.get("features_computed", 0))
+                   features_computed=doc.get("features_computed", 0), resumed=doc.get("resumed", {}))
 
     @staticmethod
     def is_results_doc(doc: Any) -> bool:
@@ -76,24 +77,28 @@ class ProbeResult:
                    for e in self.encoder_names}
         return {"config": self.config, "encoders": self.encoders, "summary": summary, "expert_success": self.expert,
                 "seconds": self.seconds, "features_computed": self.features_computed,
-                "runs": [asdict(r) for r in self.rows]}
+                **({"resumed": self.resumed} if self.resumed else {}), "runs": [asdict(r) for r in self.rows]}
 
 
 def results_markdown(result: ProbeResult) -> str:
     """A markdown table (success %, mean +- s.e. over seeds) for a model card or a log."""
     tasks = result.tasks
     cfg = result.config
-    head = "| encoder | " + " | ".join(tasks) + " | **mean** |"
-    lines = [head, "|" + "---|" * (len(tasks) + 2)]
+    counts = {e: len({r.seed for r in result.rows if r.encoder == e}) for e in result.encoder_names}
+    varied = len(set(counts.values())) > 1  # some encoders ran other seeds (e.g. references at fewer)
+    head = "| encoder | " + " | ".join(tasks) + " | **mean** |" + (" seeds |" if varied else "")
+    lines = [head, "|" + "---|" * (len(tasks) + 2 + varied)]
     for e in result.encoder_names:
         cells = [_pct(*result.mean_se(e, t)) for t in tasks]
-        lines.append(f"| {e} | " + " | ".join(cells) + f" | **{_pct(*result.mean_se(e))}** |")
+        lines.append(f"| {e} | " + " | ".join(cells) + f" | **{_pct(*result.mean_se(e))}** |"
+                     + (f" {counts[e]} |" if varied else ""))
     from .envs.suites import SUITES
 
     suite = SUITES.get(cfg.get("suite", "franka-kitchen"))
     title = suite.title if suite else f"{cfg.get('suite')} probe"
     history = f", history {cfg['history']} frames" if cfg.get("history", 1) > 1 else ""
-    note = (f"{title}: success %, mean ± s.e. over {len(cfg['seeds'])} seed(s); {cfg['demos_per_task']} demos/task, "
+    over = "the seeds in the last column" if varied else f"{len(cfg['seeds'])} seed(s)"
+    note = (f"{title}: success %, mean ± s.e. over {over}; {cfg['demos_per_task']} demos/task, "
             f"cameras {', '.join(cfg['cameras'])}, {cfg['image_size']} px{history}, {cfg['epochs']} epochs, "
             + (f"one evaluation of the final policy x {cfg['eval_episodes']} episodes."
                if cfg["eval_every"] >= cfg["epochs"] else
