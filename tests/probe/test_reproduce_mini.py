@@ -15,7 +15,9 @@ from scr_ft.commands.reproduce import LABELS, GateFailed, MiniConfig, reproduce_
 def test_reproduce_mini_gates_then_probes_base_finetuned_and_control(tmp_path):
     out = tmp_path / "mini"
     toy = {"broad_images": 24, "image_size": 64, "base_steps": 2, "finetune_steps": 1, "batch_size": 4,
-           "validation_rows": 4, "train_tasks": ("light_on",), "train_demos_per_task": 1, "seeds": 2,
+           "validation_rows": 4, "train_tasks": ("light_on",), "train_demos_per_task": 1,
+           # seed chunks of one, stopped by the s.e. rule (3-step episodes never succeed: s.e. 0) at the second
+           "seeds": 3, "seed_chunk": 1, "target_se": 0.04, "reference_seeds": 1,
            "probe_overrides": {"demos_per_task": 2, "epochs": 2, "eval_every": 2, "eval_episodes": 1,
                                "parallel_envs": 1, "horizon": 3, "video_episodes": 0}}
     # 2 steps from random init learn nothing: the gate stops before any probing, and says by how much
@@ -28,9 +30,14 @@ def test_reproduce_mini_gates_then_probes_base_finetuned_and_control(tmp_path):
     assert list(doc["summary"]) == list(LABELS) and doc["gate"]["arms"] == gate["arms"]
     runs = json.loads((out / "probe" / "results.json").read_text())["runs"]
 
+    assert [q["seeds"] for q in doc["sequence"]] == [1, 2]  # the rule reads from the second chunk, then stops
+    assert doc["episodes"]["base"] == 2 and doc["episodes"]["random"] == 1 and not doc["resumed"]
+
     def per_seed(label):
+        seeds = (0, 1) if label in ("base", "fine-tuned", "control") else (0,)
+        assert sorted({r["seed"] for r in runs if r["encoder"] == label}) == list(seeds)
         return np.array([np.mean([r["best_success"] for r in runs if r["encoder"] == label and r["seed"] == s])
-                         for s in (0, 1)])
+                         for s in seeds])
 
     for label, v in doc["summary"].items():
         assert v["mean"] == pytest.approx(per_seed(label).mean())
@@ -40,6 +47,10 @@ def test_reproduce_mini_gates_then_probes_base_finetuned_and_control(tmp_path):
         assert got["paired"] and got["mean"] == pytest.approx(d.mean())
         assert got["se"] == pytest.approx(d.std(ddof=1) / 2 ** 0.5)
     assert json.loads((out / "results.json").read_text())["paired"] == doc["paired"]
+    # a rerun with --resume keeps every finished probe unit (3 arms x 2 chunks + 4 references)
+    again = reproduce_mini(out, MiniConfig(**toy, gate="report", resume=True), progress=False)
+    assert again["resumed"]["units"] == 10 and again["summary"] == doc["summary"]
+    assert "resumed: 10 probe units" in (out / "results.md").read_text()
     for name in ("results.png", "loss_base.png", "loss_fine-tuned.png", "loss_control.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
     assert "| fine-tuned-base |" in (out / "results.md").read_text()
