@@ -61,3 +61,21 @@ def test_an_encoder_may_run_other_seeds_than_the_config(light_demos, tmp_path):
     assert "seeds |" in table and "| blind |" in table and table.rstrip().endswith("1 |")
     with pytest.raises(ValueError, match="pixels"):
         run_probe(specs, _cfg(tmp_path, light_demos, seeds=(0,)), progress=False, seeds={"pixels": (0,)})
+
+
+@pytest.mark.slow
+def test_probe_command_resumes_with_the_flag(light_demos, tmp_path, capsys):
+    import argparse
+
+    from scr_ft.commands.probe import register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command"))
+    words = ["probe", "--encoder", "state", "--quick", "--out", str(tmp_path), "--demos-dir", str(light_demos),
+             "--seeds", "2", "--seed-chunk", "1", "epochs=2", "eval_every=2", "eval_episodes=1", "horizon=5",
+             "video_episodes=0"]
+    args = parser.parse_args(words)
+    assert args.func(args) == 0 and "resumed:" not in capsys.readouterr().out
+    args = parser.parse_args([*words, "--resume"])
+    assert args.func(args) == 0
+    assert "resumed: 2 finished unit(s) kept" in capsys.readouterr().out
