@@ -81,3 +81,9 @@ def test_fine_tuning_data_may_not_hold_the_probes_task_or_camera(tmp_path):
                                                    (0.0, 0.0, "no difference detected")])
 def test_the_pre_registered_rule_reads_two_paired_standard_errors(mean, se, reading):
     assert verdict({"mean": mean, "se": se}) == reading
+
+
+def test_seed_settings_are_checked_by_name(tmp_path):
+    with pytest.raises(ValueError, match="seed_chunk") as err:
+        reproduce_mini(tmp_path, MiniConfig(seed_chunk=0, target_se=-1.0), progress=False)
+    assert "target_se" in str(err.value) and not any(tmp_path.iterdir())
