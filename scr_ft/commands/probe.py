@@ -228,7 +228,7 @@ def register(subparsers) -> None:
                     "loss_<arm>.png, gate.json. Needs scr-ft[probe].")
     p.add_argument("out", help="output folder")
     p.add_argument("--mini", action="store_true", help="the CPU-sized reproduction (the only one so far)")
-    p.add_argument("--quick", action="store_true", help="minutes, not half an hour: too little power for the "
+    p.add_argument("--quick", action="store_true", help="minutes, not hours: too little power for the "
                                                         "paper's effect; the gate is reported, not enforced")
     MiniConfig.add_arguments(p)
     p.add_argument("--tasks", type=_csv, help="probe tasks, comma list (default: the small protocol's, knob_on)")

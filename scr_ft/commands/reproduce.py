@@ -105,7 +105,7 @@ class MiniConfig(TypedConfig):
 
     @classmethod
     def quick(cls, **overrides: Any) -> MiniConfig:
-        """Minutes instead of half an hour: too few steps and seeds to detect the paper's effect; the
+        """Minutes instead of hours: too few steps and seeds to detect the paper's effect; the
         gate is reported, not enforced. Its detection limit is printed with the results (2 x paired s.e.)."""
         base = {"broad_images": 192, "base_steps": 60, "finetune_steps": 20, "batch_size": 8,
                 "train_tasks": ("light_on",), "train_demos_per_task": 2, "seeds": 2, "seed_chunk": 2,
