@@ -203,7 +203,7 @@ def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: boo
     summ = {k: {"mean": probe_doc["summary"][k]["mean"], "se": probe_doc["summary"][k]["se"]} for k in LABELS}
     episodes = {k: len([r for r in probe_doc["runs"] if r["encoder"] == k]) * probe_cfg.eval_episodes for k in LABELS}
     doc = {"summary": summ, "paired": paired, "verdict": verdict(paired["fine-tuned-base"]), "gate": gate,
-           "sequence": sequence, "episodes": episodes, "resumed": _earlier_units(units, earlier, result),
+           "sequence": sequence, "episodes": episodes, "resumed": _earlier_units(earlier, result),
            "loss": {arm: r["loss"] for arm, r in runs.items()},
            "seconds": {k: round(v, 1) for k, v in seconds.items()}, "wall_seconds": round(seconds["total"], 1),
            "config": cfg.to_dict(), "probe_config": probe_doc["config"], "probe_seconds": probe_doc["seconds"],
@@ -219,12 +219,11 @@ def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: boo
     return doc
 
 
-def _earlier_units(units: Path, earlier: set[str], result) -> dict[str, Any]:
+def _earlier_units(earlier: set[str], result) -> dict[str, Any]:
     """The probe units an earlier run finished that this one kept, and what they cost then."""
-    kept = [name for name in result.resumed.get("kept", []) if name in earlier]
-    costs = [json.loads((units / name).read_text()).get("seconds") or {} for name in kept]
+    costs = [c for name, c in result.resumed.get("kept", {}).items() if name in earlier]
     spent = round(sum(sum(c.values()) for c in costs), 1) if all(costs) else None  # None: not recorded
-    return {"units": len(kept), "seconds": spent} if kept else {}
+    return {"units": len(costs), "seconds": spent} if costs else {}
 
 
 def _paired(results_json: Path) -> dict[str, dict[str, Any]]:

@@ -38,7 +38,7 @@ class ProbeResult:
     seconds: dict[str, float]  # stage -> wall seconds
     features_computed: int = 0  # frames encoded this run (0 when everything came from the cache)
     out: str = ""
-    resumed: dict[str, Any] = field(default_factory=dict)  # {"units", "seconds"} kept from an earlier run
+    resumed: dict[str, Any] = field(default_factory=dict)  # {"units", "kept": {unit file: seconds}} of an earlier run
 
     def mean_se(self, encoder: str, task: str | None = None) -> tuple[float, float]:
         """Mean +- standard error over seeds of the success averaged over tasks (or one task) and cameras."""

@@ -147,7 +147,7 @@ def _run(encoders, cfg: ProbeConfig, progress: bool, loaded, resume: bool, seeds
     cache = None if cfg.cache_dir == "-" else cfg.cache_dir
     eval_seeds = [EVAL_SEED_BASE + k for k in range(cfg.eval_episodes)]
     pools: dict[tuple, EnvPool] = {}  # per task: made once, shared by the encoders
-    resumed = {"units": 0, "seconds": {"train": 0.0, "eval": 0.0}, "kept": []}  # kept: unit file names
+    resumed = {"units": 0, "kept": {}}  # kept: unit file name -> the BC and evaluation seconds it recorded
     try:
         for spec in specs:
             seeds = tuple(seeds_by_label.get(spec.label, cfg.seeds))
@@ -188,9 +188,7 @@ def _run_encoder(cfg, spec, seeds, demos, loaded, pools, cache, eval_seeds, out,
                 continue
             done[chunk] = [RunRow(**r) for r in kept["rows"]]
             resumed["units"] += 1
-            resumed["kept"].append(path.name)
-            for k in ("train", "eval"):
-                resumed["seconds"][k] += kept["seconds"].get(k, 0.0)
+            resumed["kept"][path.name] = kept["seconds"]
             if progress:
                 print(f"  {spec.label} {task} seeds {list(chunk)}: kept from {path}", flush=True)
         if pending:
