@@ -3,7 +3,7 @@
 #   bash scripts/setup_lerobot_env.sh [--optional]
 # lerobot 0.4.x (format v3.0; the newest that installs on Python 3.11) pins torch<2.11, av<16,
 # diffusers<0.36 and huggingface-hub<0.36, so it cannot share .venv with the trainer. The LeRobot
-# source test (tests/test_lerobot_source.py) runs its lerobot half with this env's python.
+# source test (tests/sources/test_lerobot_source.py) runs its lerobot half with this env's python.
 # Cost, measured on a 2-core x86_64 machine installing from PyPI: 8.4 GB on disk (pip resolves the
 # CUDA build of torch 2.10 and its nvidia-* wheels; PyPI's torchvision 0.25-0.28 does not import
 # beside a CPU torch, so the env cannot be slimmed that way), about 12 GB at the peak of the install,
@@ -27,7 +27,7 @@ free_gb=$("$PYTHON" -c "import shutil; print(shutil.disk_usage('.').free // 2**3
 if [ "$free_gb" -lt "$need_gb" ]; then
   msg="setup_lerobot_env: ${free_gb} GB free here, the lerobot env needs about ${need_gb} GB while it installs"
   if [ "$optional" = 1 ]; then
-    echo "$msg: skipped; tests/test_lerobot_source.py's lerobot half will skip" >&2; exit 0
+    echo "$msg: skipped; tests/sources/test_lerobot_source.py's lerobot half will skip" >&2; exit 0
   fi
   echo "$msg (LEROBOT_MIN_FREE_GB overrides the check)" >&2; exit 1
 fi

@@ -1,4 +1,4 @@
-"""Run inside the lerobot environment (.venv-lerobot) by tests/test_lerobot_source.py.
+"""Run inside the lerobot environment (.venv-lerobot) by tests/sources/test_lerobot_source.py.
 
     python tests/lerobot_env/build_with_lerobot.py OUT [V21_ROOT]
 

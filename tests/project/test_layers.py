@@ -8,7 +8,7 @@ import pytest
 
 from tests.conftest import load_script
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 check_imports = load_script("scripts/check_imports.py")
 
 LAYERS = [("low", ["pkg", "pkg.base"]), ("mid", ["pkg.mid"]), ("top", ["pkg.*.cli"])]

@@ -17,7 +17,7 @@ from scr_ft.pipeline import BuildError, build_dataset
 from scr_ft.sample_data import EPIC_SAMPLE, epic_row, write_bridge_traj, write_epic_csv
 from tests.conftest import demo_recipe_dict, write_recipe
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _recipe(root: Path, tmp: Path, **top):

@@ -24,7 +24,7 @@ from scr_ft.pipeline import BuildError, build_dataset
 from scr_ft.sample_data import decode_index, write_video
 from tests.conftest import write_recipe
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 LEROBOT_PYTHON = Path(os.environ.get("SCR_FT_LEROBOT_PYTHON", REPO / ".venv-lerobot" / "bin" / "python"))
 W, H, FPS = 96, 72, 10
 MAIN, WRIST = "observation.images.image_0", "observation.images.wrist"

@@ -23,7 +23,7 @@ from scr_ft.sample_data import EPIC_SAMPLE, epic_row, write_bridge_traj, write_e
 from scr_ft.sources import SourceError
 from tests.conftest import cli, demo_recipe_dict, write_recipe
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TRAJS = ("toykitchen1", "2023-05-01_10-00-00", "raw", "traj_group0")
 
 
@@ -33,7 +33,7 @@ def _bridge_recipe(root: Path, tmp: Path, name: str = "r.yaml", **top) -> Path:
     return write_recipe(tmp / name, data)
 
 
-BRIDGE_ROWS = 12  # the sample's Bridge trajectories, as the demo manifest holds them (tests/test_sources.py)
+BRIDGE_ROWS = 12  # the sample's Bridge trajectories, as the demo manifest holds them (tests/sources/test_sources.py)
 
 
 def _dead_pid() -> int:

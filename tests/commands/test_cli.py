@@ -9,7 +9,7 @@ import pytest
 
 from tests.conftest import cli, demo_recipe_dict, write_recipe
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_demo_data_stage(tmp_path, capsys):

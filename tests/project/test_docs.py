@@ -9,7 +9,7 @@ import pytest
 
 from scr_ft.commands.main import build_parser
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 GLOBAL_FLAGS = {"--help", "--version", "--verbose"}
 COMMAND = re.compile(r"(?:^|[\s(\"'])(?:\.venv/bin/)?scr-ft\s+(?:--verbose\s+)?([a-z][a-z0-9-]*)")

@@ -8,7 +8,7 @@ from scr_ft.config.parse import apply_overrides
 from scr_ft.errors import RecipeError
 from tests.conftest import demo_recipe_dict, write_recipe
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_defaults_are_the_papers(sample_root, tmp_path):

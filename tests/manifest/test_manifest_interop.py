@@ -11,7 +11,7 @@ from scr_ft.manifest import Manifest
 from scr_ft.pipeline import build_dataset
 from tests.conftest import demo_recipe_dict, write_recipe
 
-V1_FIXTURE = Path(__file__).parent / "fixtures" / "manifest_v1"  # built by scr-ft 0.1.0 (format 1)
+V1_FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "manifest_v1"  # built by scr-ft 0.1.0 (format 1)
 COUNTS = {"epic_kitchens_100": 32, "ssv2": 16, "bridge_v2": 12}
 
 

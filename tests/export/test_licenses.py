@@ -15,7 +15,7 @@ from scr_ft.licenses import hub_id, is_non_commercial
 from scr_ft.manifest import Manifest
 from tests.conftest import cli, demo_recipe_dict, write_recipe
 
-FIXTURE_V1 = Path(__file__).parent / "fixtures" / "manifest_v1"
+FIXTURE_V1 = Path(__file__).resolve().parents[1] / "fixtures" / "manifest_v1"
 
 
 def _epic_bridge_recipe(root: Path, **bridge) -> dict:

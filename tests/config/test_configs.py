@@ -20,7 +20,7 @@ from scr_ft.probe.config import ProbeConfig
 from scr_ft.train.config import TrainConfig
 from tests.conftest import cli, demo_recipe_dict, write_recipe
 
-FIXTURES = Path(__file__).parent / "fixtures"
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
 
 # --- EncoderConfig ------------------------------------------------------------------------------
