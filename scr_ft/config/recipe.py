@@ -17,22 +17,38 @@ from ..media.image import DEFAULT_MAX_IMAGE_PIXELS
 from .parse import from_dict, read_config_data, with_overrides
 
 
+# kind -> its config type, in declaration order; filled by the `kind=` keyword of each config below
+SOURCE_CONFIGS: dict[str, type[SourceConfig]] = {}
+
+
 @dataclass(kw_only=True)
 class SourceConfig:
-    kind: str  # registry key: epic_kitchens_100 | ssv2 | bridge_v2 | lerobot | mcap | probe_demos
+    kind: str  # one of SOURCE_CONFIGS: epic_kitchens_100 | ssv2 | bridge_v2 | lerobot | mcap | probe_demos
     media: str  # root folder of the source's media (relative paths: to the recipe file)
     embodiment: str = ""  # caption prefix; default per kind ("Human hand" / "Robot hand")
     max_clips: int | None = None  # a seeded random subset of this many clips (None: all)
     frames_per_clip: int | None = None  # overrides the recipe's frames_per_clip for this source
     caption_template: str | None = None  # overrides the recipe's caption_template
     # provenance written on every row (manifest columns dataset, dataset_release, license); unset:
-    # the kind's published terms (scr_ft/licenses.py; LeRobot: the dataset's own metadata)
+    # the kind's published terms (its Source class, sources/; LeRobot: the dataset's own metadata)
     dataset: str | None = None  # e.g. EPIC-KITCHENS-100
     release: str | None = None  # the dataset's version or release, e.g. "v2.1" or a download date
     license: str | None = None  # SPDX id (CC-BY-NC-4.0) or LicenseRef-<name> for a dataset's own terms
 
     default_embodiment: ClassVar[str] = "Human hand"
     path_fields: ClassVar[tuple[str, ...]] = ("media",)
+    kind_name: ClassVar[str] = ""  # the recipe `kind` this config is read for (the class keyword `kind`)
+
+    def __init_subclass__(cls, kind: str | None = None, **kwargs: Any) -> None:
+        """`class XConfig(SourceConfig, kind="x")` declares the recipe kind "x" (SOURCE_CONFIGS); its
+        `Source` class names this config and the kind's published terms (sources/base.py)."""
+        super().__init_subclass__(**kwargs)
+        if kind is None:
+            return  # a shared base of several kinds
+        if kind in SOURCE_CONFIGS:
+            raise TypeError(f"source kind {kind!r} declared twice: {SOURCE_CONFIGS[kind].__name__} and {cls.__name__}")
+        cls.kind_name = kind
+        SOURCE_CONFIGS[kind] = cls
 
     def paths(self) -> list[tuple[str, str]]:
         """(field, path) pairs that must exist, for validation."""
@@ -48,7 +64,7 @@ class SourceConfig:
 
 
 @dataclass(kw_only=True)
-class EpicKitchensConfig(SourceConfig):
+class EpicKitchensConfig(SourceConfig, kind="epic_kitchens_100"):
     annotations: str | list[str]  # EPIC_100_train.csv (15 columns); a list concatenates files
     frames_from: Literal["auto", "video", "rgb_frames"] = "auto"  # auto: MP4 if present, else frames
     participants: list[str] | None = None  # keep only these participant ids (e.g. [P01, P02])
@@ -56,19 +72,19 @@ class EpicKitchensConfig(SourceConfig):
 
 
 @dataclass(kw_only=True)
-class SSv2Config(SourceConfig):
+class SSv2Config(SourceConfig, kind="ssv2"):
     annotations: str | list[str]  # labels/train.json: [{id, label, template, placeholders}]
     path_fields: ClassVar[tuple[str, ...]] = ("media", "annotations")
 
 
 @dataclass(kw_only=True)
-class BridgeConfig(SourceConfig):
+class BridgeConfig(SourceConfig, kind="bridge_v2"):
     camera: str = "images0"  # which view folder of each trajectory
     default_embodiment: ClassVar[str] = "Robot hand"
 
 
 @dataclass(kw_only=True)
-class LeRobotConfig(SourceConfig):
+class LeRobotConfig(SourceConfig, kind="lerobot"):
     # media: the dataset root, the folder holding meta/info.json (format v3.0 or v2.1)
     repo_id: str | None = None  # the name lerobot is given for the local root (default: the folder name)
     cameras: list[str] | None = None  # video feature keys, one clip per episode and camera (default: first observation.images.*)
@@ -81,7 +97,7 @@ class LeRobotConfig(SourceConfig):
 
 
 @dataclass(kw_only=True)
-class McapConfig(SourceConfig):
+class McapConfig(SourceConfig, kind="mcap"):
     # media: one .mcap file, or a folder searched recursively for *.mcap (sorted)
     image_topic: str | None = None  # e.g. /camera/color/image_raw/compressed (default: the file's only image topic)
     clips: Literal["file", "windows", "language_topic", "sidecar"] = "file"  # how a recording is cut into clips
@@ -113,21 +129,11 @@ class McapConfig(SourceConfig):
 
 
 @dataclass(kw_only=True)
-class ProbeDemosConfig(SourceConfig):
+class ProbeDemosConfig(SourceConfig, kind="probe_demos"):
     # media: a `scr-ft probe-demos` folder (demos.json + <task>/episode_*.parquet)
     cameras: list[str] | None = None  # one clip per episode and camera (default: the demos' first camera)
     tasks: list[str] | None = None  # keep only these probe tasks (default: every task in demos.json)
     default_embodiment: ClassVar[str] = "Robot hand"
-
-
-SOURCE_CONFIGS: dict[str, type[SourceConfig]] = {
-    "epic_kitchens_100": EpicKitchensConfig,
-    "ssv2": SSv2Config,
-    "bridge_v2": BridgeConfig,
-    "lerobot": LeRobotConfig,
-    "mcap": McapConfig,
-    "probe_demos": ProbeDemosConfig,
-}
 
 
 @dataclass(kw_only=True)

@@ -154,10 +154,7 @@ class ProbeConfig(TypedConfig):
             p.append(f"bc_threads: must be >= 0 (0: one per core), got {self.bc_threads}")
         if self.activation not in ("tanh", "relu"):
             p.append(f"activation: {self.activation!r} unknown; choose tanh or relu")
-        if self.scene_shift < 0:
-            p.append(f"scene_shift: must be >= 0 m, got {self.scene_shift}")
-        elif self.scene_shift and self.suite != "franka-kitchen":
-            p.append(f"scene_shift: moves the Franka kitchen; the {self.suite} suite has no such setting")
+        p += SUITES[self.suite].option_problems(scene_shift=self.scene_shift)
         if self.learning_rate <= 0:
             p.append(f"learning_rate: must be > 0, got {self.learning_rate}")
         if not self.seeds:

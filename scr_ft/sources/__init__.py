@@ -1,30 +1,17 @@
 """Dataset sources, by recipe `kind`.
 
-The kinds are listed once, in `config.recipe.SOURCE_CONFIGS` (kind -> its config type); each
-Source class here names its kind, and the two must agree.
+A kind is declared once: its config type names it (`class XConfig(SourceConfig, kind="x")`,
+config/recipe.py: what a recipe may say), and its `Source` class here names that config and the
+kind's published terms in its class line (`class XSource(Source, config=XConfig, dataset=..., license=...)`).
+Importing this package imports every source module, which registers each class.
 """
 
 from ..config.recipe import SOURCE_CONFIGS, SourceConfig
-from .base import Source, SourceError
-from .bridge import BridgeSource
-from .epic_kitchens import EpicKitchensSource
-from .lerobot import LeRobotSource
-from .mcap import McapSource
-from .probe_demos import ProbeDemosSource
-from .ssv2 import SSv2Source
+from . import bridge, epic_kitchens, lerobot, mcap, probe_demos, ssv2  # noqa: F401 - each registers its Source
+from .base import REGISTERED, Source, SourceError
 
-_CLASSES = (EpicKitchensSource, SSv2Source, BridgeSource, LeRobotSource, McapSource, ProbeDemosSource)
-
-
-def _registry() -> dict[str, type[Source]]:
-    """Kind -> Source class, in the order of the one list of kinds: config.recipe.SOURCE_CONFIGS."""
-    by_kind = {s.kind: s for s in _CLASSES}
-    if set(by_kind) != set(SOURCE_CONFIGS):  # internal invariant: a kind added on one side only
-        raise ImportError(f"source kinds {sorted(by_kind)} differ from the recipe's {sorted(SOURCE_CONFIGS)}")
-    return {kind: by_kind[kind] for kind in SOURCE_CONFIGS}
-
-
-SOURCES: dict[str, type[Source]] = _registry()
+# every declared kind has its reader (a config without a Source class fails here, at import)
+SOURCES: dict[str, type[Source]] = {kind: REGISTERED[kind] for kind in SOURCE_CONFIGS}
 
 
 def build_source(cfg: SourceConfig) -> Source:

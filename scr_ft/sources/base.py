@@ -11,7 +11,6 @@ from .. import remote
 from ..config.recipe import SourceConfig
 from ..errors import ClipError
 from ..io import resolve_inside
-from ..licenses import DEFAULT_TERMS
 from ..types import Clip, Frame
 
 # Given the clip's frame count, return the 0-based positions to read (see sampling.window).
@@ -115,11 +114,40 @@ def walk_inside(root: str) -> Iterator[tuple[str, list[str] | None, list[str]]]:
     yield from visit(root, (real_root,))
 
 
+# kind -> its Source class, filled by the class keywords of each Source subclass (see Source)
+REGISTERED: dict[str, type[Source]] = {}
+
+
 class Source:
-    kind: str = ""
+    """A recipe kind's reader. A subclass declares the kind in one line, with its config and the terms
+    its publisher states:
+
+        class EpicKitchensSource(Source, config=EpicKitchensConfig, dataset="EPIC-KITCHENS-100",
+                                 license="CC-BY-NC-4.0"):
+
+    `dataset`: the name rows carry when the recipe names none; `license`: an SPDX id or LicenseRef-<name>
+    (scr_ft/licenses.py), None where the data is the user's own (its terms are theirs to state)."""
+
+    kind: str = ""  # the config's recipe kind
+    config: type[SourceConfig] = SourceConfig
+    default_dataset: str = ""
+    default_license: str | None = None
     # When set (the recipe's image_size), a source may return frames already centre-cropped and
     # resized to this square, where doing it before colour conversion is cheaper (video frames).
     output_size: int | None = None
+
+    def __init_subclass__(cls, config: type[SourceConfig] | None = None, dataset: str = "",
+                          license: str | None = None, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if config is None:
+            return  # a shared base of several kinds
+        kind = config.kind_name
+        if not kind:
+            raise TypeError(f"{cls.__name__}: {config.__name__} declares no recipe kind (class ...(SourceConfig, kind=...))")
+        if kind in REGISTERED:
+            raise TypeError(f"source kind {kind!r} has two Source classes: {REGISTERED[kind].__name__} and {cls.__name__}")
+        cls.kind, cls.config, cls.default_dataset, cls.default_license = kind, config, dataset or kind, license
+        REGISTERED[kind] = cls
 
     def __init__(self, cfg: SourceConfig):
         self.cfg = cfg
@@ -134,10 +162,9 @@ class Source:
 
     def terms(self) -> dict[str, str | None]:
         """`dataset`, `dataset_release` and `license` of every row of this source: what the recipe
-        sets, else the kind's published terms (scr_ft/licenses.py). Called before the first clip."""
-        name, license = DEFAULT_TERMS.get(self.kind, (self.kind, None))
-        return {"dataset": self.cfg.dataset or name, "dataset_release": self.cfg.release,
-                "license": self.cfg.license or license}
+        sets, else the kind's published terms (its class keywords). Called before the first clip."""
+        return {"dataset": self.cfg.dataset or self.default_dataset, "dataset_release": self.cfg.release,
+                "license": self.cfg.license or self.default_license}
 
     def list_clips(self) -> Iterator[Clip]:
         """Every clip, in a deterministic order (same files -> same order)."""

@@ -13,6 +13,7 @@ import re
 from collections.abc import Iterator
 
 from .. import remote
+from ..config.recipe import BridgeConfig
 from ..errors import ClipError
 from ..media import read_image_file
 from ..types import Clip, Frame
@@ -23,8 +24,7 @@ _IMAGE = re.compile(r"im_(\d+)\.(?:jpg|jpeg|png)$", re.IGNORECASE)
 _CAMERA = re.compile(r"^images?_?\d+$")  # images0..images4 (raw release), image_3 (RLDS ports)
 
 
-class BridgeSource(Source):
-    kind = "bridge_v2"
+class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license="CC-BY-4.0"):
 
     def list_clips(self) -> Iterator[Clip]:
         root, camera = self.cfg.media, self.cfg.camera

@@ -21,6 +21,7 @@ from collections import Counter
 from collections.abc import Iterator
 
 from .. import remote
+from ..config.recipe import EpicKitchensConfig
 from ..errors import ClipError
 from ..media import VideoReader, decode_image, read_image_file, square_bgr, to_bgr
 from ..types import Clip, Frame
@@ -131,8 +132,8 @@ def _video_targets(clip: Clip, choose: ChoosePositions, fps: float) -> list[int]
     return [round((start + p - 1) / grid * fps) for p in choose(stop - start + 1)]
 
 
-class EpicKitchensSource(Source):
-    kind = "epic_kitchens_100"
+class EpicKitchensSource(Source, config=EpicKitchensConfig, dataset="EPIC-KITCHENS-100",
+                         license="CC-BY-NC-4.0"):
 
     def __init__(self, cfg):
         super().__init__(cfg)

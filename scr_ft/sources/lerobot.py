@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from .. import remote
+from ..config.recipe import LeRobotConfig
 from ..errors import ClipError
 from ..types import Clip, Frame
 from .base import ChoosePositions, Source, SourceError, inside, read_json
@@ -110,8 +111,7 @@ def _spdx_case(hub: str) -> str:
     return hub.upper() if hub.lower().startswith("cc") else hub
 
 
-class LeRobotSource(Source):
-    kind = "lerobot"
+class LeRobotSource(Source, config=LeRobotConfig, dataset="LeRobot"):
 
     def __init__(self, cfg):
         super().__init__(cfg)

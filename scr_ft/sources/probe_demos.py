@@ -14,6 +14,7 @@ from collections.abc import Iterator
 import pyarrow.parquet as pq
 
 from .. import remote
+from ..config.recipe import ProbeDemosConfig
 from ..demo_format import DEMO_FPS, EPISODE_PREFIX, EPISODE_SUFFIX, INSTRUCTIONS, SUMMARY_FILE, image_column
 from ..errors import ClipError
 from ..media.image import decode_image
@@ -21,8 +22,7 @@ from ..types import Clip, Frame
 from .base import ChoosePositions, Source, SourceError, inside, read_json
 
 
-class ProbeDemosSource(Source):
-    kind = "probe_demos"
+class ProbeDemosSource(Source, config=ProbeDemosConfig, dataset="scr-ft probe demos"):
 
     def _summary(self) -> dict:
         return read_json(remote.join(self.cfg.media, SUMMARY_FILE),

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 
+from ..config.recipe import SSv2Config
 from ..errors import ClipError
 from ..media import VideoReader, to_bgr
 from ..types import Clip, Frame
@@ -20,8 +21,8 @@ from .base import ChoosePositions, Source, SourceError, inside, read_json
 _TRUNCATION_SLACK = 2
 
 
-class SSv2Source(Source):
-    kind = "ssv2"
+class SSv2Source(Source, config=SSv2Config, dataset="Something-Something-v2",
+                 license="LicenseRef-Something-Something-v2"):
 
     def list_clips(self) -> Iterator[Clip]:
         files = self.cfg.annotations if isinstance(self.cfg.annotations, list) else [self.cfg.annotations]

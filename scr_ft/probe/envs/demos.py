@@ -94,8 +94,7 @@ class DemoConfig(TypedConfig):
             p.append("per_task: must be >= 1")
         if self.image_size < 16:
             p.append("image_size: must be >= 16")
-        if self.scene_shift < 0 or (self.scene_shift and self.suite != "franka-kitchen"):
-            p.append(f"scene_shift: {self.scene_shift} (a kitchen-only setting, >= 0 m)")
+        p += s.option_problems(scene_shift=self.scene_shift)
         return p
 
 
@@ -173,7 +172,7 @@ def _write_task(out: str, cfg: DemoConfig, task: str, prev: dict, progress: bool
     kept = len(have)
     tried = max(tried, len(have))  # a killed run wrote episodes but no summary
     next_seed = max([cfg.seed_base + tried, *[_seed_of(p) + 1 for p in have]])
-    options = {"scene_shift": cfg.scene_shift} if cfg.scene_shift else {}
+    options = suite.env_options(scene_shift=cfg.scene_shift)
     with suite.make_env(task, cfg.cameras, cfg.image_size, cfg.horizon, **options) as env:
         while kept < cfg.per_task and tried < cfg.max_tries * cfg.per_task:
             seed = next_seed

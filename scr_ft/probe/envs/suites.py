@@ -40,11 +40,29 @@ class Suite:
     protocol: dict[str, Any] = field(default_factory=dict)  # ProbeConfig fields of the full protocol
     quick: dict[str, Any] = field(default_factory=dict)  # ProbeConfig fields of --quick
     small: dict[str, Any] | None = None  # ProbeConfig fields of --protocol small; None: not defined
+    # its env's own settings (ProbeConfig / DemoConfig fields, >= 0, 0: off), name -> what it does
+    options: dict[str, str] = field(default_factory=dict)
 
     def make_env(self, task: str, cameras: tuple[str, ...] = (), image_size: int = 256, horizon: int | None = None,
                  **options: Any):
-        """`options`: suite-specific env settings (Franka-Kitchen: scene_shift)."""
+        """`options`: suite-specific env settings (`Suite.options`; Franka-Kitchen: scene_shift)."""
         return _load(self.env_factory)(task, cameras, image_size, horizon or self.demo_horizon, **options)
+
+    def env_options(self, **values: float) -> dict[str, float]:
+        """The settings of `values` that are on (non-zero), as `make_env` takes them."""
+        return {k: v for k, v in values.items() if v}
+
+    def option_problems(self, **values: float) -> list[str]:
+        """One message per bad suite setting: below 0, or on (non-zero) for a suite without it. The one
+        check of these settings, for every config that carries them."""
+        p = []
+        for name, value in values.items():
+            if value < 0:
+                p.append(f"{name}: must be >= 0, got {value}")
+            elif value and name not in self.options:
+                what = next((s.options[name] for s in SUITES.values() if name in s.options), "unknown setting")
+                p.append(f"{name}: {what}; the {self.name} suite has no such setting")
+        return p
 
     def run_expert(self, env, seed: int, **kwargs) -> dict:
         return _load(self.expert)(env, seed, **kwargs)
@@ -81,6 +99,7 @@ FRANKA_KITCHEN = Suite(
            "encoder_resolution": 64, "epochs": 100, "eval_every": 100, "eval_episodes": 20, "horizon": 120,
            "seeds": (0, 1, 2), "parallel_envs": 20, "learning_rate": 1e-3, "scene_shift": 0.1, "video_episodes": 1,
            "cpu_threads": 1, "out": "probes/franka-kitchen-small"},
+    options={"scene_shift": "moves the Franka kitchen (m, per episode, in x and y)"},
 )
 
 METAWORLD = Suite(

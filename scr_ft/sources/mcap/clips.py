@@ -7,6 +7,7 @@ import os
 from collections.abc import Iterator
 
 from ... import remote
+from ...config.recipe import McapConfig
 from ...errors import ClipError, ClipSkipped
 from ...types import Clip
 from ..base import inside
@@ -14,7 +15,7 @@ from .pixels import msg_field
 from .recording import Recording
 from .schemas import Decoders
 
-KIND = "mcap"
+KIND = McapConfig.kind_name  # the Clip.source of every clip
 
 
 def make_clip(rel: str, suffix: str, text: str, start: int | None, stop: int | None) -> Clip:

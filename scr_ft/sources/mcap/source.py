@@ -7,16 +7,16 @@ import os
 from collections.abc import Iterator
 
 from ... import remote
+from ...config.recipe import McapConfig
 from ...errors import ClipError, ClipSkipped
 from ...types import Clip, Frame
 from ..base import ChoosePositions, Source, inside, walk_inside
-from .clips import KIND, clips_of
+from .clips import clips_of
 from .decode import TopicIndex, decode_ranks, topic_index
 from .schemas import require_mcap
 
 
-class McapSource(Source):
-    kind = KIND
+class McapSource(Source, config=McapConfig, dataset="MCAP recordings"):
 
     def __init__(self, cfg):
         super().__init__(cfg)
