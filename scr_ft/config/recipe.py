@@ -16,7 +16,6 @@ from ..errors import RecipeError, quote_value
 from ..media.image import DEFAULT_MAX_IMAGE_PIXELS
 from .parse import from_dict, read_config_data, with_overrides
 
-
 # kind -> its config type, in declaration order; filled by the `kind=` keyword of each config below
 SOURCE_CONFIGS: dict[str, type[SourceConfig]] = {}
 
