@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -12,11 +13,48 @@ import yaml
 from scr_ft.sample_data import make_sample_data
 
 
+def pytest_configure(config):
+    """Under pytest-xdist (`make test`: two workers), each worker gets its share of the cores, for its
+    own torch ops and for the processes its tests start (OMP_NUM_THREADS): two workers on two cores
+    that each ran two threads would queue behind each other. A variable the caller set is kept."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
+    if workers > 1:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        threads = str(max(1, cores // workers))
+        os.environ.setdefault("OMP_NUM_THREADS", threads)
+        os.environ.setdefault("MKL_NUM_THREADS", threads)
+        if "torch" in sys.modules:  # already imported (a plugin): its pool is sized; resize it
+            sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+
+
+def built_once(tmp_path_factory, name: str, build) -> Path:
+    """The folder `build(folder)` writes, made once per test run and then read by every test that asks.
+
+    Under pytest-xdist each worker has its own session, so a session fixture would be built once per
+    worker; here the first worker to ask builds it in the folder the workers' temporary folders share,
+    under a file lock, and the others wait for it and read the same files. Tests treat it as read-only
+    (a test that changes data copies it first: `sample_copy`)."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        folder = tmp_path_factory.mktemp(name)
+        build(folder)
+        return folder
+    import fcntl
+
+    shared = tmp_path_factory.getbasetemp().parent  # pytest-of-<user>/pytest-N: one per run, all workers
+    folder, done = shared / f"shared-{name}", shared / f"shared-{name}.done"
+    with open(shared / f"shared-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, also if this worker dies
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)  # a worker that failed half-way left it
+            folder.mkdir()
+            build(folder)
+            done.touch()
+    return folder
+
+
 @pytest.fixture(scope="session")
 def sample_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("sample_data")
-    make_sample_data(root)
-    return root
+    return built_once(tmp_path_factory, "sample_data", make_sample_data)
 
 
 @pytest.fixture
@@ -100,9 +138,7 @@ def tiny_model(tmp_path_factory) -> Path:
     """The tiny random SD-like pipeline folder (SD-1.5's block structure), built once."""
     from scr_ft.models import build_tiny_pipeline
 
-    out = tmp_path_factory.mktemp("tiny") / "pipe"
-    build_tiny_pipeline(out, seed=0)
-    return out
+    return built_once(tmp_path_factory, "tiny", lambda root: build_tiny_pipeline(root / "pipe", seed=0)) / "pipe"
 
 
 @pytest.fixture(scope="session")
@@ -112,16 +148,17 @@ def trained_run(tmp_path_factory, tiny_model) -> Path:
     from scr_ft.train.launch import run_train
     from tests.synthetic import write_synthetic_manifest
 
-    root = tmp_path_factory.mktemp("run")
-    manifest = write_synthetic_manifest(root / "manifest", [8, 8])
-    cfg = TrainConfig(data=str(manifest), pretrained=str(tiny_model), output_dir=str(root / "run"), cpu=True,
-                      gpus=1, batch_size=4, resolution=64, num_workers=0, checkpoint_every=1, log_every=1,
-                      report_to="none", max_steps=2, ema=True, ema_decay=0.5, learning_rate=1e-3)
-    try:
-        assert run_train(cfg) == 0
-    finally:  # a session fixture: the test that asked for it must not inherit its state
-        reset_accelerate_state()
-    return root / "run"
+    def build(root: Path) -> None:
+        manifest = write_synthetic_manifest(root / "manifest", [8, 8])
+        cfg = TrainConfig(data=str(manifest), pretrained=str(tiny_model), output_dir=str(root / "run"), cpu=True,
+                          gpus=1, batch_size=4, resolution=64, num_workers=0, checkpoint_every=1, log_every=1,
+                          report_to="none", max_steps=2, ema=True, ema_decay=0.5, learning_rate=1e-3)
+        try:
+            assert run_train(cfg) == 0
+        finally:  # a session fixture: the test that asked for it must not inherit its state
+            reset_accelerate_state()
+
+    return built_once(tmp_path_factory, "run", build) / "run"
 
 
 @pytest.fixture(scope="session")
@@ -129,6 +166,5 @@ def exported(tmp_path_factory, trained_run) -> Path:
     """An export of the shared 2-step tiny run (trained at 64 px, no preset named)."""
     from scr_ft.export import export_checkpoint
 
-    out = tmp_path_factory.mktemp("exports") / "scr-ft-v1"
-    export_checkpoint(trained_run, out)
-    return out
+    return built_once(tmp_path_factory, "exports", lambda root: export_checkpoint(trained_run, root / "scr-ft-v1")) \
+        / "scr-ft-v1"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from scr_ft.probe.envs.kitchen import sim_available
+from tests.conftest import built_once
 
 _missing = sim_available()
 if _missing is not None:
@@ -28,9 +29,8 @@ def light_demos(tmp_path_factory):
     """4 light_on demos seen from the left camera at 128 px (the quick probe's demos)."""
     from scr_ft.probe.envs.demos import DemoConfig, write_demos
 
-    root = tmp_path_factory.mktemp("demos")
-    write_demos(root, DemoConfig(tasks=("light_on",), cameras=("left",), per_task=4, image_size=128), progress=False)
-    return root
+    cfg = DemoConfig(tasks=("light_on",), cameras=("left",), per_task=4, image_size=128)
+    return built_once(tmp_path_factory, "demos", lambda root: write_demos(root, cfg, progress=False))
 
 
 @pytest.fixture(scope="session")
@@ -41,7 +41,6 @@ def mw_demos(tmp_path_factory):
 
     if METAWORLD.sim_available() is not None:
         pytest.skip(f"needs metaworld (scripts/setup_probe.sh): {METAWORLD.sim_available()}")
-    root = tmp_path_factory.mktemp("mw_demos")
-    write_demos(root, DemoConfig(suite="metaworld", tasks=("button-press-topdown",), cameras=("top_cap2",),
-                                 per_task=4, image_size=128), progress=False)
-    return root
+    cfg = DemoConfig(suite="metaworld", tasks=("button-press-topdown",), cameras=("top_cap2",), per_task=4,
+                     image_size=128)
+    return built_once(tmp_path_factory, "mw_demos", lambda root: write_demos(root, cfg, progress=False))
