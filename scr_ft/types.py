@@ -5,6 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+# The paper's image side: stored frames (recipes), training, the encoder's input and the probe's
+# renders. One name, so a stage that follows the paper says so instead of typing the number.
+PAPER_IMAGE_SIZE = 256
+
 
 @dataclass(slots=True)
 class Clip:

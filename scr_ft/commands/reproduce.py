@@ -115,6 +115,50 @@ class MiniConfig(TypedConfig):
                                     "horizon": 60, "video_episodes": 0}}
         return cls(**{**base, **overrides})
 
+    # --- every stage's config, derived here from this one (nothing below re-types a setting) ----------
+    def probe_config(self, out: Path):
+        """The probe: `--protocol small` with this run's seeds, chunks and overrides; an encoder whose model
+        records no trained side (the random arm) is resized to the training side."""
+        from ..probe.config import ProbeConfig
+
+        return ProbeConfig.small(**{"out": str(out / "probe"), "seeds": tuple(range(self.seeds)),
+                                    "seed_chunk": self.seed_chunk, "encoder_resolution": self.image_size,
+                                    **self.probe_overrides})
+
+    def demo_config(self, probe):
+        """The fine-tuning demos: the probe's suite and moving kitchen, other tasks and cameras, their own
+        seeds, rendered at the side the robot manifest stores (not the probe's: no upsampling)."""
+        return probe.demo_config(tasks=tuple(self.train_tasks), cameras=tuple(self.train_cameras),
+                                 per_task=self.train_demos_per_task, image_size=self.image_size,
+                                 seed_base=TRAIN_DEMO_SEED_BASE)
+
+    def recipe(self, name: str):
+        """The recipe of manifest `name` (broad, broad_more: procedural images; robot: the fine-tuning
+        demos), media relative to OUT, at the training side."""
+        from ..config.recipe import BridgeConfig, DataRecipe, ProbeDemosConfig
+
+        if name == "robot":  # kitchen frames of other tasks and cameras
+            source = ProbeDemosConfig(kind="probe_demos", media=ROBOT_DEMOS, cameras=list(self.train_cameras),
+                                      embodiment="Robot hand")
+            return DataRecipe(name="mini_robot", sources=[source], seed=0, frames_per_clip=4,
+                              window="middle_third", image_size=self.image_size, clips_per_shard=64)
+        return DataRecipe(name=name, sources=[BridgeConfig(kind="bridge_v2", media=name)], seed=0,
+                          frames_per_clip=1, image_size=self.image_size, clips_per_shard=256,
+                          caption_template="{text}")
+
+    def train_config(self, out: Path, arm: str, pretrained: Path, data: str, steps: int, lr: float):
+        """One arm's training: its side is the manifest's (TrainConfig.resolution unset), the rest from here."""
+        from ..train.config import TrainConfig
+
+        return TrainConfig(data=str(out / "manifests" / data), output_dir=str(out / "runs" / arm),
+                           pretrained=str(pretrained), cpu=True, max_steps=steps, batch_size=self.batch_size,
+                           learning_rate=lr, checkpoint_every=steps, num_workers=0, report_to="none",
+                           cache_latents=True, shuffle_buffer=256, log_every=max(1, steps // 50),
+                           validation_rows=self.validation_rows, validation_every=max(1, steps // 5))
+
+
+ROBOT_DEMOS = "train_demos"  # OUT/<this>: the fine-tuning demos the robot recipe reads
+
 
 def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: bool = True) -> dict[str, Any]:
     """Run the five stages into `out`; returns the results.json document.
@@ -124,7 +168,7 @@ def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: boo
             GATE_RATIO x its content-free floor (OUT/gate.json holds the numbers).
     """
     from ..models import build_tiny_pipeline
-    from ..probe.config import ProbeConfig
+    from ..probe.envs.demos import write_demos
     from ..probe.features import EncoderSpec
     from ..probe.report import results_markdown
     from ..probe.run import UNITS_DIR, run_probe, seed_chunks
@@ -133,9 +177,7 @@ def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: boo
     cfg.validate()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    probe_cfg = ProbeConfig.small(**{"out": str(out / "probe"), "seeds": tuple(range(cfg.seeds)),
-                                     "seed_chunk": cfg.seed_chunk, "encoder_resolution": cfg.image_size,
-                                     **cfg.probe_overrides})
+    probe_cfg = cfg.probe_config(out)
     leaked = sorted(set(cfg.train_tasks) & set(probe_cfg.tasks)) + sorted(set(cfg.train_cameras) & set(probe_cfg.cameras))
     if leaked:
         raise ValueError(f"fine-tuning data would hold the probe's own tasks/cameras {leaked}: the paper uses none")
@@ -146,16 +188,14 @@ def reproduce_mini(out: str | Path, cfg: MiniConfig | None = None, progress: boo
         print(f"[{n}/5] {text}", flush=True)
         return time.perf_counter()
 
-    t0 = stage(1, f"data -> {out / 'broad'}, {out / 'train_demos'}")
+    t0 = stage(1, f"data -> {out / 'broad'}, {out / ROBOT_DEMOS}")
     write_broad_images(out / "broad", cfg.broad_images, cfg.image_size, start=0)
     write_broad_images(out / "broad_more", cfg.broad_images, cfg.image_size, start=CONTROL_IMAGE_OFFSET)
-    _write_robot_demos(out / "train_demos", cfg, probe_cfg, progress)
+    write_demos(out / ROBOT_DEMOS, cfg.demo_config(probe_cfg), progress=progress)
     seconds["data"] = time.perf_counter() - t0
 
     t0 = stage(2, "build-dataset: broad, broad_more, robot")
-    rows = {name: _build(out, name, recipe, cfg, progress) for name, recipe in (
-        ("broad", _broad_recipe("broad", cfg)), ("broad_more", _broad_recipe("broad_more", cfg)),
-        ("robot", _robot_recipe(cfg)))}
+    rows = {name: _build(out, name, cfg.recipe(name), cfg, progress) for name in ("broad", "broad_more", "robot")}
     seconds["datasets"] = time.perf_counter() - t0
 
     t0 = stage(3, f"train: base {cfg.base_steps} steps, fine-tuned and control {cfg.finetune_steps} steps each")
@@ -259,36 +299,20 @@ def write_broad_images(root: Path, count: int, side: int, start: int = 0) -> Pat
     return root
 
 
-def _write_robot_demos(root: Path, cfg: MiniConfig, probe_cfg, progress: bool) -> None:
-    from ..probe.envs.demos import DemoConfig, write_demos
+def _build(out: Path, name: str, recipe, cfg: MiniConfig, progress: bool) -> int | None:
+    """Build one manifest from its recipe object: checked by the rules every recipe file meets
+    (parse_recipe, paths relative to OUT), recorded in OUT/recipe_<name>.yaml, built into OUT/manifests/<name>."""
+    import yaml
 
-    write_demos(root, DemoConfig(tasks=tuple(cfg.train_tasks), cameras=tuple(cfg.train_cameras),
-                                 per_task=cfg.train_demos_per_task, image_size=probe_cfg.image_size,
-                                 scene_shift=probe_cfg.scene_shift, seed_base=TRAIN_DEMO_SEED_BASE),
-                progress=progress)
-
-
-def _broad_recipe(media: str, cfg: MiniConfig) -> str:
-    return "\n".join([f"# written by scr-ft reproduce --mini: procedural images ({media})", f"name: {media}",
-                      "seed: 0", "frames_per_clip: 1", f"image_size: {cfg.image_size}", "clips_per_shard: 256",
-                      'caption_template: "{text}"', "sources:", "  - kind: bridge_v2", f"    media: {media}"]) + "\n"
-
-
-def _robot_recipe(cfg: MiniConfig) -> str:
-    return "\n".join(["# written by scr-ft reproduce --mini: kitchen frames of other tasks and cameras",
-                      "name: mini_robot", "seed: 0", "frames_per_clip: 4", "window: middle_third",
-                      f"image_size: {cfg.image_size}", "clips_per_shard: 64", "sources:", "  - kind: probe_demos",
-                      "    media: train_demos", f"    cameras: [{', '.join(cfg.train_cameras)}]",
-                      "    embodiment: Robot hand"]) + "\n"
-
-
-def _build(out: Path, name: str, recipe: str, cfg: MiniConfig, progress: bool) -> int | None:
-    from ..config import load_recipe
+    from ..config.recipe import parse_recipe
     from ..pipeline.build import build_dataset, format_summary
 
     path = out / f"recipe_{name}.yaml"
-    write_bytes_atomic(path, recipe.encode())
-    summary = build_dataset(load_recipe(path), out / "manifests" / name, workers=cfg.workers, overwrite=True,
+    data = recipe.to_dict()
+    checked = parse_recipe(data, str(path), out)
+    write_bytes_atomic(path, (f"# written by scr-ft reproduce --mini: the {name} manifest's recipe\n"
+                              + yaml.safe_dump(data, sort_keys=False)).encode())
+    summary = build_dataset(checked, out / "manifests" / name, workers=cfg.workers, overwrite=True,
                             progress=progress)
     print(format_summary(summary))
     return summary.get("rows") if isinstance(summary, dict) else None
@@ -299,7 +323,6 @@ def _train(out: Path, arm: str, pretrained: Path, data: str, steps: int, lr: flo
     import torch
 
     from ..export.export import export_checkpoint
-    from ..train.config import TrainConfig
     from ..train.launch import run_train
 
     run = out / "runs" / arm
@@ -307,11 +330,7 @@ def _train(out: Path, arm: str, pretrained: Path, data: str, steps: int, lr: flo
     reuse = cfg.resume and (last / "unet").is_dir() and (out / "exports" / arm / "model_index.json").is_file()
     if not reuse:
         shutil.rmtree(run, ignore_errors=True)
-        tcfg = TrainConfig(data=str(out / "manifests" / data), output_dir=str(run), pretrained=str(pretrained),
-                           cpu=True, max_steps=steps, batch_size=cfg.batch_size, learning_rate=lr,
-                           resolution=cfg.image_size, checkpoint_every=steps, num_workers=0, report_to="none",
-                           cache_latents=True, shuffle_buffer=256, log_every=max(1, steps // 50),
-                           validation_rows=cfg.validation_rows, validation_every=max(1, steps // 5))
+        tcfg = cfg.train_config(out, arm, pretrained, data, steps, lr)
         threads = torch.get_num_threads()
         try:
             if run_train(tcfg) != 0:

@@ -33,17 +33,11 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    import json
-
+    """`--from-config` (the launcher's resolved JSON, for its ranks) as it is; else `--config`, then
+    overrides, then flags. Both read through `TrainConfig.load`."""
     if getattr(args, "from_config", None):
-        with open(args.from_config) as fh:
-            return TrainConfig.from_dict(json.load(fh), source=args.from_config)
-    from ..config.parse import load_config_file, with_overrides
-
-    path = getattr(args, "config", None)
-    source = path or "train config"
-    values = with_overrides(load_config_file(path) if path else {}, getattr(args, "overrides", None), source)
-    cfg = TrainConfig.from_dict(values, source=source)
+        return TrainConfig.load(args.from_config)
+    cfg = TrainConfig.load(getattr(args, "config", None), getattr(args, "overrides", None))
     return dataclasses.replace(cfg, **TrainConfig.given(args))
 
 

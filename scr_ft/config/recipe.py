@@ -14,6 +14,7 @@ from typing import Any, ClassVar, Literal
 from .. import remote
 from ..errors import RecipeError, quote_value
 from ..media.image import DEFAULT_MAX_IMAGE_PIXELS
+from ..types import PAPER_IMAGE_SIZE
 from .parse import from_dict, read_config_data, with_overrides
 
 # kind -> its config type, in declaration order; filled by the `kind=` keyword of each config below
@@ -196,7 +197,7 @@ class DataRecipe:
     frames_per_clip: int = 4  # paper: four random frames per clip ...
     window: Literal["middle_third", "whole"] = "middle_third"  # ... from the middle third
     short_clip: Literal["widen", "skip"] = "widen"  # window shorter than frames_per_clip (docs/datasets.md, Sampling rule)
-    image_size: int = 256  # stored JPEG side: short-side resize, then centre crop
+    image_size: int = PAPER_IMAGE_SIZE  # stored JPEG side: short-side resize, then centre crop
     jpeg_quality: int = 95
     caption_template: str = "{embodiment} {text}"  # fields: embodiment, text, source, clip_id
     clips_per_shard: int = 256  # ~1000 rows / ~20 MB per shard at the defaults

@@ -16,6 +16,7 @@ from ..config.parse import config_field as _f
 from ..config.parse import from_dict, load_config_file
 from ..config.typed import TypedConfig
 from ..errors import ConfigError
+from ..types import PAPER_IMAGE_SIZE
 
 CONFIG_FILE = "scr_encoder.json"
 CONFIG_VERSION = 1
@@ -33,7 +34,7 @@ class EncoderConfig(TypedConfig):
     timestep: int = _f(0, "diffusion timestep: latents are noised to t and the U-Net is told t (0: no noise)")
     spatial_size: int = _f(8, "every selected map is bilinearly resized to this side before concatenation")
     prompt: str = _f("", "text prompt for the U-Net's cross-attention ('' is the unconditional prompt)")
-    resolution: int = _f(256, "images are resized (shorter side) and centre-cropped to this side")
+    resolution: int = _f(PAPER_IMAGE_SIZE, "images are resized (shorter side) and centre-cropped to this side")
     latent: str = _f("mean", "VAE posterior: mean (deterministic) or sample (as the paper's training code)")
     noise: str = _f("fixed", "fixed: one seeded noise map shared by every image (features are a function "
                              "of the image alone); random: fresh noise on every call")

@@ -13,7 +13,8 @@ from ..config.parse import config_field as _f
 from ..config.parse import upgrade_renamed_keys
 from ..config.typed import TypedConfig
 from ..errors import ConfigError
-from .envs.suites import SUITES, get_suite
+from ..types import PAPER_IMAGE_SIZE
+from .envs.suites import DEFAULT_SUITE, SUITES, get_suite
 
 PROTOCOLS = ("full", "small", "quick")
 
@@ -29,12 +30,12 @@ class ProbeConfig(TypedConfig):
     # spellings as in every stage (config/parse.py): image_size, encoder_resolution, learning_rate
     renamed_keys: ClassVar[dict[str, str]] = {"lr": "learning_rate"}
 
-    suite: str = _f("franka-kitchen", f"benchmark suite ({', '.join(SUITES)})", choices=tuple(SUITES))
+    suite: str = _f(DEFAULT_SUITE, f"benchmark suite ({', '.join(SUITES)})", choices=tuple(SUITES))
     tasks: tuple[str, ...] = _f(("knob_on", "light_on", "slide_open", "hinge_open", "micro_open"),
                                 "probe tasks (envs/kitchen.py TASKS maps them onto the kitchen)")
     cameras: tuple[str, ...] = _f(("left", "right", "top"), "scr-ft cameras (envs/kitchen.py CAMERAS); a policy per camera")
     demos_per_task: int = _f(25, "successful scripted demos per task")
-    image_size: int = _f(256, "rendered side in pixels (the encoder then resizes to its own resolution)")
+    image_size: int = _f(PAPER_IMAGE_SIZE, "rendered side in pixels (the encoder then resizes to its own resolution)")
     epochs: int = _f(500, "BC epochs over the demo frames")
     batch_size: int = _f(128, "BC batch size")
     learning_rate: float = _f(1e-4, "BC Adam learning rate")
@@ -74,7 +75,7 @@ class ProbeConfig(TypedConfig):
     dtype: str = _f("", "encoder dtype fp32/fp16/bf16 (default: fp16 on CUDA, fp32 on CPU)")
 
     @classmethod
-    def for_suite(cls, suite: str = "franka-kitchen", quick: bool = False, protocol: str | None = None,
+    def for_suite(cls, suite: str = DEFAULT_SUITE, quick: bool = False, protocol: str | None = None,
                   source: str | None = None, **overrides: Any) -> ProbeConfig:
         """The suite's protocol, then `overrides`. `protocol`: `full` (the published one, default),
         `small` (the CPU protocol, where the suite has one) or `quick` (= `quick=True`). `source`
@@ -106,13 +107,13 @@ class ProbeConfig(TypedConfig):
     @classmethod
     def quick(cls, **overrides: Any) -> ProbeConfig:
         """Minutes on a CPU: 1 task, 1 camera, few demos, epochs and rollouts, 128 px."""
-        return cls.for_suite(overrides.pop("suite", "franka-kitchen"), quick=True, **overrides)
+        return cls.for_suite(overrides.pop("suite", DEFAULT_SUITE), quick=True, **overrides)
 
     @classmethod
     def small(cls, **overrides: Any) -> ProbeConfig:
         """The CPU protocol (chosen by measurement, see docs/probes.md, the settings tried):
         2 tasks, 1 camera, 20 demos, 64 px, 100 epochs, one evaluation of the final policy (10 episodes), 3 seeds."""
-        return cls.for_suite(overrides.pop("suite", "franka-kitchen"), protocol="small", **overrides)
+        return cls.for_suite(overrides.pop("suite", DEFAULT_SUITE), protocol="small", **overrides)
 
     @classmethod
     def protocol(cls, name: str, **overrides: Any) -> ProbeConfig:
@@ -121,7 +122,7 @@ class ProbeConfig(TypedConfig):
         Raises:
             ValueError: unknown protocol.
         """
-        return cls.for_suite(overrides.pop("suite", "franka-kitchen"), protocol=name, **overrides)
+        return cls.for_suite(overrides.pop("suite", DEFAULT_SUITE), protocol=name, **overrides)
 
     def problems(self) -> list[str]:
         if self.suite not in SUITES:
@@ -160,6 +161,16 @@ class ProbeConfig(TypedConfig):
         if not self.seeds:
             p.append("seeds: give at least one")
         return p
+
+    def demo_config(self, **overrides: Any):
+        """The demos this protocol reads (its suite, tasks, cameras, demo count, rendered side and scene
+        shift) as a `DemoConfig` for `write_demos`; `overrides` replace any of them. The one place the
+        probe's settings become the demo writer's."""
+        from .envs.demos import DemoConfig
+
+        return DemoConfig(**{"suite": self.suite, "tasks": tuple(self.tasks), "cameras": tuple(self.cameras),
+                             "per_task": self.demos_per_task, "image_size": self.image_size,
+                             "scene_shift": self.scene_shift, **overrides})
 
     def resolve(self) -> ProbeConfig:
         """A copy with the derived defaults filled in."""

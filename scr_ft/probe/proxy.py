@@ -12,11 +12,12 @@ from pathlib import Path
 import numpy as np
 
 from .config import ProbeConfig
+from .envs.suites import DEFAULT_SUITE
 from .features import EncoderSpec, FeatureEncoder, TaskFeatures, demo_features
 
 
 def ensure_proxy_demos(demos: str | Path, per_task: int = 5, image_size: int = 128,
-                       cameras: tuple[str, ...] | None = None, suite: str = "franka-kitchen") -> Path:
+                       cameras: tuple[str, ...] | None = None, suite: str = DEFAULT_SUITE) -> Path:
     """The small demo set `offline_action_error` reads, written once (needs the suite's simulator then).
     Cameras default to the suite's first default camera (kitchen: left)."""
     from .envs.demos import DemoConfig, read_summary, write_demos

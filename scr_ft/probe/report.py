@@ -92,9 +92,9 @@ def results_markdown(result: ProbeResult) -> str:
         cells = [_pct(*result.mean_se(e, t)) for t in tasks]
         lines.append(f"| {e} | " + " | ".join(cells) + f" | **{_pct(*result.mean_se(e))}** |"
                      + (f" {counts[e]} |" if varied else ""))
-    from .envs.suites import SUITES
+    from .envs.suites import DEFAULT_SUITE, SUITES
 
-    suite = SUITES.get(cfg.get("suite", "franka-kitchen"))
+    suite = SUITES.get(cfg.get("suite", DEFAULT_SUITE))
     title = suite.title if suite else f"{cfg.get('suite')} probe"
     history = f", history {cfg['history']} frames" if cfg.get("history", 1) > 1 else ""
     over = "the seeds in the last column" if varied else f"{len(cfg['seeds'])} seed(s)"

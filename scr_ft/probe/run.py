@@ -18,12 +18,12 @@ import json
 import logging
 import re
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 from ..io import write_json_atomic
 from .config import ProbeConfig
-from .envs.demos import EVAL_SEED_BASE, DemoConfig, DemoSet, read_summary, write_demos
+from .envs.demos import EVAL_SEED_BASE, DemoSet, read_summary, stored_mismatch, write_demos
 from .envs.pool import EnvPool
 from .features import MODEL_FREE, EncoderSpec, FeatureEncoder, demo_features
 from .report import ProbeResult, RunRow, write_mp4, write_outputs
@@ -38,20 +38,14 @@ _NOT_SHAPING = ("seeds", "seed_chunk", "out", "demos_dir", "cache_dir", "cpu_thr
 def ensure_demos(cfg: ProbeConfig, progress: bool = True) -> DemoSet:
     """The demos `cfg` needs, generating (or finishing) them when the folder falls short."""
     doc = read_summary(cfg.demos_dir, missing_ok=True)
-    if doc is not None and doc.get("suite", "franka-kitchen") != cfg.suite:
-        raise ValueError(f"{cfg.demos_dir}: holds {doc.get('suite', 'franka-kitchen')} demos, the probe runs "
-                         f"{cfg.suite}; point demos_dir elsewhere")
-    enough = doc is not None and all(doc["tasks"].get(t, {}).get("episodes", 0) >= cfg.demos_per_task for t in cfg.tasks)
-    same = doc is not None and doc["config"]["image_size"] == cfg.image_size \
-        and doc["config"].get("scene_shift", 0.0) == cfg.scene_shift
-    if enough and same and set(cfg.cameras) <= set(doc["config"]["cameras"]):
+    needed = cfg.demo_config()
+    why = stored_mismatch(doc, needed, more_cameras=True)  # demos with more cameras serve the probe too
+    if why:
+        raise ValueError(f"{cfg.demos_dir}: {why}; point demos_dir elsewhere")
+    if doc is not None and all(doc["tasks"].get(t, {}).get("episodes", 0) >= cfg.demos_per_task for t in cfg.tasks):
         return DemoSet(cfg.demos_dir)
-    cams = tuple(doc["config"]["cameras"]) if doc else cfg.cameras
-    if not set(cfg.cameras) <= set(cams):
-        raise ValueError(f"{cfg.demos_dir}: demos have cameras {list(cams)}, the probe needs {list(cfg.cameras)}; "
-                         f"point demos_dir elsewhere")
-    write_demos(cfg.demos_dir, DemoConfig(suite=cfg.suite, tasks=cfg.tasks, cameras=cams, per_task=cfg.demos_per_task,
-                                          image_size=cfg.image_size, scene_shift=cfg.scene_shift), progress=progress)
+    cams = tuple(doc["config"]["cameras"]) if doc else cfg.cameras  # finished with the cameras they have
+    write_demos(cfg.demos_dir, replace(needed, cameras=cams), progress=progress)
     return DemoSet(cfg.demos_dir)
 
 

@@ -104,13 +104,22 @@ class TrainConfig(TypedConfig):
         return [f.name for f in dataclasses.fields(cls)]
 
     @classmethod
-    def from_yaml(cls, path: str | Path, overrides: list[str] | None = None) -> TrainConfig:
-        """Read a YAML (or JSON) file of TrainConfig fields, then apply `key=value` overrides.
+    def load(cls, path: str | Path | None = None, overrides: list[str] | None = None) -> TrainConfig:
+        """The one way a TrainConfig is read: a YAML (or `.json`) file of its fields, through the
+        checks every config file gets (config/parse.py: size, UTF-8, safe YAML), then `key=value`
+        overrides. No file: the defaults and the overrides. `--config`, the resolved JSON that
+        `--gpus N` hands its ranks (`--from-config`) and `from_yaml` all come here.
 
         Raises:
             ConfigError: a missing or unparsable file, or bad keys, each named with the file.
         """
-        return cls.from_dict(with_overrides(load_config_file(path), overrides, str(path)), source=str(path))
+        source = str(path) if path else "train config"
+        return cls.from_dict(with_overrides(load_config_file(path) if path else {}, overrides, source), source=source)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, overrides: list[str] | None = None) -> TrainConfig:
+        """`load` of a file (the name older callers use)."""
+        return cls.load(path, overrides)
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2)

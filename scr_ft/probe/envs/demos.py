@@ -31,7 +31,8 @@ from ...config.parse import config_field as _f
 from ...config.typed import TypedConfig
 from ...demo_format import EPISODE_PATTERN, FORMAT_VERSION, SUMMARY_FILE, read_summary
 from ...io import write_json_atomic, write_parquet_atomic
-from .suites import SUITES
+from ...types import PAPER_IMAGE_SIZE
+from .suites import DEFAULT_SUITE, SUITES
 
 log = logging.getLogger(__name__)
 
@@ -58,13 +59,13 @@ def demo_schema(cameras: tuple[str, ...], proprio_dim: int = 24, action_dim: int
 class DemoConfig(TypedConfig):
     config_name: ClassVar[str] = "demo config"
 
-    suite: str = _f("franka-kitchen", f"benchmark suite ({', '.join(SUITES)})", choices=tuple(SUITES))
+    suite: str = _f(DEFAULT_SUITE, f"benchmark suite ({', '.join(SUITES)})", choices=tuple(SUITES))
     tasks: tuple[str, ...] = _f((), "comma list of tasks (default: every task of the suite)")
     cameras: tuple[str, ...] | None = _f(None, "comma list (default: the suite's default cameras, kitchen "
                                                "left,right,top, metaworld top_cap2; '' for none)")
     # the flag speaks ProbeConfig's word (demos_per_task); the field keeps the demos.json one
     per_task: int = _f(25, "successful demos kept per task, as in scr-ft probe", flag="--demos-per-task")
-    image_size: int = _f(256, "rendered side in pixels")
+    image_size: int = _f(PAPER_IMAGE_SIZE, "rendered side in pixels")
     max_tries: int = _f(3, "x demos per task: seeds tried before giving up on a task")
     horizon: int = _f(0, "expert step limit; 0: the suite's (200 kitchen, 500 Meta-World)")
     scene_shift: float = _f(0.0, "m: the kitchen moves by up to this in x and y per episode (kitchen.KitchenEnv)")
@@ -125,14 +126,9 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True, workers
     suite = get_suite(cfg.suite)
     out = Path(out)
     old = read_summary(out, missing_ok=True)
-    if old is not None and old.get("suite", "franka-kitchen") != cfg.suite:
-        raise ValueError(f"{out}: holds {old.get('suite', 'franka-kitchen')} demos; use another --out for {cfg.suite}")
-    if old is not None and (tuple(old["config"]["cameras"]) != tuple(cfg.cameras)
-                            or old["config"]["image_size"] != cfg.image_size
-                            or old["config"].get("scene_shift", 0.0) != cfg.scene_shift):
-        raise ValueError(f"{out}: holds demos with cameras {old['config']['cameras']} at "
-                         f"{old['config']['image_size']} px, scene shift {old['config'].get('scene_shift', 0.0)}; "
-                         f"use another --out for {list(cfg.cameras)} at {cfg.image_size} px, shift {cfg.scene_shift}")
+    why = stored_mismatch(old, cfg)
+    if why:
+        raise ValueError(f"{out}: {why}; use another --out")
     t_start = time.perf_counter()
     prev = {t: (old or {}).get("tasks", {}).get(t, {}) for t in cfg.tasks}
     workers = min(len(cfg.tasks), workers if workers >= 0 else cpu_cores())
@@ -152,6 +148,25 @@ def write_demos(out: str | Path, cfg: DemoConfig, progress: bool = True, workers
                "seconds": round((old or {}).get("seconds", 0.0) + time.perf_counter() - t_start, 2)}  # over resumed calls
     write_json_atomic(out / SUMMARY_FILE, summary)
     return summary
+
+
+def stored_mismatch(summary: dict | None, cfg: DemoConfig, more_cameras: bool = False) -> str | None:
+    """Why the demos a demos.json `summary` describes cannot be (added to) the demos of `cfg`: another
+    suite, other cameras, another rendered side or scene shift; None when they can, or when there is
+    no summary yet. `more_cameras`: stored demos with more cameras than `cfg` names serve it too (a
+    reader); the writer needs the same ones. The one check, for `write_demos` and the probe."""
+    if summary is None:
+        return None
+    suite = summary.get("suite", DEFAULT_SUITE)
+    if suite != cfg.suite:
+        return f"holds {suite} demos, not {cfg.suite}"
+    stored = summary["config"]
+    cameras, size, shift = tuple(stored["cameras"]), stored["image_size"], stored.get("scene_shift", 0.0)
+    same_cameras = set(cfg.cameras) <= set(cameras) if more_cameras else cameras == tuple(cfg.cameras)
+    if not same_cameras or size != cfg.image_size or shift != cfg.scene_shift:
+        return (f"holds demos with cameras {list(cameras)} at {size} px, scene shift {shift}; these need "
+                f"{list(cfg.cameras)} at {cfg.image_size} px, shift {cfg.scene_shift}")
+    return None
 
 
 def cpu_cores() -> int:
@@ -230,7 +245,7 @@ class DemoSet:
         self.summary = read_summary(self.root)
         self.cameras = tuple(self.summary["config"]["cameras"])
         self.image_size = int(self.summary["config"]["image_size"])
-        self.suite = self.summary.get("suite", "franka-kitchen")
+        self.suite = self.summary.get("suite", DEFAULT_SUITE)
 
     @property
     def tasks(self) -> tuple[str, ...]:

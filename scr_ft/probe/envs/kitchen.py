@@ -39,6 +39,7 @@ from typing import Any, Self
 import numpy as np
 
 from ...demo_format import INSTRUCTIONS  # noqa: F401 - each task's instruction, re-exported
+from ...types import PAPER_IMAGE_SIZE
 
 EXTRA_HINT = "pip install 'scr-ft[probe]' (gymnasium, gymnasium-robotics, mujoco<3.12) or bash scripts/setup_probe.sh"
 
@@ -179,7 +180,7 @@ class SimEnv:
 class KitchenEnv(SimEnv):
     """One task of Franka Kitchen, with randomised resets, proprio and scr-ft's cameras."""
 
-    def __init__(self, task: str, cameras: tuple[str, ...] = (), image_size: int = 256, horizon: int = 200,
+    def __init__(self, task: str, cameras: tuple[str, ...] = (), image_size: int = PAPER_IMAGE_SIZE, horizon: int = 200,
                  scene_shift: float = 0.0):
         self._check(task, cameras, TASKS, CAMERAS)
         gym, self._mj = require_sim()

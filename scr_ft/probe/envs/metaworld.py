@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from ...types import PAPER_IMAGE_SIZE
 from .kitchen import SimEnv, StepResult, offscreen_gl
 
 EXTRA_HINT = ("pip install 'scr-ft[probe]' or bash scripts/setup_probe.sh (metaworld 3.1.1 pins mujoco==3.3.0; "
@@ -107,7 +108,7 @@ def env_class(task: str) -> type:
 class MetaWorldEnv(SimEnv):
     """One Meta-World task with seeded randomised resets, 4-d proprio and the probe's cameras."""
 
-    def __init__(self, task: str, cameras: tuple[str, ...] = (), image_size: int = 256, horizon: int = 500):
+    def __init__(self, task: str, cameras: tuple[str, ...] = (), image_size: int = PAPER_IMAGE_SIZE, horizon: int = 500):
         self._check(task, cameras, TASKS, CAMERAS)
         self._mj = require_sim()
         self.task, self.cameras, self.image_size, self.horizon = task, tuple(cameras), image_size, horizon

@@ -20,6 +20,8 @@ from typing import Any, Self
 
 import numpy as np
 
+from ...types import PAPER_IMAGE_SIZE
+
 
 @dataclass
 class Obs:
@@ -109,7 +111,7 @@ class EnvPool:
     that has just ended. Use as a context manager or call `close()`.
     """
 
-    def __init__(self, suite: str, task: str, n_envs: int, image_size: int = 256, horizon: int | None = None,
+    def __init__(self, suite: str, task: str, n_envs: int, image_size: int = PAPER_IMAGE_SIZE, horizon: int | None = None,
                  workers: int = 0, options: dict[str, Any] | None = None):
         from .suites import get_suite
 

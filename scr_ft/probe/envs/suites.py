@@ -13,6 +13,7 @@ import importlib
 from dataclasses import dataclass, field
 from typing import Any
 
+from ...types import PAPER_IMAGE_SIZE
 from . import kitchen, metaworld
 
 
@@ -43,7 +44,7 @@ class Suite:
     # its env's own settings (ProbeConfig / DemoConfig fields, >= 0, 0: off), name -> what it does
     options: dict[str, str] = field(default_factory=dict)
 
-    def make_env(self, task: str, cameras: tuple[str, ...] = (), image_size: int = 256, horizon: int | None = None,
+    def make_env(self, task: str, cameras: tuple[str, ...] = (), image_size: int = PAPER_IMAGE_SIZE, horizon: int | None = None,
                  **options: Any):
         """`options`: suite-specific env settings (`Suite.options`; Franka-Kitchen: scene_shift)."""
         return _load(self.env_factory)(task, cameras, image_size, horizon or self.demo_horizon, **options)
@@ -112,7 +113,7 @@ METAWORLD = Suite(
     env_factory="scr_ft.probe.envs.metaworld:MetaWorldEnv", expert="scr_ft.probe.envs.metaworld:run_expert",
     sim="scr_ft.probe.envs.metaworld:require_sim",
     # the SCR authors' Metaworld_BC_config.yaml
-    protocol={"tasks": tuple(metaworld.TASKS), "cameras": ("top_cap2",), "demos_per_task": 25, "image_size": 256,
+    protocol={"tasks": tuple(metaworld.TASKS), "cameras": ("top_cap2",), "demos_per_task": 25, "image_size": PAPER_IMAGE_SIZE,
               "epochs": 100, "batch_size": 256, "learning_rate": 1e-3, "hidden": 256, "hidden_layers": 3, "activation": "relu",
               "history": 3, "eval_every": 10, "eval_episodes": 25, "horizon": 500,
               "seeds": (12345, 23451, 34512), "out": "probes/metaworld"},
@@ -122,6 +123,7 @@ METAWORLD = Suite(
 )
 
 SUITES: dict[str, Suite] = {s.name: s for s in (FRANKA_KITCHEN, METAWORLD)}
+DEFAULT_SUITE = FRANKA_KITCHEN.name  # the paper's benchmark; also what demos.json files without `suite` hold
 
 
 def get_suite(name: str) -> Suite:
