@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from ..errors import ConfigError
-from .parse import config_to_dict, load_config_file, parse_config, save_config
+from .parse import config_to_dict, load_config_file, parse_config, save_config, with_overrides
 
 # `from_dict`'s name for data that came from no file (a dict built in code, flags)
 _DEFAULT_SOURCE = "config"
@@ -56,13 +56,16 @@ class TypedConfig:
         return parse_config(cls, values, source or cls.config_name)
 
     @classmethod
-    def load(cls, path: str | Path) -> typing.Self:
-        """A YAML or JSON file of this config's fields.
+    def load(cls, path: str | Path | None = None, overrides: list[str] | None = None) -> typing.Self:
+        """A YAML or JSON file of this config's fields (read with every config file's checks: size,
+        UTF-8, safe YAML), then `key=value` overrides; no file: the defaults and the overrides. The one
+        loader of a config file (TrainConfig: `--config`, and `--from-config`, the JSON its ranks get).
 
         Raises:
             ConfigError: missing file, bad syntax, unknown or mistyped keys, each named with the file.
         """
-        return cls.from_dict(load_config_file(path), source=str(path))
+        source = str(path) if path else cls.config_name
+        return cls.from_dict(with_overrides(load_config_file(path) if path else {}, overrides, source), source=source)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON data (tuples as lists); `from_dict` reads it back."""

@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import ClassVar
 
 from ..config.parse import config_field as _f
-from ..config.parse import load_config_file, with_overrides
 from ..config.typed import TypedConfig
 from ..errors import ConfigError
 
@@ -104,21 +103,8 @@ class TrainConfig(TypedConfig):
         return [f.name for f in dataclasses.fields(cls)]
 
     @classmethod
-    def load(cls, path: str | Path | None = None, overrides: list[str] | None = None) -> TrainConfig:
-        """The one way a TrainConfig is read: a YAML (or `.json`) file of its fields, through the
-        checks every config file gets (config/parse.py: size, UTF-8, safe YAML), then `key=value`
-        overrides. No file: the defaults and the overrides. `--config`, the resolved JSON that
-        `--gpus N` hands its ranks (`--from-config`) and `from_yaml` all come here.
-
-        Raises:
-            ConfigError: a missing or unparsable file, or bad keys, each named with the file.
-        """
-        source = str(path) if path else "train config"
-        return cls.from_dict(with_overrides(load_config_file(path) if path else {}, overrides, source), source=source)
-
-    @classmethod
     def from_yaml(cls, path: str | Path, overrides: list[str] | None = None) -> TrainConfig:
-        """`load` of a file (the name older callers use)."""
+        """`TypedConfig.load`, the one loader (`--config` and `--from-config` read through it too)."""
         return cls.load(path, overrides)
 
     def to_json(self) -> str:

@@ -87,3 +87,18 @@ def test_seed_settings_are_checked_by_name(tmp_path):
     with pytest.raises(ValueError, match="seed_chunk") as err:
         reproduce_mini(tmp_path, MiniConfig(seed_chunk=0, target_se=-1.0), progress=False)
     assert "target_se" in str(err.value) and not any(tmp_path.iterdir())
+
+
+def test_every_stage_config_comes_from_the_one_mini_config(tmp_path):
+    """The recipes, the fine-tuning demos, training and the probe read their settings from MiniConfig:
+    the demos are rendered at the side the robot manifest stores (no upsampling), training takes the
+    manifest's side, and the demos move with the probe's kitchen."""
+    cfg = MiniConfig.quick(image_size=96)
+    probe = cfg.probe_config(tmp_path)
+    demos = cfg.demo_config(probe)
+    assert {cfg.recipe(name).image_size for name in ("broad", "broad_more", "robot")} == {96}
+    assert demos.image_size == 96 != probe.image_size and demos.scene_shift == probe.scene_shift > 0
+    assert demos.cameras == cfg.train_cameras and demos.per_task == cfg.train_demos_per_task
+    assert probe.encoder_resolution == 96
+    train = cfg.train_config(tmp_path, "base", tmp_path / "tiny_model", "broad", 5, 1e-3)
+    assert train.resolution is None and train.data == str(tmp_path / "manifests" / "broad")

@@ -125,3 +125,26 @@ def test_one_list_of_source_kinds():
     assert list(SOURCES) == list(SOURCE_CONFIGS) == ["epic_kitchens_100", "ssv2", "bridge_v2", "lerobot", "mcap",
                                                       "probe_demos"]
     assert all(cls.kind == kind for kind, cls in SOURCES.items())
+
+
+def test_a_kind_is_declared_once_with_its_config_source_and_terms():
+    from dataclasses import dataclass
+
+    from scr_ft.config.recipe import SOURCE_CONFIGS, SourceConfig
+    from scr_ft.sources import SOURCES
+    from scr_ft.sources.base import REGISTERED, Source
+
+    # the class line of each Source names its config (whose kind it takes) and the published terms
+    assert SOURCES["epic_kitchens_100"].config is SOURCE_CONFIGS["epic_kitchens_100"]
+    assert (SOURCES["epic_kitchens_100"].default_dataset, SOURCES["epic_kitchens_100"].default_license) == \
+        ("EPIC-KITCHENS-100", "CC-BY-NC-4.0")
+    assert SOURCES["mcap"].default_license is None  # the user's own recordings: their terms are theirs
+    # a second declaration of a kind, on either side, fails where it is written
+    with pytest.raises(TypeError, match="declared twice"):
+        @dataclass(kw_only=True)
+        class Again(SourceConfig, kind="ssv2"):
+            pass
+    with pytest.raises(TypeError, match="two Source classes"):
+        class AgainSource(Source, config=SOURCE_CONFIGS["ssv2"]):
+            pass
+    assert SOURCE_CONFIGS["ssv2"].__name__ == "SSv2Config" and REGISTERED["ssv2"] is SOURCES["ssv2"]

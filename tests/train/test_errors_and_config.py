@@ -150,3 +150,15 @@ def test_missing_tensorboard_is_named(monkeypatch):
     with pytest.raises(LaunchError, match=r"scr-ft\[train\].*--report-to none"):
         check_tracker(TrainConfig(report_to="tensorboard"))
     check_tracker(TrainConfig(report_to="none"))
+
+
+def test_the_ranks_config_is_read_through_the_same_checks_as_config(tmp_path):
+    """`--from-config` (the JSON `--gpus N` hands its ranks) goes through TrainConfig.load, as `--config` does."""
+    good = tmp_path / "train.json"
+    good.write_text(TrainConfig(data="m", output_dir="r", max_steps=7).to_json())
+    args = argparse.Namespace(from_config=str(good))
+    assert train_cli.config_from_args(args) == TrainConfig.load(good) and TrainConfig.load(good).max_steps == 7
+    bad = tmp_path / "bad.json"
+    bad.write_bytes(b'{"data": "\xff"}')
+    with pytest.raises(ConfigError, match="not UTF-8"):
+        train_cli.config_from_args(argparse.Namespace(from_config=str(bad)))
