@@ -198,7 +198,7 @@ def copy_run(base: Base, folder: Path) -> Path:
 
 def refresh_complete(ckpt: Path, rel: str) -> None:
     """Update COMPLETE.json for a replaced file, as a careful tamperer would."""
-    from scr_ft.io import sha256_file
+    from scr_ft.fs import sha256_file
 
     complete = ckpt / "COMPLETE.json"
     doc = json.loads(complete.read_text())
@@ -414,7 +414,7 @@ def _manifest_copy(base: Base, folder: Path, built_one: bool = False) -> Path:
 
 def _rewrite_summary(m: Path, shard: Path, rows: int | None = None) -> None:
     """manifest.json updated for a replaced first shard, as a careful tamperer would."""
-    from scr_ft.io import sha256_file
+    from scr_ft.fs import sha256_file
 
     summary = json.loads((m / "manifest.json").read_text())
     entry = summary["shards"][0]

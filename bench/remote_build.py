@@ -26,7 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from scr_ft import remote
+from scr_ft import fs
 from scr_ft.config.recipe import parse_recipe
 from scr_ft.pipeline.build import build_dataset
 from scr_ft.sample_data import make_sample_data
@@ -100,8 +100,8 @@ def main() -> None:
         os.environ["AWS_ENDPOINT_URL"] = endpoint
         upload(data, "bench", "data")
         for r in range(args.rounds):
-            os.environ[remote.CACHE_ENV] = str(work / f"cache{r}")
-            remote.forget_filesystems()
+            os.environ[fs.CACHE_ENV] = str(work / f"cache{r}")
+            fs.forget_filesystems()
             t_local, s_local = build(local_recipe, work / f"local{r}")
             t_s3, _ = build(s3_recipe, work / f"s3{r}")
             same = all((work / f"local{r}/shards" / p.name).read_bytes() == p.read_bytes()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .io import resolve_inside, sha256_file
+from .fs import PathEscape, inside, sha256_file
 
 CHECKSUM_FILE = "checksums.sha256"
 
@@ -38,8 +38,8 @@ def verify_checksums(folder: str | Path) -> list[str]:
     problems = []
     for rel, digest in expected.items():
         try:
-            path = resolve_inside(folder, rel)  # a listing is data: it never names a file outside the folder
-        except ValueError as e:
+            path = Path(inside(folder, rel, real=True))  # a listing is data: it never names a file outside the folder
+        except PathEscape as e:
             problems.append(f"{CHECKSUM_FILE}: {e}")
             continue
         if not path.is_file():

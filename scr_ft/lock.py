@@ -13,20 +13,19 @@ import errno
 import json
 import logging
 import os
-import re
 import shutil
 import signal
-import socket
 import sys
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
+from .fs import HOST, tmp_owner
+
 log = logging.getLogger(__name__)
 
 LOCK_FILE = ".scr-ft.lock"
-HOST = socket.gethostname()
 
 
 class LockHeld(RuntimeError):
@@ -136,18 +135,9 @@ class FolderLock:
         self.release()
 
 
-# Temporary names written by scr-ft: .NAME.tmp-<host>-<pid> / .NAME.tmp-<pid> (atomic writes),
-# .NAME.export-<pid>.tmp and .NAME.old-<pid> (export), .checkpoint-<step>.tmp (checkpoints).
-_LEFTOVER = re.compile(r"^\..+\.(?:tmp-(?:(?P<host>.+)-)?(?P<pid>\d+)|export-(?P<epid>\d+)\.tmp|old-(?P<opid>\d+))$")
-
-
 def leftover_owner(name: str) -> tuple[str | None, int] | None:
-    """(host or None, pid) of a temporary file name scr-ft writes, else None."""
-    m = _LEFTOVER.match(name)
-    if not m:
-        return None
-    pid = m.group("pid") or m.group("epid") or m.group("opid")
-    return m.group("host"), int(pid)
+    """(host or None, pid) of a temporary file name scr-ft writes (fs.tmp_name), else None."""
+    return tmp_owner(name)
 
 
 def remove_leftovers(folder: str | os.PathLike, all_dead: bool = False, prefix: str = "") -> list[Path]:

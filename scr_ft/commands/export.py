@@ -95,7 +95,7 @@ def probes_for_export(export_dir: str | Path, spec: str = "franka-kitchen", out:
     Raises:
         ValueError: a bad spec; ImportError: a suite's simulator is missing (checked before any run).
     """
-    from ..io import write_json_atomic
+    from ..fs import write_json_atomic
     from ..probe import ProbeConfig
     from ..probe.envs.suites import get_suite
 

@@ -36,7 +36,7 @@ from typing import Any, ClassVar
 from ..config.parse import config_field as _f
 from ..config.typed import TypedConfig
 from ..errors import EXIT_BAD_INPUT
-from ..io import write_bytes_atomic, write_json_atomic
+from ..fs import write_bytes_atomic, write_json_atomic
 from ..train.run_layout import LOSS_PNG, METRICS_FILE, checkpoint_dir
 
 TRAIN_DEMO_SEED_BASE = 500_000  # probe demos use 0.., evaluation 1_000_000..

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from .. import remote
+from .. import fs
 from ..errors import RecipeError, quote_value
 from ..media.image import DEFAULT_MAX_IMAGE_PIXELS
 from .parse import from_dict, read_config_data, with_overrides
@@ -276,7 +276,7 @@ def parse_recipe(data: Any, origin: str, base_dir: Path, check_paths: bool = Tru
         if check_paths:
             for name, p in cfg.paths():
                 try:
-                    found = not isinstance(p, str) or remote.exists(p)
+                    found = not isinstance(p, str) or fs.exists(p)
                 except Exception as e:  # noqa: BLE001 - a remote store's own errors (credentials, endpoint)
                     problems.append(f"{key}.{name}: cannot read {p}: {type(e).__name__}: {e}")
                     continue
@@ -319,9 +319,9 @@ def _resolve_path(value: str, key: str, base_dir: Path, problems: list[str]) -> 
     if not isinstance(value, str):
         return value
     expanded = _expand(value, key, problems)
-    if remote.is_remote(expanded):  # s3://, gs://, http(s)://: read where it is (scr_ft.remote)
+    if fs.is_remote(expanded):  # s3://, gs://, http(s)://: read where it is (scr_ft.remote)
         return expanded.rstrip("/")
-    expanded = remote.local_path(expanded)
+    expanded = fs.local_path(expanded)
     return str((base_dir / expanded).resolve()) if not os.path.isabs(expanded) else expanded
 
 

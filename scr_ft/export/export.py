@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
 import shutil
 from collections.abc import Callable
@@ -29,6 +28,7 @@ from typing import Any
 import torch
 
 from ..checksums import write_checksums
+from ..fs import tmp_name
 from ..train.run_layout import COMPLETE_FILE, LOSS_PNG, METRICS_FILE, RUN_FILE, STATE_FILE, unet_dir
 
 log = logging.getLogger(__name__)
@@ -319,7 +319,7 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
         raise ExportError(f"--probe-results {probe}: no such file")
     probe_doc = json.loads(probe.read_text()) if probe.is_file() else None
 
-    tmp = out.parent / f".{out.name}.export-{os.getpid()}.tmp"
+    tmp = out.parent / tmp_name(out.name, "export")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
@@ -353,7 +353,7 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
             raise ExportError(f"{e} (nothing was written to {out})") from e
         raise
     if out.exists():  # --overwrite: swap only now that the new export is complete and checked
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        old = out.parent / tmp_name(out.name, "old")
         out.rename(old)
         tmp.rename(out)
         shutil.rmtree(old)

@@ -11,7 +11,7 @@ from typing import Any
 import pyarrow as pa
 
 from ..errors import ManifestError
-from ..io import Folder, resolve_inside
+from ..fs import Folder, PathEscape, inside
 from ..licenses import UNSTATED
 from . import schema
 
@@ -21,7 +21,7 @@ class Manifest:
 
     def __init__(self, root: str | Path):
         self.folder = Folder(root)
-        self.root = Path(root) if self.folder.is_local else str(root)
+        self.root = Path(self.folder.root) if self.folder.is_local else str(root)
         where = self.folder.location
         if not self.folder.is_file(schema.SUMMARY_FILE):
             hint = " (the build has not finished: rerun it with --resume)" if self.folder.exists(schema.STATS_DIR) else ""
@@ -40,16 +40,16 @@ class Manifest:
             self._errors = [s["errors_file"] for s in self.summary["shards"]]
             self._rejected = [s["rejected_file"] for s in self.summary["shards"] if s.get("rejected_file")]
             for rel in self._shards + self._errors + self._rejected:
-                self.folder.path(rel)  # refuses absolute paths and `..`
+                self.folder.path(rel)  # refuses paths that lead out of the manifest
         except (KeyError, TypeError) as e:
             raise ManifestError(f"{where}/{schema.SUMMARY_FILE}: malformed shard list ({e})") from e
-        except ValueError as e:
+        except PathEscape as e:
             raise ManifestError(f"{where}/{schema.SUMMARY_FILE}: {e}") from e
         # Local manifests expose plain paths (what file-based readers such as the trainer open).
         try:
-            self.shard_paths = ([resolve_inside(self.root, rel) for rel in self._shards] if self.folder.is_local
+            self.shard_paths = ([Path(inside(self.root, rel, real=True)) for rel in self._shards] if self.folder.is_local
                                 else [self.folder.uri(rel) for rel in self._shards])
-        except ValueError as e:  # a shard that is a symlink out of the manifest resolves outside it
+        except PathEscape as e:  # a shard that is a symlink out of the manifest resolves outside it
             raise ManifestError(f"{where}: {e} (a shard must be a file inside the manifest, not a link out "
                                 "of it)") from e
 

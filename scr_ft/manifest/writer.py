@@ -14,7 +14,7 @@ import pyarrow as pa
 
 from .. import __version__
 from ..errors import ManifestError
-from ..io import Folder
+from ..fs import Folder
 from ..licenses import UNSTATED
 from . import schema
 

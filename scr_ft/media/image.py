@@ -8,7 +8,7 @@ from collections.abc import Iterator
 import cv2
 import numpy as np
 
-from .. import remote
+from .. import fs
 from ..errors import ClipError
 
 _EOI = b"\xff\xd9"
@@ -120,7 +120,7 @@ def decode_image(data: bytes, what: str) -> np.ndarray:
 
 def read_image_file(path: str) -> np.ndarray:
     try:
-        data = remote.read_bytes(path)
+        data = fs.read_bytes(path)
     except OSError as e:
         raise ClipError("missing_media", f"{path}: {e.strerror or e}") from e
     return decode_image(data, path)

@@ -28,7 +28,7 @@ import av
 import cv2
 import numpy as np
 
-from .. import remote
+from .. import fs
 from ..errors import ClipError
 from .image import check_pixels
 
@@ -87,9 +87,9 @@ def check_video_pixels(path: str) -> None:
 def open_container(path: str, count: bool = True):
     """PyAV's container for a local path, or for a remote file through a ranged file object
     (scr_ft.remote): only the parts the demuxer seeks to are fetched."""
-    if not remote.is_remote(path):
-        return av.open(remote.local_path(path))
-    return av.open(remote.open_input(path, count))
+    if not fs.is_remote(path):
+        return av.open(fs.local_path(path))
+    return av.open(fs.open_input(path, count))
 
 
 class VideoReader:
@@ -97,7 +97,7 @@ class VideoReader:
 
     def __init__(self, path: str, threads: int = 1):
         self.path = path
-        if not remote.is_file(path):
+        if not fs.is_file(path):
             raise ClipError("missing_media", f"{path}: no such file")
         try:
             self._container = open_container(path)

@@ -23,7 +23,7 @@ from tqdm import tqdm
 from ..config.recipe import DataRecipe, parse_recipe
 from ..errors import ManifestError
 from ..executors import Executor, LocalExecutor
-from ..io import Folder
+from ..fs import Folder
 from ..lock import LOCK_FILE, FolderLock, leftover_owner, remove_leftovers
 from ..manifest import schema
 from ..manifest.writer import BUILD_FILE, PENDING_FILE, PostPass, finalize, read_shard_stats

@@ -24,7 +24,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from ..io import Folder, parquet_bytes
+from ..fs import Folder, parquet_bytes
 from ..manifest import schema
 from ..manifest.writer import PENDING_FILE, pending_hashes
 

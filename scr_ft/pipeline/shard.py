@@ -10,11 +10,11 @@ from typing import Any
 
 from ..config.recipe import DataRecipe, SourceConfig, parse_recipe
 from ..errors import ClipError, ClipSkipped
+from ..fs import RemoteReadError
 from ..manifest.schema import LICENSE_COLUMNS, PROVENANCE_COLUMNS
 from ..manifest.writer import write_shard
 from ..media import encode_jpeg
 from ..media.image import max_image_pixels
-from ..remote import RemoteReadError
 from ..sampling import clip_rng, sample_positions
 from ..sources import Source, build_source
 from ..types import Clip

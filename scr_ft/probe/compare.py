@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
-from ..io import write_bytes_atomic, write_json_atomic
+from ..fs import write_bytes_atomic, write_json_atomic
 from .report import ProbeResult, RunRow, bar_chart
 
 # ProbeConfig fields that fix which episodes an evaluation runs (and from which demos)

@@ -194,7 +194,7 @@ def demo_features(encoder: FeatureEncoder, demos, task: str, camera: str, cache_
     import torch
     from safetensors.torch import load_file, save
 
-    from ..io import write_bytes_atomic, write_json_atomic
+    from ..fs import write_bytes_atomic, write_json_atomic
 
     eps = demos.episodes(task, cameras=(camera,) if encoder.is_image else (), limit=limit)
     proprio = np.concatenate([e.proprio for e in eps])

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ..io import write_bytes_atomic, write_json_atomic
+from ..fs import write_bytes_atomic, write_json_atomic
 
 
 @dataclass

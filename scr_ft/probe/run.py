@@ -21,7 +21,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from ..io import write_json_atomic
+from ..fs import write_json_atomic
 from .config import ProbeConfig
 from .envs.demos import EVAL_SEED_BASE, DemoConfig, DemoSet, read_summary, write_demos
 from .envs.pool import EnvPool

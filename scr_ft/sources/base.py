@@ -7,10 +7,9 @@ import os
 from collections.abc import Callable, Iterator
 from typing import Any
 
-from .. import remote
+from .. import fs
 from ..config.recipe import SourceConfig
 from ..errors import ClipError
-from ..io import resolve_inside
 from ..licenses import DEFAULT_TERMS
 from ..types import Clip, Frame
 
@@ -28,12 +27,12 @@ def read_json(path: str, when_missing: str) -> Any:
     """A source's JSON metadata file. Raises: SourceError naming the file (`when_missing` says what
     a missing one means)."""
     try:
-        return json.loads(remote.read_bytes(path).decode("utf-8"))
+        return json.loads(fs.read_bytes(path).decode("utf-8"))
     except FileNotFoundError as e:
         raise SourceError(f"{path}: missing; {when_missing}") from e
     except OSError as e:
         raise SourceError(f"{path}: {e.strerror}") from e
-    except remote.RemoteReadError as e:  # the store kept failing: the build cannot plan without it
+    except fs.RemoteReadError as e:  # the store kept failing: the build cannot plan without it
         raise SourceError(str(e)) from e
     except json.JSONDecodeError as e:
         raise SourceError(f"{path}: not valid JSON ({e})") from e
@@ -54,21 +53,17 @@ def inside(root: str, rel: str, where: str = "") -> str:
     prefix = f"{where}: " if where else ""
     if "\0" in rel:  # no file has such a name (and os calls raise ValueError on it)
         raise ClipError("malformed_row", f"{prefix}path {rel!r} holds a NUL byte")
-    if remote.is_remote(root):  # an object store has no links: `..` and absolute names are what can escape
-        target = remote.inside_remote(root, rel)
-        if target is None:
-            raise ClipError("path_escape", f"{prefix}{rel} leads outside the source root {root}")
-        return target
-    root = remote.local_path(root)
     try:
-        resolve_inside(root, rel)
-    except ValueError as e:
-        target = rel if os.path.isabs(rel) else os.path.realpath(os.path.join(root, rel))
+        return fs.inside(root, rel)
+    except fs.PathEscape as e:
+        if fs.is_remote(root):
+            raise ClipError("path_escape", f"{prefix}{rel} leads outside the source root {root}") from e
+        local = fs.local_path(root)
+        target = rel if os.path.isabs(rel) else os.path.realpath(os.path.join(local, rel))
         raise ClipError("path_escape", f"{prefix}{rel} leads to {target}, outside the source root "
-                                       f"{os.path.realpath(root)}") from e
+                                       f"{os.path.realpath(local)}") from e
     except (OSError, RuntimeError) as e:  # a symlink loop: nothing there can be read
-        raise ClipError("missing_media", f"{prefix}{os.path.join(root, rel)}: {e}") from e
-    return os.path.join(root, rel)
+        raise ClipError("missing_media", f"{prefix}{os.path.join(fs.local_path(root), rel)}: {e}") from e
 
 
 def _is_dir(entry: os.DirEntry) -> bool:
@@ -86,10 +81,10 @@ def walk_inside(root: str) -> Iterator[tuple[str, list[str] | None, list[str]]]:
     caller reports it, e.g. as a `path_escape` clip); a link back to a folder being walked (a
     loop) is not entered again. `dirnames` includes linked folders, `filenames` linked files.
     """
-    if remote.is_remote(root):  # no links there to follow or refuse
-        yield from remote.walk(root)
+    if fs.is_remote(root):  # no links there to follow or refuse
+        yield from fs.walk(root)
         return
-    root = remote.local_path(root)
+    root = fs.local_path(root)
     real_root = os.path.realpath(root)
 
     def visit(path: str, ancestors: tuple[str, ...]) -> Iterator[tuple[str, list[str] | None, list[str]]]:
@@ -105,11 +100,16 @@ def walk_inside(root: str) -> Iterator[tuple[str, list[str] | None, list[str]]]:
         yield path, dirnames, filenames
         for name in dirnames:
             sub = os.path.join(path, name)
-            # a plain folder's real path is its parent's plus its name: only links need resolving
-            real = os.path.realpath(sub) if name in links else os.path.join(ancestors[-1], name)
-            if real != real_root and not real.startswith(real_root.rstrip(os.sep) + os.sep):
-                yield sub, None, []
-            elif real not in ancestors:
+            # a plain folder inside the root stays inside: only links need the rule (fs.inside)
+            if name in links:
+                try:
+                    real = fs.inside(real_root, os.path.relpath(sub, root), real=True)
+                except (fs.PathEscape, OSError, RuntimeError):
+                    yield sub, None, []
+                    continue
+            else:
+                real = os.path.join(ancestors[-1], name)
+            if real not in ancestors:
                 yield from visit(sub, (*ancestors, real))
 
     yield from visit(root, (real_root,))

@@ -12,7 +12,7 @@ import os
 import re
 from collections.abc import Iterator
 
-from .. import remote
+from .. import fs
 from ..errors import ClipError
 from ..media import read_image_file
 from ..types import Clip, Frame
@@ -63,8 +63,8 @@ class BridgeSource(Source):
             clip.reject = ("failed", e.reason, e.detail)
             return clip
         text = ""
-        if remote.is_file(lang):  # its first line, as text mode reads it (any newline convention)
-            text = io.StringIO(remote.read_bytes(lang).decode("utf-8", errors="replace"), newline=None).readline().strip()
+        if fs.is_file(lang):  # its first line, as text mode reads it (any newline convention)
+            text = io.StringIO(fs.read_bytes(lang).decode("utf-8", errors="replace"), newline=None).readline().strip()
         clip.text = text
         if not text:
             clip.reject = ("skipped", "no_language", f"{rel}: no lang.txt or an empty first line")
@@ -73,7 +73,7 @@ class BridgeSource(Source):
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
         folder = inside(self.cfg.media, clip.media_path, clip.clip_id)  # the camera folder may be a symlink
         try:
-            names = remote.listdir(folder)
+            names = fs.listdir(folder)
         except OSError as e:
             raise ClipError("missing_media", f"{folder}: {e.strerror}") from e
         numbered = sorted((int(m.group(1)), name) for name in names if (m := _IMAGE.match(name)))

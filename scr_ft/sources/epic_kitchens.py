@@ -20,7 +20,7 @@ import tarfile
 from collections import Counter
 from collections.abc import Iterator
 
-from .. import remote
+from .. import fs
 from ..errors import ClipError
 from ..media import VideoReader, decode_image, read_image_file, square_bgr, to_bgr
 from ..types import Clip, Frame
@@ -41,10 +41,10 @@ def _csv_text(path: str) -> str:
         SourceError: not readable, or not UTF-8 (naming the line and byte offset of the first bad byte).
     """
     try:
-        raw = remote.read_bytes(path)
+        raw = fs.read_bytes(path)
     except OSError as e:
         raise SourceError(f"{path}: {e.strerror or e}") from e
-    except remote.RemoteReadError as e:  # the store kept failing: the build cannot plan without it
+    except fs.RemoteReadError as e:  # the store kept failing: the build cannot plan without it
         raise SourceError(str(e)) from e
     encoding = "utf-16" if raw[:2] in (codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE) else "utf-8-sig"
     try:
@@ -67,7 +67,7 @@ class _TarFrames:
         self.path = path
         try:
             # a file object: a remote tar is read by ranges (member headers, then the members asked for)
-            self.tar = tarfile.open(fileobj=remote.open_input(path))  # noqa: SIM115 - open across the video's clips
+            self.tar = tarfile.open(fileobj=fs.open_input(path))  # noqa: SIM115 - open across the video's clips
             self.members = {os.path.basename(m.name): m for m in self.tar.getmembers() if m.isfile()}
         except (tarfile.TarError, OSError, EOFError) as e:
             raise ClipError("unreadable_frames", f"{path}: {e}") from e
@@ -219,14 +219,14 @@ class EpicKitchensSource(Source):
         mp4, tar, folder = (inside(root, f"{pid}/{rel}", clip.meta["row"])
                             for rel in (f"videos/{vid}.MP4", f"rgb_frames/{vid}.tar", f"rgb_frames/{vid}"))
         video = next((p for p in (mp4, inside(root, f"{pid}/videos/{vid}.mp4", clip.meta["row"]))
-                      if remote.is_file(p)), None)
+                      if fs.is_file(p)), None)
         mode = self.cfg.frames_from
         if mode in ("auto", "video") and video:
             return "video", video
         if mode in ("auto", "rgb_frames"):
-            if remote.is_file(tar):
+            if fs.is_file(tar):
                 return "tar", tar
-            if remote.is_dir(folder):
+            if fs.is_dir(folder):
                 return "folder", folder
         looked = {"video": [f"{pid}/videos/{vid}.MP4"], "rgb_frames": [f"{pid}/rgb_frames/{vid}.tar", folder]}
         tried = looked.get(mode, looked["video"] + looked["rgb_frames"])

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .. import remote
+from .. import fs
 from ..errors import ClipError
 from ..types import Clip, Frame
 from .base import ChoosePositions, Source, SourceError, inside, read_json
@@ -62,7 +62,7 @@ def _read_json(path: str) -> Any:
 
 def _read_jsonl(path: str) -> list[dict]:
     try:
-        text = remote.read_bytes(path).decode("utf-8")
+        text = fs.read_bytes(path).decode("utf-8")
     except FileNotFoundError as e:
         raise SourceError(f"{path}: missing (a v2.1 dataset lists its episodes there)") from e
     rows = []
@@ -87,7 +87,7 @@ def _card_license(path: str) -> str | None:
     import yaml
 
     try:
-        text = remote.read_bytes(path).decode("utf-8")
+        text = fs.read_bytes(path).decode("utf-8")
     except (OSError, UnicodeDecodeError):
         return None
     if not text.startswith("---"):
@@ -120,7 +120,7 @@ class LeRobotSource(Source):
         version = str(self.info.get("codebase_version", ""))
         if version.startswith("v3."):
             self.format = "v3"
-            if remote.is_remote(self.root):
+            if fs.is_remote(self.root):
                 raise SourceError(f"{self.root}: a LeRobot {version} dataset is read through lerobot, which reads "
                                   "local roots only; copy it to a local folder (v2.1 roots are read remotely)")
             _require_lerobot(f"{self.root}: a LeRobot {version} dataset")
@@ -235,7 +235,7 @@ class LeRobotSource(Source):
         path = inside(self.root, clip.meta["data_path"], clip.clip_id)
         if self._rows_cache is None or self._rows_cache[0] != path:
             try:
-                table = pq.read_table(remote.open_input(path) if remote.is_remote(path) else path,
+                table = pq.read_table(fs.open_input(path) if fs.is_remote(path) else path,
                                       columns=["episode_index", "frame_index", "timestamp"])
             except FileNotFoundError as e:
                 raise ClipError("missing_media", f"{path}: no such file") from e
@@ -257,7 +257,7 @@ class LeRobotSource(Source):
         clip.meta["num_frames"] = len(frame_numbers)
         positions = choose(len(frame_numbers))
         video = inside(self.root, clip.media_path, clip.clip_id)
-        if not remote.is_file(video):
+        if not fs.is_file(video):
             raise ClipError("missing_media", f"{video}: no such file")
         offset = clip.meta["from_timestamp"]
         at = [offset + timestamps[p] for p in positions]
@@ -279,7 +279,7 @@ class LeRobotSource(Source):
             check_video_pixels(video)  # lerobot decodes whatever size the header declares
             try:
                 # lerobot opens a file name: a remote video is read from the local cache
-                frames = decode_video_frames(remote.local_copy(video), at, TOLERANCE_S, backend="pyav")
+                frames = decode_video_frames(fs.local_copy(video), at, TOLERANCE_S, backend="pyav")
             except AssertionError as e:  # lerobot's check that every timestamp found its frame
                 raise ClipError("frame_out_of_range", f"{video}: {str(e).splitlines()[0]}") from e
             except Exception as e:  # a damaged or truncated video

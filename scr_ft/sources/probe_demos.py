@@ -13,7 +13,7 @@ from collections.abc import Iterator
 
 import pyarrow.parquet as pq
 
-from .. import remote
+from .. import fs
 from ..demo_format import DEMO_FPS, EPISODE_PREFIX, EPISODE_SUFFIX, INSTRUCTIONS, SUMMARY_FILE, image_column
 from ..errors import ClipError
 from ..media.image import decode_image
@@ -25,7 +25,7 @@ class ProbeDemosSource(Source):
     kind = "probe_demos"
 
     def _summary(self) -> dict:
-        return read_json(remote.join(self.cfg.media, SUMMARY_FILE),
+        return read_json(fs.join(self.cfg.media, SUMMARY_FILE),
                          f"write demos with `scr-ft probe-demos --out {self.cfg.media}`")
 
     def list_clips(self) -> Iterator[Clip]:
@@ -39,9 +39,9 @@ class ProbeDemosSource(Source):
         for task in tasks:
             if task not in INSTRUCTIONS:
                 raise SourceError(f"{self.cfg.media}: task {task!r} has no instruction (known: {', '.join(INSTRUCTIONS)})")
-            folder = remote.join(self.cfg.media, task)
-            names = sorted(n for n in remote.listdir(folder) if n.startswith(EPISODE_PREFIX) and n.endswith(EPISODE_SUFFIX)) \
-                if remote.is_dir(folder) else []
+            folder = fs.join(self.cfg.media, task)
+            names = sorted(n for n in fs.listdir(folder) if n.startswith(EPISODE_PREFIX) and n.endswith(EPISODE_SUFFIX)) \
+                if fs.is_dir(folder) else []
             for name in names:
                 for cam in cameras:
                     rel = f"{task}/{name}"
@@ -52,7 +52,7 @@ class ProbeDemosSource(Source):
         path = inside(self.cfg.media, clip.media_path, clip.clip_id)  # a task folder or episode may be a symlink
         column = image_column(clip.meta["camera"])
         try:
-            table = pq.read_table(remote.open_input(path) if remote.is_remote(path) else path,
+            table = pq.read_table(fs.open_input(path) if fs.is_remote(path) else path,
                                   columns=["frame_index", column])
         except FileNotFoundError as e:
             raise ClipError("missing_media", f"{path}: no such file") from e

@@ -25,7 +25,7 @@ from typing import Any
 import torch
 
 from ..errors import ManifestError
-from ..io import write_json_atomic
+from ..fs import tmp_name, write_json_atomic
 from ..manifest import Manifest
 from .components import Frozen
 from .data import ShardLRU
@@ -149,7 +149,7 @@ def build_cache(
                                     "--cache-dir or delete it")
             continue
         tensors = encode_shard(manifest, i, frozen, resolution, batch, device)
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        tmp = path.with_name(tmp_name(path.name))
         save_file(tensors, str(tmp), metadata={"fingerprint": fingerprint, "rows": str(len(tensors["mean"]))})
         os.replace(tmp, path)
         written += 1

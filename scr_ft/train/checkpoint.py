@@ -39,7 +39,7 @@ from typing import Any, TypeVar
 
 import torch
 
-from ..io import resolve_inside, sha256_file, write_json_atomic
+from ..fs import PathEscape, inside, sha256_file, write_json_atomic
 from .errors import CheckpointError, ReplicaMismatch
 from .run_layout import (
     CKPT_PREFIX,
@@ -87,8 +87,8 @@ def checkpoint_problems(ckpt: str | Path, hashes: bool = False, only: tuple[str,
     problems = []
     for rel, entry in files.items():
         try:
-            p = resolve_inside(ckpt, rel)  # a listing is data: it never names a file outside the checkpoint
-        except ValueError as e:
+            p = Path(inside(ckpt, rel, real=True))  # a listing is data: it never names a file outside the checkpoint
+        except PathEscape as e:
             problems.append(f"{COMPLETE_FILE}: {e}")
             continue
         if not p.is_file():

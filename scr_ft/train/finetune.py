@@ -21,7 +21,7 @@ from typing import Any
 
 import torch
 
-from ..io import write_json_atomic
+from ..fs import write_json_atomic
 from .cache import LatentCacheRows, build_cache, default_cache_dir, finalize_cache, read_cache_info
 from .checkpoint import Checkpointer, resolve_resume
 from .components import frozen_fingerprint, load_frozen, load_noise_scheduler, load_unet

@@ -37,36 +37,39 @@ def local_manifest(data: str | Path) -> Path:
     import hashlib
     import json
 
-    from .. import remote
-    from ..io import sha256_file, write_bytes_atomic
+    from .. import fs
+    from ..fs import sha256_file, write_bytes_atomic
     from ..manifest import schema
 
-    if not remote.is_remote(data):
-        return Path(remote.local_path(str(data)))
+    if not fs.is_remote(data):
+        return Path(fs.local_path(str(data)))
     url = str(data).rstrip("/")
-    local = remote.cache_root() / "manifests" / hashlib.sha256(url.encode()).hexdigest()[:32]
+    local = fs.cache_root() / "manifests" / hashlib.sha256(url.encode()).hexdigest()[:32]
     try:
-        summary_bytes = remote.read_bytes(f"{url}/{schema.SUMMARY_FILE}")
+        summary_bytes = fs.read_bytes(f"{url}/{schema.SUMMARY_FILE}")
         summary = json.loads(summary_bytes)
         shards = summary["shards"]
     except FileNotFoundError as e:
         raise ManifestError(f"--data {url}: no {schema.SUMMARY_FILE} there (not a complete manifest)") from e
     except (ValueError, KeyError, TypeError) as e:
         raise ManifestError(f"--data {url}/{schema.SUMMARY_FILE}: not a manifest summary ({e})") from e
-    except remote.RemoteReadError as e:
+    except fs.RemoteReadError as e:
         raise ManifestError(f"--data {url}: {e}") from e
     fetched = 0
     for entry in shards:
         rel = str(entry.get("file", ""))
-        target = remote.inside_remote(url, rel)
-        if target is None or not rel:
+        try:
+            target = fs.inside(url, rel) if rel else None
+        except fs.PathEscape:
+            target = None
+        if target is None:
             raise ManifestError(f"--data {url}/{schema.SUMMARY_FILE}: shard path {rel!r} leaves the manifest")
         dest = local / rel
         if dest.is_file() and sha256_file(dest) == entry.get("sha256"):
             continue
         try:
-            digest = remote.download(target, dest)
-        except (OSError, remote.RemoteReadError) as e:
+            digest = fs.download(target, dest)
+        except (OSError, fs.RemoteReadError) as e:
             raise ManifestError(f"--data {url}: cannot fetch {rel} ({e})") from e
         if digest != entry.get("sha256"):
             dest.unlink(missing_ok=True)

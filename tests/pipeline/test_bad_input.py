@@ -283,7 +283,7 @@ def _bridge_manifest(root: Path, tmp: Path) -> Path:
 def test_a_truncated_shard_with_a_matching_sha256_is_refused_by_train(sample_root, tmp_path, capsys):
     import json
 
-    from scr_ft.io import sha256_file
+    from scr_ft.fs import sha256_file
 
     m = _bridge_manifest(sample_root, tmp_path)
     summary = json.loads((m / "manifest.json").read_text())

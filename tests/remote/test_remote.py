@@ -14,7 +14,7 @@ import pytest
 pytest.importorskip("s3fs")
 pytest.importorskip("moto")
 
-from scr_ft import remote
+from scr_ft import fs
 from scr_ft.errors import ClipError, ManifestError
 from scr_ft.sources.base import SourceError, inside, read_json
 from tests.conftest import cli, demo_recipe_dict, write_recipe
@@ -30,11 +30,11 @@ def s3(tmp_path_factory, sample_root):
         mp.setenv("AWS_SECRET_ACCESS_KEY", "testing")
         mp.setenv("AWS_DEFAULT_REGION", "us-east-1")
         mp.setenv("AWS_ENDPOINT_URL", endpoint)
-        mp.setenv(remote.CACHE_ENV, str(tmp_path_factory.mktemp("cache")))
-        remote.forget_filesystems()
+        mp.setenv(fs.CACHE_ENV, str(tmp_path_factory.mktemp("cache")))
+        fs.forget_filesystems()
         upload(sample_root, "lab", "sample")
         yield endpoint
-    remote.forget_filesystems()
+    fs.forget_filesystems()
 
 
 def _remote_recipe(root: Path, url: str) -> dict:
@@ -75,31 +75,31 @@ def test_dropped_connections_are_retried_then_recorded(s3, sample_root, monkeypa
     proxy = DroppingProxy((host, int(port)), after=4096)
     try:
         monkeypatch.setenv("AWS_ENDPOINT_URL", proxy.url)
-        monkeypatch.setenv(remote.CACHE_ENV, str(tmp_path / "cache"))
-        remote.forget_filesystems()
+        monkeypatch.setenv(fs.CACHE_ENV, str(tmp_path / "cache"))
+        fs.forget_filesystems()
         video = "s3://lab/sample/EPIC-KITCHENS/P01/videos/P01_01.MP4"
         expected = (sample_root / "EPIC-KITCHENS/P01/videos/P01_01.MP4").read_bytes()
         proxy.drops = 2  # two responses cut mid-body: the ranged reads ask again
-        with remote.open_input(video) as f:
+        with fs.open_input(video) as f:
             assert f.read() == expected
         assert proxy.dropped == 2
         proxy.drops = 10**6  # every response cut: an error naming the file, never a short read
-        monkeypatch.setenv(remote.RETRIES_ENV, "2")
-        with pytest.raises(remote.RemoteReadError, match=r"P01_01\.MP4: bytes 0-"):
-            remote.RangeFile(video, len(expected)).readall()
+        monkeypatch.setenv(fs.RETRIES_ENV, "2")
+        with pytest.raises(fs.RemoteReadError, match=r"P01_01\.MP4: bytes 0-"):
+            fs.RangeFile(video, len(expected)).readall()
         # a file the build plans from (annotations, metadata): a clean exit 2 naming it
         with pytest.raises(SourceError, match=r"P01_01\.MP4: .*after 2 tries"):
             read_json(video, "")
     finally:
         proxy.close()
-        remote.forget_filesystems()
+        fs.forget_filesystems()
 
 
 def test_a_read_that_keeps_failing_becomes_an_errors_row(s3, sample_root, tmp_path, monkeypatch):
     from scr_ft.sources.bridge import BridgeSource
 
     def broken(self, clip, choose):
-        raise remote.RemoteReadError(f"s3://lab/sample/bridge/raw/{clip.media_path}/im_0.jpg: bytes 0-10: "
+        raise fs.RemoteReadError(f"s3://lab/sample/bridge/raw/{clip.media_path}/im_0.jpg: bytes 0-10: "
                                      "ConnectionResetError (after 4 tries)")
 
     monkeypatch.setattr(BridgeSource, "read_frames", broken)
@@ -124,10 +124,10 @@ def test_path_escape_is_refused_for_remote_roots():
 
 
 def test_media_read_twice_is_cached_and_the_cache_is_bounded(s3, sample_root, tmp_path):
-    cache = remote.MediaCache(tmp_path / "c", max_bytes=0)
+    cache = fs.MediaCache(tmp_path / "c", max_bytes=0)
     url = "s3://lab/sample/EPIC-KITCHENS/P01/videos/P01_01.MP4"
     with cache.open(url) as f:  # first read: ranges, nothing stored
-        assert isinstance(f.raw, remote.RangeFile) and f.read(16)
+        assert isinstance(f.raw, fs.RangeFile) and f.read(16)
     assert not (tmp_path / "c" / "media").exists()
     cache.max_bytes = 10**9
     with cache.open(url) as f:  # second read: the whole file, kept locally
@@ -140,7 +140,7 @@ def test_media_read_twice_is_cached_and_the_cache_is_bounded(s3, sample_root, tm
     cache.open(other, count=True).close()
     cache.open(other).close()
     names = [p.name for p in (tmp_path / "c" / "media").iterdir()]
-    assert names == [cache.key(other, remote._info(other))]
+    assert names == [cache.key(other, fs.info(other))]
 
 
 @pytest.mark.slow  # three tiny trainings: ~25 s on an idle 2-core machine
@@ -172,7 +172,7 @@ def test_train_from_s3_gives_the_same_weights_and_resumes(s3, tmp_path, tiny_mod
     assert resumed.keys() == local.keys()
     assert all((resumed[k] == local[k]).all() for k in local)
     # a shard changed in the bucket after it was cached: refused by its sha256, not trained on
-    cache = next((Path(os.environ[remote.CACHE_ENV]) / "manifests").iterdir())
+    cache = next((Path(os.environ[fs.CACHE_ENV]) / "manifests").iterdir())
     shutil.copy(cache / "shards" / "shard-00001.parquet", tmp_path / "x.parquet")
     (tmp_path / "x.parquet").write_bytes(b"PAR1" + (tmp_path / "x.parquet").read_bytes()[4:-8] + b"\0" * 4 + b"PAR1")
     import boto3

@@ -30,7 +30,7 @@ from ... import __version__
 from ...config.parse import config_field as _f
 from ...config.typed import TypedConfig
 from ...demo_format import EPISODE_PATTERN, FORMAT_VERSION, SUMMARY_FILE, read_summary
-from ...io import write_json_atomic, write_parquet_atomic
+from ...fs import write_json_atomic, write_parquet_atomic
 from .suites import SUITES
 
 log = logging.getLogger(__name__)

@@ -6,7 +6,7 @@ import json
 import os
 from collections.abc import Iterator
 
-from ... import remote
+from ... import fs
 from ...errors import ClipError, ClipSkipped
 from ...types import Clip
 from ..base import inside
@@ -103,7 +103,7 @@ def sidecar_clips(cfg, path: str, rel: str, root: str) -> Iterator[Clip]:
     side_rel = os.path.join(os.path.dirname(rel), cfg.sidecar.format(stem=stem))
     side = inside(root, side_rel, rel)  # the sidecar may be a symlink
     try:
-        entries = json.loads(remote.read_bytes(side).decode("utf-8"))
+        entries = json.loads(fs.read_bytes(side).decode("utf-8"))
     except FileNotFoundError as e:
         raise ClipError("missing_annotations", f"{rel}: no sidecar {os.path.basename(side)}") from e
     except (OSError, json.JSONDecodeError) as e:

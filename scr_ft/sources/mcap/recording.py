@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Any
 
-from ... import remote
+from ... import fs
 from ...errors import ClipError
 from .schemas import IMAGE_SCHEMAS, schema_key
 
@@ -22,7 +22,7 @@ class Recording:
         self.summary = None
         try:
             # remote: a ranged file object, so the seeking reader fetches the summary and the chunks it needs
-            self._file = remote.open_input(path)
+            self._file = fs.open_input(path)
         except OSError as e:
             raise ClipError("missing_media", f"{path}: {e.strerror}") from e
         try:

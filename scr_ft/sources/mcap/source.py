@@ -6,7 +6,7 @@ import bisect
 import os
 from collections.abc import Iterator
 
-from ... import remote
+from ... import fs
 from ...errors import ClipError, ClipSkipped
 from ...types import Clip, Frame
 from ..base import ChoosePositions, Source, inside, walk_inside
@@ -29,26 +29,26 @@ class McapSource(Source):
         """(path, inside) of every recording, in order; `inside` False for a linked folder that
         leads out of the root (not entered)."""
         root = self.cfg.media
-        if remote.is_file(root):
+        if fs.is_file(root):
             return [(root, True)]
         found = []
         for dirpath, dirnames, filenames in walk_inside(root):
             if dirnames is None:
                 found.append((dirpath, False))
                 continue
-            found.extend((remote.join(dirpath, f), True) for f in filenames if f.endswith(".mcap"))
+            found.extend((fs.join(dirpath, f), True) for f in filenames if f.endswith(".mcap"))
         return found
 
     def _rel(self, path: str) -> str:
         root = self.cfg.media
-        return os.path.basename(path) if remote.is_file(root) else os.path.relpath(path, root)
+        return os.path.basename(path) if fs.is_file(root) else os.path.relpath(path, root)
 
     def _root(self) -> str:
         root = self.cfg.media
-        return os.path.dirname(root) if remote.is_file(root) else root
+        return os.path.dirname(root) if fs.is_file(root) else root
 
     def _path(self, rel: str, where: str) -> str:
-        if remote.is_file(self.cfg.media):  # the recipe names the recording itself
+        if fs.is_file(self.cfg.media):  # the recipe names the recording itself
             return self.cfg.media
         return inside(self.cfg.media, rel, where)  # a listed recording may be a symlink
 
@@ -75,7 +75,7 @@ class McapSource(Source):
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
         path = self._path(clip.media_path, clip.clip_id)
-        if not remote.is_file(path):
+        if not fs.is_file(path):
             raise ClipError("missing_media", f"{path}: no such file")
         index = self._topic_index(path)
         times = index.times

@@ -1,0 +1,659 @@
+"""The one filesystem layer: every stage reads and writes through it, wherever the data lives.
+
+A location is a local path, `file://...`, or a URL fsspec knows (`s3://`, `gs://`, `http(s)://`,
+`memory://`...; `pip install 'scr-ft[remote]'` brings s3fs, gcsfs and aiohttp). What it owns:
+
+- **one client per protocol** (`filesystem`): fsspec reads credentials and endpoints from each
+  backend's standard environment and config files (`AWS_ACCESS_KEY_ID`, `AWS_ENDPOINT_URL`,
+  `AWS_PROFILE`, ~/.aws/, `GOOGLE_APPLICATION_CREDENTIALS`...), never from a recipe;
+  `forget_filesystems()` drops it so the next call sees a changed environment. Local paths
+  (and `file://`) use plain `open`/`os` calls.
+- **the one "stays inside its root" rule** (`inside`): a path read from data never leads out of
+  the folder it was read from.
+- **the one temporary-name scheme** (`tmp_name`, read back by `tmp_owner`): `.NAME.ROLE-HOST-PID`,
+  so `lock.remove_leftovers` can tell a dead writer's file from a live one's.
+- **atomic writes** (`write_bytes_atomic` and its JSON / Parquet forms): local files go to a
+  temporary sibling, are fsynced and renamed; on an object store one PUT is the commit (a reader
+  sees the old object or the new one, never half). A folder counts as complete only once the file
+  written last exists (a manifest's manifest.json, a checkpoint's COMPLETE.json): data first, that
+  file last.
+- **retried, ranged reads** (`RangeFile`): each buffer fill is one ranged GET, retried on a
+  dropped connection; a short answer is an error, never a silently short file. PyAV and the MCAP
+  reader fetch only the parts they seek to.
+- **the media cache** (`MediaCache`): a file opened a second time (an EPIC video shared by many
+  narrations, a frame tar, a re-read after a filter rejected frames) is downloaded once into a
+  local, size-bounded read-through cache kept between runs.
+- **concurrent fetches** (`read_many`): the small files one clip needs (a Bridge trajectory's
+  JPEGs) are fetched together, a bounded number at a time, instead of one round trip each.
+- **sealed folders** (`seal`, `sealed_problems`): a listing of every file with its size and
+  sha256, written last, and the check of a folder against it (checkpoints, exports).
+
+`Folder` is a rooted view of one location (datatrove's DataFolder is the model): the manifest
+writer and reader, the build and the dedup pass address files relative to it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import os
+import posixpath
+import re
+import socket
+import time
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+HOST = socket.gethostname()  # in temporary names: whose file it is
+CACHE_ENV = "SCR_FT_CACHE_DIR"  # default ~/.cache/scr-ft
+CACHE_SIZE_ENV = "SCR_FT_CACHE_GB"  # default 50 (GB of media kept; least recently used removed first)
+RETRIES_ENV = "SCR_FT_REMOTE_RETRIES"  # tries per remote read (default 4)
+FETCHES_ENV = "SCR_FT_REMOTE_FETCHES"  # remote files fetched at once by read_many (default 8)
+DEFAULT_CACHE_GB = 50.0
+DEFAULT_FETCHES = 8
+RANGE_BYTES = 4 << 20  # one ranged GET per 4 MiB buffer fill
+
+
+class RemoteReadError(Exception):
+    """A remote read failed after its retries, or came back shorter than the file says it is.
+
+    Not an OSError on purpose: the readers' handlers for damaged files (which map OSError to
+    `missing_media`, `unreadable_video`...) let it through, so the clip is recorded as
+    `remote_read`, a failure `--resume` retries, not as bad data."""
+
+
+class PathEscape(ValueError):
+    """A path read from data leads outside the folder it belongs to."""
+
+
+# --- locations ---------------------------------------------------------------------------------
+
+def is_remote(path: str | os.PathLike) -> bool:
+    """True for URLs other than file:// (those are read as local paths)."""
+    text = str(path)
+    return "://" in text and not text.startswith("file://")
+
+
+def local_path(path: str | os.PathLike) -> str:
+    """`file:///x` -> `/x`; anything else unchanged."""
+    return str(path).removeprefix("file://")
+
+
+def join(root: str, rel: str) -> str:
+    return f"{root.rstrip('/')}/{rel}" if is_remote(root) else os.path.join(local_path(root), rel)
+
+
+def cache_root() -> Path:
+    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "scr-ft")
+
+
+def inside(root: str | os.PathLike, rel: str, real: bool = False) -> str:
+    """`root/rel` for a path taken from data (an annotation, a listing, manifest.json), refusing one
+    that leads outside `root`: the one rule every reader and writer applies.
+
+    Refused (PathEscape): an absolute `rel`, a URL, a NUL byte; remote roots: `..` that climbs out
+    (lexically: an object store has no links; backslashes refused too), and the result is
+    normalised (`a/../b` -> `b`); local roots: a target whose real path (`..` and every symlink
+    resolved) is outside the real root (a root reached through a link is fine; links that stay
+    inside are followed). `real`: return that resolved path instead of the plain join.
+    Raises OSError / RuntimeError on a symlink loop (nothing there can be read).
+    """
+    root = str(root)
+    if "\0" in rel:
+        raise PathEscape(f"path {rel!r} holds a NUL byte")
+    if "://" in rel or rel.startswith("/") or os.path.isabs(rel):
+        raise PathEscape(f"path {rel!r} must be relative to {root}")
+    if is_remote(root):
+        norm = posixpath.normpath(rel) if rel else "."
+        if "\\" in rel or norm == ".." or norm.startswith("../"):
+            raise PathEscape(f"path {rel!r} escapes its root {root}")
+        return root.rstrip("/") if norm == "." else join(root, norm)
+    base = local_path(root)
+    real_root = Path(base).resolve()
+    target = (real_root / rel).resolve()  # RuntimeError / OSError on a symlink loop
+    if target != real_root and real_root not in target.parents:
+        raise PathEscape(f"path {rel!r} escapes its root {real_root}")
+    return str(target) if real else os.path.join(base, rel)
+
+
+# --- temporary names ---------------------------------------------------------------------------
+
+_TMP = re.compile(r"^\..+\.(?P<role>tmp|export|old)-(?:(?P<host>.+)-)?(?P<pid>\d+)(?:\.tmp)?$")
+
+
+def tmp_name(name: str, role: str = "tmp") -> str:
+    """The temporary sibling name of `name` while this process writes it: `.NAME.ROLE-HOST-PID`.
+    `role`: "tmp" (a file being written), "export" / "old" (an export folder being written / set
+    aside). Host and pid say whose it is (see `tmp_owner`, lock.remove_leftovers)."""
+    return f".{name}.{role}-{HOST}-{os.getpid()}"
+
+
+def tmp_owner(name: str) -> tuple[str | None, int] | None:
+    """(host, pid) of a name `tmp_name` made, else None. Names of older versions (no host:
+    `.NAME.tmp-PID`, `.NAME.export-PID.tmp`) give host None (this host)."""
+    m = _TMP.match(name)
+    return (m.group("host"), int(m.group("pid"))) if m else None
+
+
+# --- the client --------------------------------------------------------------------------------
+
+@lru_cache(maxsize=16)
+def _client(protocol: str):
+    try:
+        import fsspec
+    except ImportError as e:  # fsspec comes with the remote extra (and with datasets)
+        raise ImportError(f"{protocol}:// paths need fsspec and its backend: pip install 'scr-ft[remote]'") from e
+    # one instance per protocol; fsspec reads the standard environment for credentials
+    return fsspec.filesystem(protocol)
+
+
+def filesystem(url: str):
+    """(fsspec filesystem, path inside it) of a remote URL; the one place a client is made."""
+    protocol = url.split("://", 1)[0]
+    fs = _client(protocol)
+    return fs, (url if protocol in ("http", "https") else fs._strip_protocol(url))
+
+
+def forget_filesystems() -> None:
+    """Drop the filesystem instances made so far, so the next call sees a changed environment
+    (another AWS_ENDPOINT_URL or credentials)."""
+    _client.cache_clear()
+    with contextlib.suppress(ImportError):
+        import fsspec
+
+        for cls in fsspec.registry.values():  # the implementations imported so far
+            cls.clear_instance_cache()
+
+
+def _retry(call: Callable[[], Any], url: str, where: str = "", tries: int | None = None):
+    """`call()`, tried again (with backoff) on any error but a missing or forbidden file."""
+    tries = max(1, int(tries or os.environ.get(RETRIES_ENV) or 4))
+    problem = ""
+    for attempt in range(tries):
+        if attempt:
+            time.sleep(min(2.0, 0.1 * 2 ** attempt))
+        try:
+            return call()
+        except (FileNotFoundError, PermissionError, IsADirectoryError):
+            raise
+        except Exception as e:  # noqa: BLE001 - backends raise their own types (aiohttp, botocore)
+            problem = f"{type(e).__name__}: {e}"
+    raise RemoteReadError(f"{url}{where}: {problem} (after {tries} tries)")
+
+
+# --- reading -----------------------------------------------------------------------------------
+
+def info(path: str) -> dict | None:
+    """A remote file's fsspec info (size, ETag...), or None when it does not exist."""
+    fs, p = filesystem(path)
+    try:
+        return fs.info(p)
+    except (FileNotFoundError, OSError):
+        return None
+
+
+def is_file(path: str) -> bool:
+    if not is_remote(path):
+        return os.path.isfile(local_path(path))
+    found = info(path)
+    return found is not None and found.get("type") == "file"
+
+
+def is_dir(path: str) -> bool:
+    if not is_remote(path):
+        return os.path.isdir(local_path(path))
+    fs, p = filesystem(path)
+    try:
+        return fs.isdir(p)
+    except OSError:
+        return False
+
+
+def exists(path: str) -> bool:
+    if not is_remote(path):
+        return os.path.exists(local_path(path))
+    return is_file(path) or is_dir(path)
+
+
+def _entries(path: str) -> list[tuple[str, bool]]:
+    """(name, is_dir) of what is directly under the remote folder `path`, sorted by name."""
+    fs, p = filesystem(path)
+    try:
+        infos = fs.ls(p, detail=True)
+    except (FileNotFoundError, OSError):
+        return []
+    out = {}
+    for entry in infos:
+        name = entry["name"].rstrip("/").rsplit("/", 1)[-1]
+        if name and entry["name"].rstrip("/") != p.rstrip("/"):
+            out[name] = entry.get("type") == "directory"
+    return sorted(out.items())
+
+
+def listdir(path: str) -> list[str]:
+    if not is_remote(path):
+        return os.listdir(local_path(path))
+    return [name for name, _ in _entries(path)]
+
+
+def walk(root: str) -> Iterator[tuple[str, list[str], list[str]]]:
+    """os.walk for a remote folder: top-down, sorted; the caller may prune `dirnames` in place."""
+    entries = _entries(root)
+    dirnames = [n for n, d in entries if d]
+    filenames = [n for n, d in entries if not d]
+    yield root, dirnames, filenames
+    for name in dirnames:
+        yield from walk(join(root, name))
+
+
+def read_bytes(path: str) -> bytes:
+    """A whole file. Remote: one GET (no size lookup first: annotations and JPEG frames are small
+    and read once), retried like a ranged read; the HTTP client refuses a body shorter than its
+    Content-Length, so a cut connection is an error here too, never a short file."""
+    if not is_remote(path):
+        with open(local_path(path), "rb") as f:
+            return f.read()
+    fs, p = filesystem(path)
+    return _retry(lambda: fs.cat_file(p), path)
+
+
+def read_many(paths: list[str], workers: int | None = None) -> list[bytes]:
+    """`read_bytes` of every path, in order. Remote paths are fetched concurrently, at most
+    `workers` (SCR_FT_REMOTE_FETCHES, default 8) at a time, so a clip of many small files costs
+    about one round trip per `workers` files, not one each. The first error is raised (a missing
+    file as FileNotFoundError, a store that keeps failing as RemoteReadError), as one by one."""
+    workers = int(workers or os.environ.get(FETCHES_ENV) or DEFAULT_FETCHES)
+    if len(paths) < 2 or workers < 2 or not any(is_remote(p) for p in paths):
+        return [read_bytes(p) for p in paths]
+    with ThreadPoolExecutor(min(workers, len(paths)), thread_name_prefix="scr-ft-fetch") as pool:
+        return list(pool.map(read_bytes, paths))
+
+
+class RangeFile(io.RawIOBase):
+    """A seekable, read-only remote file read by byte ranges.
+
+    Every read asks for exactly the bytes between the position and the end of the file (or of
+    the request); a failed or short answer is retried (with backoff) and, after the last try,
+    raises RemoteReadError naming the file and offset.
+    """
+
+    def __init__(self, url: str, size: int, retries: int | None = None):
+        self.url, self.size, self.pos = url, int(size), 0
+        self.retries = max(1, int(retries or os.environ.get(RETRIES_ENV) or 4))
+        self.fs, self._path = filesystem(url)
+        self.requests = 0  # ranged GETs made (for tests and benches)
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self.pos
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self.pos, io.SEEK_END: self.size}[whence]
+        self.pos = max(0, base + offset)
+        return self.pos
+
+    def readinto(self, buffer) -> int:
+        want = min(len(buffer), self.size - self.pos)
+        if want <= 0:
+            return 0
+        data = self._range(self.pos, self.pos + want)
+        buffer[:want] = data
+        self.pos += want
+        return want
+
+    def readall(self) -> bytes:  # one request for the rest of the file, not one per 8 KiB
+        data = self._range(self.pos, self.size) if self.pos < self.size else b""
+        self.pos += len(data)
+        return data
+
+    def _range(self, start: int, end: int) -> bytes:
+        def get() -> bytes:
+            self.requests += 1
+            data = self.fs.cat_file(self._path, start=start, end=end)
+            if len(data) == end - start:
+                return data
+            if len(data) == self.size > end - start:
+                return data[start:end]  # a server that ignores Range (python -m http.server) sends it all
+            raise RemoteReadError(f"got {len(data)} of {end - start} bytes")
+
+        return _retry(get, self.url, f": bytes {start}-{end}", self.retries)
+
+
+def download(url: str, dest: Path, size: int | None = None) -> str:
+    """Copy a remote file to the local `dest` by ranges (each retried), written under its
+    temporary name and renamed; returns the sha256 of the bytes written."""
+    if size is None:
+        found = info(url)
+        if found is None:
+            raise FileNotFoundError(f"{url}: no such file")
+        size = int(found["size"])
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(tmp_name(dest.name))
+    src, digest = RangeFile(url, size), hashlib.sha256()
+    try:
+        with open(tmp, "wb") as out:
+            while block := src.read(RANGE_BYTES):
+                digest.update(block)
+                out.write(block)
+        os.replace(tmp, dest)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return digest.hexdigest()
+
+
+class MediaCache:
+    """A local copy of remote files that are read more than once, bounded to `max_bytes`.
+
+    A file's entry is named by the sha256 of its URL, size and ETag (or modification time), so a
+    changed remote file is fetched again. Entries are written to a temporary name and renamed:
+    a killed run leaves no half file behind that a later run would trust.
+    """
+
+    def __init__(self, root: Path | None = None, max_bytes: int | None = None):
+        self.root = Path(root or cache_root()) / "media"
+        gb = float(os.environ.get(CACHE_SIZE_ENV) or DEFAULT_CACHE_GB)
+        self.max_bytes = int(max_bytes if max_bytes is not None else gb * 1e9)
+        self.seen: set[str] = set()
+
+    def key(self, url: str, info: dict) -> str:
+        tag = info.get("ETag") or info.get("etag") or info.get("LastModified") or info.get("mtime") or ""
+        return hashlib.sha256(f"{url}\0{info.get('size')}\0{tag}".encode()).hexdigest()[:32]
+
+    def path(self, url: str, info: dict) -> Path:
+        return self.root / self.key(url, info)
+
+    def fetch(self, url: str, info: dict) -> Path:
+        """The cached copy, downloading it (by ranges, each retried) when missing."""
+        final = self.path(url, info)
+        if final.is_file() and final.stat().st_size == int(info["size"]):
+            os.utime(final)  # recently used: evicted last
+            return final
+        download(url, final, int(info["size"]))
+        self.evict(keep=final)
+        return final
+
+    def evict(self, keep: Path | None = None) -> None:
+        files = [p for p in self.root.iterdir() if p.is_file() and not p.name.startswith(".")]
+        total = sum(p.stat().st_size for p in files)
+        for p in sorted(files, key=lambda p: p.stat().st_mtime):
+            if total <= self.max_bytes:
+                break
+            if p != keep:
+                total -= p.stat().st_size
+                p.unlink(missing_ok=True)
+
+    def open(self, url: str, count: bool = True) -> io.BufferedIOBase:
+        """A binary, seekable file: the cached copy if there is one, else ranged reads the first
+        time and a cached copy from the second open on (in this process, or in any process once
+        the copy exists). `count=False`: a second handle of the same reader (a video's demux-only
+        probe), which is not a second read of the file."""
+        found = info(url)
+        if found is None or found.get("type") == "directory":
+            raise FileNotFoundError(f"{url}: no such file")
+        cached = self.path(url, found)
+        if cached.is_file() or (count and url in self.seen):
+            return open(self.fetch(url, found), "rb")
+        if count:
+            self.seen.add(url)
+        return io.BufferedReader(RangeFile(url, found["size"]), buffer_size=RANGE_BYTES)
+
+
+_CACHE: MediaCache | None = None
+
+
+def media_cache() -> MediaCache:
+    global _CACHE
+    if _CACHE is None or _CACHE.root != cache_root() / "media":  # the env may change (tests)
+        _CACHE = MediaCache()
+    return _CACHE
+
+
+def open_input(path: str, count: bool = True) -> io.BufferedIOBase:
+    """A binary, seekable file for reading: `open(path, "rb")` for local paths, else see MediaCache.open."""
+    if not is_remote(path):
+        return open(local_path(path), "rb")
+    return media_cache().open(path, count)
+
+
+def local_copy(path: str) -> str:
+    """A local file path holding `path`'s bytes, for readers that take only file names (OpenCV's
+    video reader): the path itself when local, else the cached copy."""
+    if not is_remote(path):
+        return local_path(path)
+    found = info(path)
+    if found is None:
+        raise FileNotFoundError(f"{path}: no such file")
+    return str(media_cache().fetch(path, found))
+
+
+def sha256_stream(f, chunk: int = 1 << 20) -> str:
+    """sha256 of everything left in a binary file object."""
+    h = hashlib.sha256()
+    while block := f.read(chunk):
+        h.update(block)
+    return h.hexdigest()
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """sha256 of a local file or of a remote one (streamed by ranged reads)."""
+    text = str(path)
+    if not is_remote(text):
+        with open(local_path(text), "rb") as f:
+            return sha256_stream(f)
+    found = info(text)
+    if found is None:
+        raise FileNotFoundError(f"{text}: no such file")
+    with io.BufferedReader(RangeFile(text, found["size"]), buffer_size=RANGE_BYTES) as f:
+        return sha256_stream(f)
+
+
+# --- writing -----------------------------------------------------------------------------------
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Readers never see a partial file. Local: written to its temporary sibling, fsynced, renamed.
+    Remote: one PUT, retried (an object appears whole or not at all)."""
+    text = str(path)
+    if is_remote(text):
+        fs, p = filesystem(text)
+        _retry(lambda: fs.pipe_file(p, data), text, " (write)")
+        return
+    target = Path(local_path(text))
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(tmp_name(target.name))
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def json_bytes(obj: Any) -> bytes:
+    """The bytes every JSON file scr-ft writes is (indented, key order kept, final newline)."""
+    return (json.dumps(obj, indent=2) + "\n").encode()
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
+    write_bytes_atomic(path, json_bytes(obj))
+
+
+def parquet_bytes(table: pa.Table, row_group_size: int = 256) -> bytes:
+    """The bytes every Parquet file scr-ft writes is (zstd)."""
+    sink = pa.BufferOutputStream()
+    if table.num_rows:
+        pq.write_table(table, sink, row_group_size=row_group_size, compression="zstd")
+    else:  # no row group at all: readers that size batches by the first row group (datasets) skip it
+        pq.ParquetWriter(sink, table.schema, compression="zstd").close()
+    return sink.getvalue().to_pybytes()
+
+
+def write_parquet_atomic(path: str | os.PathLike, table: pa.Table, row_group_size: int = 256) -> None:
+    write_bytes_atomic(path, parquet_bytes(table, row_group_size))
+
+
+def delete_file(path: str) -> None:
+    """Remove a file if it is there."""
+    if is_remote(path):
+        if is_file(path):
+            fs, p = filesystem(path)
+            fs.rm_file(p)
+        return
+    Path(local_path(path)).unlink(missing_ok=True)
+
+
+def delete_dir(path: str) -> None:
+    """Remove a folder and everything in it, if it is there."""
+    if is_remote(path):
+        if is_dir(path):
+            fs, p = filesystem(path)
+            fs.rm(p, recursive=True)
+        return
+    import shutil
+
+    if os.path.isdir(local_path(path)):
+        shutil.rmtree(local_path(path))
+
+
+def make_dirs(path: str) -> None:
+    if is_remote(path):
+        fs, p = filesystem(path)
+        with contextlib.suppress(FileExistsError):
+            fs.makedirs(p, exist_ok=True)  # object stores: nothing to make (a prefix exists by its keys)
+        return
+    os.makedirs(local_path(path), exist_ok=True)
+
+
+# --- the rooted folder -------------------------------------------------------------------------
+
+class Folder:
+    """One location (a local path, `file://`, `s3://`, `gs://`, `memory://`, ...) that files are
+    read from and written to by paths relative to it; every relative path passes `inside`.
+
+    Writes are atomic per file (see `write_bytes_atomic`). On an object store a folder is made
+    complete by writing its data first and its summary last: the build writes each shard before
+    its stats file and manifest.json after every shard, so a reader never trusts a half folder.
+    """
+
+    def __init__(self, location: str | os.PathLike):
+        self.location = str(location)
+        self.is_local = not is_remote(self.location)
+        self.root = str(Path(local_path(self.location)).absolute()) if self.is_local else self.location.rstrip("/")
+
+    def __repr__(self) -> str:
+        return f"Folder({self.location!r})"
+
+    def path(self, rel: str = "") -> str:
+        """Path (local) or URL (remote) of `rel`; PathEscape when it would lead out of the folder."""
+        return inside(self.root, rel) if rel else self.root
+
+    def uri(self, rel: str = "") -> str:
+        return self.location.rstrip("/") + (f"/{rel}" if rel else "")
+
+    def exists(self, rel: str = "") -> bool:
+        return exists(self.path(rel))
+
+    def is_file(self, rel: str) -> bool:
+        return is_file(self.path(rel))
+
+    def is_empty(self) -> bool:
+        return not self.exists() or not self.list("")
+
+    def list(self, rel: str) -> list[str]:
+        """Names of the entries directly under `rel` (empty if it does not exist)."""
+        where = self.path(rel)
+        return sorted(listdir(where)) if is_dir(where) else []
+
+    def read_bytes(self, rel: str) -> bytes:
+        return read_bytes(self.path(rel))
+
+    def read_text(self, rel: str) -> str:
+        return self.read_bytes(rel).decode()
+
+    def mkdir(self, rel: str = "") -> None:
+        make_dirs(self.path(rel))
+
+    def write_bytes_atomic(self, rel: str, data: bytes) -> None:
+        write_bytes_atomic(self.path(rel), data)
+
+    def write_json_atomic(self, rel: str, obj: Any) -> None:
+        write_json_atomic(self.path(rel), obj)
+
+    def write_parquet_atomic(self, rel: str, table: pa.Table, row_group_size: int = 256) -> None:
+        write_parquet_atomic(self.path(rel), table, row_group_size)
+
+    def read_parquet(self, rel: str, columns: list[str] | None = None) -> pa.Table:
+        where = self.path(rel)
+        if self.is_local:
+            return pq.read_table(where, columns=columns)
+        with open_input(where, count=False) as f:
+            return pq.read_table(f, columns=columns)
+
+    def parquet_rows(self, rel: str) -> int:
+        where = self.path(rel)
+        if self.is_local:
+            return pq.read_metadata(where).num_rows
+        with open_input(where, count=False) as f:
+            return pq.ParquetFile(f).metadata.num_rows
+
+    def sha256(self, rel: str) -> str:
+        return sha256_file(self.path(rel))
+
+    def delete(self, rel: str) -> None:
+        delete_file(self.path(rel))
+
+    def delete_dir(self, rel: str) -> None:
+        delete_dir(self.path(rel))
+
+
+# --- sealed folders ----------------------------------------------------------------------------
+
+def listing(folder: str | os.PathLike, skip: Iterable[str] = ()) -> dict[str, dict[str, Any]]:
+    """{relative path: {"size", "sha256"}} of every file under the local `folder`, sorted, except
+    the relative paths in `skip` (the listing file itself)."""
+    root, skip = Path(folder), set(skip)
+    return {rel: {"size": p.stat().st_size, "sha256": sha256_file(p)}
+            for p in sorted(root.rglob("*"))
+            if p.is_file() and (rel := p.relative_to(root).as_posix()) not in skip}
+
+
+def sealed_problems(folder: str | os.PathLike, expected: dict[str, dict[str, Any]], listed_in: str,
+                    hashes: bool = True, only: tuple[str, ...] | None = None,
+                    extra: Iterable[str] | None = None) -> list[str]:
+    """Why `folder` does not hold what its listing `expected` ({rel: {"size"?, "sha256"?}}) says,
+    one line per file, naming it and `listed_in` (the listing's file name); [] when it does.
+
+    Every listed path must stay inside the folder (a listing is data). Sizes are checked where
+    listed; sha256 with `hashes` (only for paths starting with one of `only`, when given). `extra`:
+    the files actually there, each one not listed is a problem too (an export is closed: nothing
+    may be added to it)."""
+    problems = []
+    for rel, entry in expected.items():
+        try:
+            path = Path(inside(folder, rel, real=True))
+        except PathEscape as e:
+            problems.append(f"{listed_in}: {e}")
+            continue
+        if not path.is_file():
+            problems.append(f"{rel}: missing")
+        elif "size" in entry and path.stat().st_size != entry["size"]:
+            problems.append(f"{rel} has {path.stat().st_size} bytes, {listed_in} says {entry['size']}")
+        elif hashes and (only is None or rel.startswith(only)) and sha256_file(path) != entry.get("sha256"):
+            problems.append(f"{rel}: sha256 differs from {listed_in}")
+    problems += [f"{rel}: not listed in {listed_in} (file added after it was written)"
+                 for rel in (extra or ()) if rel not in expected]
+    return problems
