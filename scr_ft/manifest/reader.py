@@ -39,19 +39,19 @@ class Manifest:
             self._shards = [s["file"] for s in self.summary["shards"]]
             self._errors = [s["errors_file"] for s in self.summary["shards"]]
             self._rejected = [s["rejected_file"] for s in self.summary["shards"] if s.get("rejected_file")]
-            for rel in self._shards + self._errors + self._rejected:
-                self.folder.path(rel)  # refuses paths that lead out of the manifest
         except (KeyError, TypeError) as e:
             raise ManifestError(f"{where}/{schema.SUMMARY_FILE}: malformed shard list ({e})") from e
-        except PathEscape as e:
-            raise ManifestError(f"{where}/{schema.SUMMARY_FILE}: {e}") from e
-        # Local manifests expose plain paths (what file-based readers such as the trainer open).
         try:
+            for rel in self._shards + self._errors + self._rejected:
+                self.folder.path(rel)  # refuses paths (and, local, links) that lead out of the manifest
+            # Local manifests expose plain paths (what file-based readers such as the trainer open).
             self.shard_paths = ([Path(inside(self.root, rel, real=True)) for rel in self._shards] if self.folder.is_local
                                 else [self.folder.uri(rel) for rel in self._shards])
-        except PathEscape as e:  # a shard that is a symlink out of the manifest resolves outside it
-            raise ManifestError(f"{where}: {e} (a shard must be a file inside the manifest, not a link out "
-                                "of it)") from e
+        except PathEscape as e:
+            raise ManifestError(f"{where}/{schema.SUMMARY_FILE}: {e} (a file listed there must be inside the "
+                                "manifest, not a link out of it)") from e
+        except TypeError as e:
+            raise ManifestError(f"{where}/{schema.SUMMARY_FILE}: malformed shard list ({e})") from e
 
     @property
     def num_rows(self) -> int:
