@@ -80,6 +80,8 @@ def cmd_probe(args: argparse.Namespace) -> int:
 
     cfg = probe_config_from_args(args)
     get_suite(cfg.suite).require_sim()  # after the config is checked: its errors need no simulator
+    if args.policy:
+        return _probe_policy(args, cfg)
     kinds = _csv(args.encoder)
     specs = [EncoderSpec(kind=k, path=args.model, preset=args.preset, unet=args.unet,
                          name=k if len(kinds) > 1 else (args.name or k)) for k in kinds]
@@ -93,6 +95,28 @@ def cmd_probe(args: argparse.Namespace) -> int:
     print(results_markdown(result))
     print("seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in result.seconds.items()))
     print(f"outputs: {cfg.out}/results.json, results.csv, results.png, results.md, videos/")
+    return 0
+
+
+def _probe_policy(args: argparse.Namespace, cfg: ProbeConfig) -> int:
+    """`scr-ft probe --policy CHECKPOINT`: a trained LeRobot policy on the probe's episodes (no BC)."""
+    from ..probe.policy_eval import LeRobotActor, evaluate_actor
+    from ..probe.report import results_markdown
+
+    if args.model:
+        raise ValueError(f"--policy {args.policy}: the policy brings its own encoder; drop MODEL ({args.model})")
+    try:
+        import lerobot  # noqa: F401
+    except ImportError as e:
+        raise ValueError("--policy needs lerobot: run it in the lerobot env (scripts/setup_lerobot_env.sh)") from e
+    cfg = cfg.resolve()
+    actor = LeRobotActor(args.policy, device=cfg.device)
+    label = args.name or f"lerobot-{actor.type}"
+    print(f"probe: LeRobot policy {args.policy} ({actor.type}, camera {actor.camera}) -> {cfg.out} "
+          f"({len(cfg.tasks)} task(s) x {cfg.eval_episodes} episodes, horizon {cfg.horizon})")
+    result = evaluate_actor(actor, cfg, label, actor.identity())
+    print(results_markdown(result))
+    print(f"outputs: {cfg.out}/results.json, results.csv, results.png, results.md")
     return 0
 
 
@@ -195,6 +219,9 @@ def register(subparsers) -> None:
                                       "franka_kitchen / metaworld)")
     p.add_argument("--unet", help="U-Net folder replacing MODEL's unet/ (a training checkpoint)")
     p.add_argument("--name", help="label of the encoder in tables (one encoder)")
+    p.add_argument("--policy", metavar="CHECKPOINT",
+                   help="evaluate a trained LeRobot policy (its pretrained_model folder) on the probe's episodes, "
+                        "seeds and horizon instead of training BC; needs the lerobot env (docs/integrations.md)")
     p.add_argument("--protocol", choices=["full", "small", "quick"],
                    help="full: the suite's published protocol (default; hours on a GPU); small: the Franka-Kitchen "
                         "CPU protocol (knob_on in the moving kitchen, 64 px, 3 seeds x 20 episodes; docs/probes.md: what it "

@@ -98,6 +98,10 @@ def results_markdown(result: ProbeResult) -> str:
     title = suite.title if suite else f"{cfg.get('suite')} probe"
     history = f", history {cfg['history']} frames" if cfg.get("history", 1) > 1 else ""
     over = "the seeds in the last column" if varied else f"{len(cfg['seeds'])} seed(s)"
+    if cfg.get("policy"):  # `scr-ft probe --policy`: a trained policy's one evaluation, no BC here
+        note = (f"{title}: success % of the trained policy {cfg['policy']}, one evaluation x {cfg['eval_episodes']} "
+                f"episodes (horizon {cfg['horizon']}), camera {', '.join(cfg['cameras'])}, {cfg['image_size']} px.")
+        return note + "\n\n" + "\n".join(lines) + "\n"
     note = (f"{title}: success %, mean ± s.e. over {over}; {cfg['demos_per_task']} demos/task, "
             f"cameras {', '.join(cfg['cameras'])}, {cfg['image_size']} px{history}, {cfg['epochs']} epochs, "
             + (f"one evaluation of the final policy x {cfg['eval_episodes']} episodes."
