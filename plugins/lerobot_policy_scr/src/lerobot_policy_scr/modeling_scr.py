@@ -59,6 +59,54 @@ def load_backbone(config: SCRConfig, cameras: int):
         raise ValueError(f"policy.encoder={config.encoder}: cannot load it as an SCR export: {e}") from e
 
 
+class FeatureCache:
+    """Frozen maps of dataset frames by their `index`, on disk, so epochs after the first skip the U-Net.
+
+    One folder per (export, encoder config, dataset, cameras) under `config.feature_cache`: maps.npy
+    (float16 [frames, cameras, C, s, s], a memory map) and filled.npy (a flag per frame, set after
+    its maps are written). Training only, and only for frames LeRobot serves unaugmented (the
+    default, `--dataset.image_transforms.enable=false`): a cached frame is the frame the encoder saw.
+    """
+
+    def __init__(self, folder: Path, frames: int, shape: tuple[int, ...]):
+        import numpy as np
+
+        folder.mkdir(parents=True, exist_ok=True)
+        maps, filled = folder / "maps.npy", folder / "filled.npy"
+        mode = "r+" if maps.is_file() and filled.is_file() else "w+"
+        self.maps = np.lib.format.open_memmap(maps, mode, np.float16, (frames, *shape))
+        self.filled = np.lib.format.open_memmap(filled, mode, np.bool_, (frames,))
+        if self.maps.shape != (frames, *shape):
+            raise ValueError(f"{folder}: cached maps {self.maps.shape}, expected {(frames, *shape)}; remove the folder")
+        self.hits = self.misses = 0
+
+    def get(self, index: Tensor, compute) -> Tensor:
+        """Maps of frames `index` ([B]); `compute(rows)` gives those of the rows not cached yet."""
+        import numpy as np
+
+        idx = index.cpu().numpy().astype(np.int64)
+        todo = np.flatnonzero(~self.filled[idx])
+        self.hits += len(idx) - len(todo)
+        self.misses += len(todo)
+        if len(todo):
+            fresh = compute(torch.from_numpy(todo)).to(torch.float16).cpu().numpy()
+            self.maps[idx[todo]] = fresh
+            self.maps.flush()
+            self.filled[idx[todo]] = True  # after the maps: a killed run never flags a frame it did not write
+            self.filled.flush()
+        return torch.from_numpy(np.ascontiguousarray(self.maps[idx])).float()
+
+
+def cache_folder(config: SCRConfig, encoder_config: dict, dataset_meta, cameras: list[str]) -> Path:
+    import json
+
+    doc = {"encoder": str(Path(config.encoder).resolve()) if Path(config.encoder).exists() else config.encoder,
+           "fingerprint": config.encoder_fingerprint, "config": encoder_config, "dataset": dataset_meta.repo_id,
+           "root": str(dataset_meta.root), "frames": dataset_meta.total_frames, "cameras": cameras}
+    key = hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return Path(config.feature_cache) / key
+
+
 class SCRPolicy(PreTrainedPolicy):
     """LeRobot policy `scr` (see the module docstring)."""
 
@@ -81,6 +129,13 @@ class SCRPolicy(PreTrainedPolicy):
             layers += [nn.Linear(width, hidden), act()]
             width = hidden
         self.mlp = nn.Sequential(*layers, nn.Linear(width, config.chunk_size * self.action_dim))
+        self.cache = None
+        meta = kwargs.get("dataset_meta")  # make_policy passes it when a dataset trains the policy
+        if config.feature_cache and meta is not None:
+            enc = self.backbone.encoder
+            shape = (len(self.cameras), *enc.output_shape)
+            self.cache = FeatureCache(cache_folder(config, enc.config.to_dict(), meta, self.cameras),
+                                      meta.total_frames, shape)
         self.reset()
 
     # -- LeRobot's policy interface ----------------------------------------------------------
@@ -128,7 +183,12 @@ class SCRPolicy(PreTrainedPolicy):
     def _actions(self, batch: dict[str, Tensor]) -> Tensor:
         """Normalised actions [B, chunk_size, action_dim]."""
         with torch.no_grad():
-            maps = self.backbone.features(self.camera_images(batch))
+            if self.cache is not None and self.training and "index" in batch:
+                images = self.camera_images(batch)
+                maps = self.cache.get(batch["index"], lambda rows: self.backbone.features(images[rows.to(images.device)]))
+                maps = maps.to(images.device)
+            else:
+                maps = self.backbone.features(self.camera_images(batch))
         z = self.backbone.head(maps)
         if self.state_dim:
             z = torch.cat([z, batch[OBS_STATE].to(z.dtype)], dim=1)

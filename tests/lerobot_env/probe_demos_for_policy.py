@@ -1,6 +1,6 @@
 """Run inside the lerobot environment: scr-ft probe demos -> a LeRobot v3.0 dataset, with lerobot's writer.
 
-    python tests/lerobot_env/demos_as_lerobot.py DEMOS_DIR OUT_ROOT REPO_ID
+    python tests/lerobot_env/probe_demos_for_policy.py DEMOS_DIR OUT_ROOT REPO_ID
 
 A test fixture for the `scr` policy's tests (tests/policy/test_lerobot_policy.py): every episode of
 every task, camera `observation.images.<camera>` (uint8 RGB frames, stored as images, not video:
