@@ -35,7 +35,12 @@ class InspectReport:
 def inspect_manifest(root: str | Path, out_dir: str | Path | None = None, samples: int = 24, seed: int = 0,
                      verify: bool = False, rejected: bool = False) -> InspectReport:
     manifest = Manifest(root)
-    out = Path(out_dir) if out_dir else Path(root) / "inspect"
+    if out_dir:
+        out = Path(out_dir)
+    elif "://" in str(root) and not str(root).startswith("file://"):  # not a folder here: beside us, named
+        out = Path(f"inspect-{str(root).rstrip('/').rsplit('/', 1)[-1]}")
+    else:
+        out = Path(str(root).removeprefix("file://")) / "inspect"
     out.mkdir(parents=True, exist_ok=True)
     s = manifest.summary
     lines = [(f"manifest {root}: {s['name']}, format v{s['format_version']}, {s['total_rows']} rows, "
@@ -57,7 +62,7 @@ def inspect_manifest(root: str | Path, out_dir: str | Path | None = None, sample
     if failed.num_rows > 5:
         lines.append(f"  ... {failed.num_rows - 5} more failed clips in {Path(root) / 'errors'}")
 
-    problems = manifest.verify() if verify else []
+    problems = (manifest.verify() + license_count_problems(manifest)) if verify else []
     if problems:  # do not read shards that fail their checksum
         return InspectReport("\n".join(lines + [f"PROBLEM: {p}" for p in problems]), None, None, problems)
     meta = manifest.table(["source", "caption", "image_sha256"])
@@ -89,6 +94,22 @@ def inspect_manifest(root: str | Path, out_dir: str | Path | None = None, sample
     if verify and not problems:
         lines.append("verify: every shard matches its sha256 and row count")
     return InspectReport("\n".join(lines), sheet, hist, problems, rejected_path)
+
+
+def license_count_problems(manifest: Manifest) -> list[str]:
+    """Where manifest.json's rows per licence (what the card and `inspect` report) disagree with
+    the shards' `license` column (what the rows really are): an edited or stale summary."""
+    from collections import Counter
+
+    from .licenses import UNSTATED
+
+    stated = manifest.summary.get("licenses")
+    if stated is None:  # before format 3: counted from the shards anyway
+        return []
+    actual = Counter(v or UNSTATED for v in manifest.table(["license"]).column("license").to_pylist())
+    wrong = sorted(k for k in set(stated) | set(actual) if int(stated.get(k, 0)) != actual.get(k, 0))
+    return [f"{manifest.folder.uri('manifest.json')}: licence {k!r}: {stated.get(k, 0)} rows stated, "
+            f"{actual.get(k, 0)} in the shards" for k in wrong]
 
 
 def license_line(manifest: Manifest) -> str:

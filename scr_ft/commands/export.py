@@ -159,8 +159,8 @@ def register(subparsers) -> None:
     p.add_argument("--base", help="base model folder or hub id for the frozen parts (default: the run's --pretrained)")
     p.add_argument("--preset", help="default representation preset in scr_encoder.json (default franka_kitchen)")
     p.add_argument("--name", help="model card title (default: the --out folder name)")
-    p.add_argument("--base-model-id", help="model card base_model (default: the run's hub id, else "
-                                           "stable-diffusion-v1-5/stable-diffusion-v1-5)")
+    p.add_argument("--base-model-id", help="model card base_model (default: the base's hub id as the run or "
+                                           "its folder records it; left out when neither does)")
     p.add_argument("--license", help="model card license (default: creativeml-openrail-m, SD-1.5's)")
     p.add_argument("--probe-results", help="probe results JSON for the card (default: RUN/probe_results.json)")
     p.add_argument("--probe", metavar="SUITE[,SUITE][,quick]",

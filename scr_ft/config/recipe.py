@@ -288,6 +288,13 @@ def parse_recipe(data: Any, origin: str, base_dir: Path, check_paths: bool = Tru
             problems.append(f"{key}.frames_per_clip: must be >= 1, got {cfg.frames_per_clip}")
         if cfg.caption_template is not None:
             _check_template(cfg.caption_template, f"{key}.caption_template", problems)
+        if cfg.license is not None:
+            from ..licenses import license_problem, spdx_id
+
+            if (why := license_problem(str(cfg.license))) is not None:
+                problems.append(f"{key}.license: {why}")
+            else:
+                cfg.license = spdx_id(str(cfg.license))
         cfg.check(key, problems)
         sources.append(cfg)
     top = {k: v for k, v in data.items() if k != "sources"}

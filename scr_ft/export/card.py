@@ -33,6 +33,36 @@ def render(template: str, values: dict[str, str]) -> str:
     return _PLACEHOLDER.sub(lambda m: values[m.group(1)], template)
 
 
+def front_matter(template: str, values: dict[str, Any]) -> str:
+    """The card's YAML front matter: the template's keys, each `{{key}}` replaced by its value
+    (a string, a list, or None to leave the key out), written by a YAML emitter so that no value
+    can add keys or break the block (a licence holding a newline stays one string)."""
+    import yaml
+
+    def token(m: re.Match) -> str:
+        return f"__card_{m.group(1)}__"
+
+    text = re.sub(r"^\{\{(\w+)\}\}$", lambda m: f"- {token(m)}", template, flags=re.M)  # a list's items
+    doc = yaml.safe_load(_PLACEHOLDER.sub(token, text)) or {}
+    missing = sorted({m for m in _PLACEHOLDER.findall(template) if m not in values})
+    if missing:
+        raise KeyError(f"model card template: no value for {missing}")
+
+    def fill(v: Any) -> Any:
+        if isinstance(v, str) and (m := re.fullmatch(r"__card_(\w+)__", v)):
+            return values[m.group(1)]
+        if isinstance(v, list) and len(v) == 1 and isinstance(v[0], str) and re.fullmatch(r"__card_\w+__", v[0]):
+            got = fill(v[0])
+            return got if isinstance(got, list) or got is None else [got]
+        return v
+
+    out = {k: fill(v) for k, v in doc.items()}
+    if out.get("base_model") is None:  # nobody said what it was fine-tuned from: claim no relation either
+        out.pop("base_model_relation", None)
+    out = {k: v for k, v in out.items() if v is not None}
+    return yaml.safe_dump(out, sort_keys=False, allow_unicode=True, width=10**6)
+
+
 def _table(header: list[str], rows: list[list[Any]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(c).replace("|", "\\|") for c in r) + " |" for r in rows]
@@ -42,6 +72,7 @@ def _table(header: list[str], rows: list[list[Any]]) -> str:
 def data_section(manifest_dir: str | None) -> dict[str, Any]:
     """name, format version, recipe hash, rows-per-source table and the dataset list."""
     from ..errors import ManifestError
+    from ..inspect import license_count_problems
     from ..manifest import Manifest
 
     out = {"manifest_name": "unknown", "manifest_format_version": "?", "recipe_sha256": "n/a",
@@ -52,10 +83,21 @@ def data_section(manifest_dir: str | None) -> dict[str, Any]:
     try:
         manifest = Manifest(manifest_dir)
         summary = manifest.summary
+        mismatch = license_count_problems(manifest)
         licenses = manifest.license_rows()
-    except (ManifestError, OSError) as e:
-        log.warning("model card: no data summary (%s)", e)
+    except Exception as e:  # noqa: BLE001 - unreadable (gone, unreachable store, damaged): the card says so
+        reason = f"{type(e).__name__}: {e}" if not isinstance(e, (ManifestError, OSError)) else str(e)
+        log.warning("model card: the training data's summary could not be read (%s); the card says so", reason)
+        out["data_table"] = (f"**The training manifest `{shareable(manifest_dir)}` could not be read at export time** "
+                             f"({shareable(reason)}): this card states nothing about the training data.")
+        out["data_licenses"] = ("**The licences of the training data are unknown**: its manifest could not be read "
+                                "at export time. Some of the data may be under non-commercial terms.")
         return out
+    if mismatch:
+        from .export import ExportError
+
+        raise ExportError("the training manifest's licence counts disagree with its shards, so the card would "
+                          f"state wrong terms: {'; '.join(mismatch[:3])}")
     per = summary.get("per_source", {})
     total = sum(int(c.get("rows", 0)) for c in per.values()) or 1
     rows = [[s, c.get("clips", c.get("clips_ok", "?")), c.get("rows", 0), f"{100 * c.get('rows', 0) / total:.1f} %"]
@@ -91,13 +133,13 @@ def licenses_section(licenses: dict[str, int], per_source: dict[str, Any]) -> st
     return text
 
 
-def card_licenses(model_license: str, data_licenses: dict[str, int]) -> str:
+def card_licenses(model_license: str, data_licenses: dict[str, int]) -> str | list[str]:
     """The front matter's `license` value: the model's own, then each training-data licence in the
     Hub's spelling (a list only when the data adds any)."""
     from ..licenses import UNSTATED, hub_id
 
     ids = list(dict.fromkeys([model_license] + [hub_id(x) for x in data_licenses if x != UNSTATED]))
-    return ids[0] if len(ids) == 1 else "\n" + "\n".join(f"- {x}" for x in ids)
+    return ids[0] if len(ids) == 1 else ids
 
 
 def shareable(value: Any) -> Any:
@@ -174,7 +216,7 @@ def probe_section(results: Any, render: Callable[[Any], str | None] | None = Non
     return "```json\n" + json.dumps(results, indent=2) + "\n```"
 
 
-def build_card(*, name: str, base_model: str, license: str, run_config: dict[str, Any], derived: dict[str, Any],
+def build_card(*, name: str, base_model: str | None, license: str, run_config: dict[str, Any], derived: dict[str, Any],
                export_info: dict[str, Any], metrics: list[dict[str, Any]], loss_png: str | None,
                probe_results: Any, encoder_doc: dict[str, Any], unet_config: dict[str, Any],
                template: str | Path = TEMPLATE, load_path: str | None = None,
@@ -184,7 +226,7 @@ def build_card(*, name: str, base_model: str, license: str, run_config: dict[str
     `probe_markdown`: see `probe_section`."""
     data = data_section(run_config.get("data"))
     representation, feature_shape = representation_section(encoder_doc, unet_config)
-    datasets = "\n".join(f"- {d}" for d in data["datasets"]) or "- unknown"
+    datasets = list(data["datasets"]) or ["unknown"]
     from ..licenses import is_non_commercial
 
     nc = [x for x in data["licenses"] if is_non_commercial(x)]
@@ -201,4 +243,8 @@ def build_card(*, name: str, base_model: str, license: str, run_config: dict[str
         "loss_curve": loss_section(metrics, loss_png), "probe_results": probe_section(probe_results, probe_markdown),
         "representation": representation, "feature_shape": feature_shape,
     }
-    return render(Path(template).read_text(), values)
+    text = Path(template).read_text()
+    if text.startswith("---\n") and "\n---\n" in text[4:]:
+        head, body = text[4:].split("\n---\n", 1)
+        return "---\n" + front_matter(head, values) + "---\n" + render(body, values)
+    return render(text, values)

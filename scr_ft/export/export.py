@@ -16,6 +16,7 @@ renamed to OUT; an existing OUT is replaced (with --overwrite) only after that c
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -131,6 +132,26 @@ def base_folder(base: str) -> Path:
 
     # the base U-Net is replaced by the fine-tuned one: do not fetch its 3.4 GB
     return Path(snapshot_download(base, allow_patterns=HUB_PATTERNS, ignore_patterns=["unet/*"]))
+
+
+_HUB_ID = re.compile(r"[A-Za-z0-9][\w.-]*/[\w.-]+")
+
+
+def recorded_base_id(base: str, folder: Path) -> str | None:
+    """The hub id of the base model as the user or the folder states it, never a guess: `base`
+    itself when it is a hub id, the id a hub cache snapshot's path records
+    (`models--ORG--NAME/snapshots/...`), or model_index.json's `_name_or_path` when that is a hub
+    id; None otherwise (a local folder such as the tiny random model)."""
+    if not Path(base).exists() and _HUB_ID.fullmatch(base):
+        return base
+    for part in Path(folder).resolve().parts:
+        if part.startswith("models--") and part.count("--") >= 2:
+            return "/".join(part.removeprefix("models--").split("--", 1))
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        named = json.loads((Path(folder) / "model_index.json").read_text()).get("_name_or_path")
+        if isinstance(named, str) and _HUB_ID.fullmatch(named) and not Path(named).exists():
+            return named
+    return None
 
 
 def base_components(base: Path) -> list[str]:
@@ -259,8 +280,8 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
         preset: the default representation preset in scr_encoder.json (default franka_kitchen); a
             preset named here is recorded as the model's own, which `scr-ft probe` then uses too.
         name: the model card title (default: OUT's folder name).
-        base_model_id: the card's `base_model` (default: the run's `pretrained` when it is a hub id,
-            else stable-diffusion-v1-5/stable-diffusion-v1-5).
+        base_model_id: the card's `base_model` (default: what `recorded_base_id` finds: the base's
+            hub id as given or as its folder records it; left out of the card when neither says).
         license: the card's license (default: SD-1.5's creativeml-openrail-m).
         probe_results: a JSON file of probe results (default: RUN/probe_results.json when present).
         overwrite: replace an existing OUT (only after the new export passed its checks).
@@ -310,10 +331,10 @@ def _export(run: str | Path, out: str | Path, *, checkpoint: int | None = None, 
         raise ExportError(f"base model {base!r}: not a folder here ({Path.cwd()}) and not fetchable from the hub "
                           f"({type(e).__name__}: {e}); pass --base with the model folder the run used") from e
     if base_model_id is None:
-        base_model_id = base if not Path(base).exists() else PAPER_BASE_MODEL
-        if Path(base).exists():
-            log.warning("card base_model: %s is a local folder; assuming it is %s (pass --base-model-id)",
-                        base, PAPER_BASE_MODEL)
+        base_model_id = recorded_base_id(base, base_path)
+        if base_model_id is None:
+            log.warning("card base_model left out: %s is a local folder that records no hub id "
+                        "(pass --base-model-id to name it)", base)
     probe = Path(probe_results) if probe_results else run_dir / "probe_results.json"
     if probe_results and not probe.is_file():
         raise ExportError(f"--probe-results {probe}: no such file")

@@ -92,8 +92,9 @@ def test_model_card(exported):
     text = (exported / "README.md").read_text()
     assert text.startswith("---\n")
     front = yaml.safe_load(text.split("---\n")[1])
-    assert front["base_model"] == "stable-diffusion-v1-5/stable-diffusion-v1-5"
-    assert front["base_model_relation"] == "finetune" and front["library_name"] == "diffusers"
+    # the tiny random base is a local folder that records no hub id: the card claims no base model
+    assert "base_model" not in front and "base_model_relation" not in front
+    assert front["library_name"] == "diffusers"
     assert front["datasets"] == ["bridge_v2"] and front["license"] and "robotics" in front["tags"]
     assert "{{" not in text
     assert "| bridge_v2 | 4 | 16 | 100.0 % |" in text  # rows per source from manifest.json
@@ -196,3 +197,64 @@ def test_attention_cli_writes_overlay(tmp_path, exported, capsys):
     assert not np.array_equal(img[:, 64:128], img[:, 128:192])
     assert cli(["attention", str(exported), str(frame), "--prompt", "open it", "--word", "kettle",
                 "--out", str(out), "--device", "cpu"]) == 2
+
+
+def _front(folder: Path) -> dict:
+    text = (folder / "README.md").read_text()
+    assert text.startswith("---\n")
+    return yaml.safe_load(text.split("---\n")[1])
+
+
+def test_card_base_model_is_what_the_user_said_and_values_cannot_add_keys(trained_run, tmp_path):
+    out = tmp_path / "named"
+    export_checkpoint(trained_run, out, base_model_id="our-lab/sd15-mirror", license="mit\nbase_model: evil")
+    front = _front(out)
+    assert front["base_model"] == "our-lab/sd15-mirror" and front["base_model_relation"] == "finetune"
+    # a value holding a newline stays one value (the front matter is written by a YAML emitter)
+    assert front["license"] == "mit\nbase_model: evil" or front["license"][0] == "mit\nbase_model: evil"
+    assert list(front) == ["base_model", "base_model_relation", "library_name", "pipeline_tag", "license",
+                           "datasets", "tags"]
+
+
+def test_base_model_recorded_by_the_folder(tmp_path):
+    from scr_ft.export.export import recorded_base_id
+
+    snap = tmp_path / "hub" / "models--runwayml--stable-diffusion-v1-5" / "snapshots" / "abc123"
+    snap.mkdir(parents=True)
+    assert recorded_base_id(str(snap), snap) == "runwayml/stable-diffusion-v1-5"
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    (plain / "model_index.json").write_text(json.dumps({"_class_name": "StableDiffusionPipeline"}))
+    assert recorded_base_id(str(plain), plain) is None  # nothing recorded: no guess
+    (plain / "model_index.json").write_text(json.dumps({"_name_or_path": "org/base-model"}))
+    assert recorded_base_id(str(plain), plain) == "org/base-model"
+    assert recorded_base_id("org/hub-id", plain) == "org/hub-id"
+
+
+def _run_with_data(trained_run: Path, tmp_path: Path, data: str) -> Path:
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    doc = json.loads((run / "run.json").read_text())
+    doc["config"]["data"] = data
+    (run / "run.json").write_text(json.dumps(doc))
+    return run
+
+
+def test_export_refuses_a_manifest_whose_licence_counts_disagree(trained_run, tmp_path):
+    manifest = tmp_path / "manifest"
+    shutil.copytree(json.loads((trained_run / "run.json").read_text())["config"]["data"], manifest)
+    summary = json.loads((manifest / "manifest.json").read_text())
+    summary["licenses"] = {"CC-BY-4.0": summary["total_rows"]}  # the shards say otherwise
+    (manifest / "manifest.json").write_text(json.dumps(summary))
+    with pytest.raises(ExportError, match="licence counts disagree.*CC-BY-4.0"):
+        export_checkpoint(_run_with_data(trained_run, tmp_path, str(manifest)), tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_export_says_so_when_the_data_summary_cannot_be_read(trained_run, tmp_path):
+    from tests.remote_servers import free_port
+
+    out = tmp_path / "out"
+    export_checkpoint(_run_with_data(trained_run, tmp_path, f"http://127.0.0.1:{free_port()}/m"), out)
+    text = (out / "README.md").read_text()
+    assert "could not be read at export time" in text and "licences of the training data are unknown" in text

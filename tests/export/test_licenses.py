@@ -110,3 +110,47 @@ def test_export_card_lists_data_licenses_and_warns(epic_bridge, trained_run, tmp
     assert "| `CC-BY-NC-4.0` |" in section and "| `CC-BY-4.0` |" in section
     assert "**Non-commercial data**" in section and "`CC-BY-NC-4.0`" in section.split("**Non-commercial data**")[1]
     assert any("non-commercial" in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.parametrize("spelling", ["CC-BY-NC-4.0", "CC BY-NC 4.0", "cc-by-nc-sa-4.0", "CC_BY_NC_ND_4.0",
+                                      "CC BY NC 4.0", "Attribution-NonCommercial 4.0 International",
+                                      "Creative Commons Attribution-NonCommercial-ShareAlike 4.0",
+                                      "non-commercial research use", "research only",
+                                      "LicenseRef-Something-Something-v2", "licenseref-something-something-v2"])
+def test_non_commercial_terms_in_the_spellings_datasets_use(spelling):
+    assert is_non_commercial(spelling)
+
+
+@pytest.mark.parametrize("terms", ["CC-BY-4.0", "CC BY 4.0", "Apache-2.0", "MIT", "LicenseRef-NCSOFT", "CC0-1.0"])
+def test_commercial_terms_are_not_flagged(terms):
+    assert not is_non_commercial(terms)
+
+
+@pytest.mark.parametrize(("value", "said"), [
+    ("CC BY-NC 4.0", "did you mean 'CC-BY-NC-4.0'"), ("CC-BY-4.0\nbase_model: x", "not an SPDX licence id"),
+    ("LicenseRef-our terms", "not an SPDX licence id"), ("Creative Commons", "LicenseRef-<name>")])
+def test_recipe_licence_must_be_an_spdx_id_or_a_licenseref(sample_root, tmp_path, capsys, value, said):
+    recipe = _epic_bridge_recipe(sample_root, license=value)
+    assert cli(["build-dataset", write_recipe(tmp_path / "r.yaml", recipe), "--out", tmp_path / "m",
+                "--workers", "0", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "sources[1].license" in err and said in err
+    assert not (tmp_path / "m").exists()
+
+
+def test_recipe_licence_in_another_case_is_written_as_the_spdx_id(sample_root, tmp_path):
+    from scr_ft.config.recipe import parse_recipe
+
+    recipe = parse_recipe(_epic_bridge_recipe(sample_root, license="cc-by-nc-sa-4.0"), "r.yaml", tmp_path)
+    assert recipe.sources[1].license == "CC-BY-NC-SA-4.0"
+
+
+def test_inspect_verify_checks_licence_counts_against_the_shards(epic_bridge, tmp_path, capsys):
+    edited = tmp_path / "m"
+    shutil.copytree(epic_bridge, edited)
+    summary = json.loads((edited / "manifest.json").read_text())
+    summary["licenses"] = {"CC-BY-4.0": summary["total_rows"]}  # the NC rows hidden
+    (edited / "manifest.json").write_text(json.dumps(summary))
+    report = inspect_manifest(edited, tmp_path / "i", verify=True)
+    assert any("licence 'CC-BY-NC-4.0'" in p and "0 rows stated" in p for p in report.problems), report.problems
+    assert inspect_manifest(epic_bridge, tmp_path / "j", verify=True).problems == []
