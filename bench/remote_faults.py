@@ -382,6 +382,16 @@ def case(name: str, klass: str):
     return deco
 
 
+def tail(res: Outcome, out: Path | None = None) -> str:
+    """What a crash looked like: an unexpected_error row's detail, else stderr's last line."""
+    rows = [e for e in errors(out) if e["reason"] == "unexpected_error"] if out is not None else []
+    if rows:
+        return f"unexpected_error: {rows[0]['detail'][:140]}"
+    if res.hung:
+        return f"still running after {res.seconds:.0f} s"
+    return (res.err.strip().splitlines() or [f"exit {res.rc}"])[-1][:160]
+
+
 def crashed(res: Outcome, out: Path | None = None) -> str | None:
     if res.hung:
         return "hang"
@@ -406,7 +416,7 @@ def expect_identical(env: Env, name: str, root: str, sources=("epic", "ssv2", "b
     """A transient fault (or none): the rows must equal the local build's."""
     res, out = build(env, name, root, sources, extra_env, **top)
     if bad := crashed(res, out):
-        return bad, (res.err.strip().splitlines() or ["?"])[-1][:160]
+        return bad, tail(res, out)
     ref = reference(env, sources, **top)
     if res.rc == 0 and shards(out) == ref["shards"]:
         return ("recovered" if faulted else "clean"), f"rows equal the local build ({res.seconds:.1f} s)"
@@ -421,7 +431,7 @@ def expect_reason(env: Env, name: str, root: str, sources, reasons: set[str], ex
     """The faulted clips must fail with one of `reasons` (or, with error_ok, one clear `error:`)."""
     res, out = build(env, name, root, sources, extra_env, recipe=recipe, **top)
     if bad := crashed(res, out):
-        return bad, (res.err.strip().splitlines() or ["?"])[-1][:160]
+        return bad, tail(res, out)
     if res.rc == 2:
         line = next((x for x in res.err.splitlines() if x.startswith("error:")), "")
         if error_ok and line:
@@ -478,7 +488,7 @@ def _escape_case(pid: str, vid: str = "P01_01", s3: bool = False):
             base = f"{env.served}/cases/{name}"
         res, out = build(env, name, base, ("epic",))
         if bad := crashed(res, out):
-            return bad, (res.err.strip().splitlines() or ["?"])[-1][:160]
+            return bad, tail(res, out)
         got = shards(out)
         reasons = sorted({e["reason"] for e in errors(out)})
         if any(got.values()) and res.rc == 0 and _rows(out):
@@ -539,7 +549,7 @@ def _rewrite_case(match: str, after: int, sources: tuple[str, ...], s3: bool = F
                 _restore(env, match)
             env.versions.clear()
         if bad := crashed(res, out):
-            return bad, (res.err.strip().splitlines() or ["?"])[-1][:160]
+            return bad, tail(res, out)
         reasons = sorted({e["reason"] for e in errors(out)})
         if "remote_changed" in reasons or (res.rc == 2 and "changed" in res.err):
             return "clean", "the change was noticed: " + ", ".join(reasons)
@@ -576,7 +586,7 @@ def _resume_changed(env: Env) -> tuple[str, str]:
     res, out = build(env, "resume-changed", env.http, ("epic",))
     env.http_faults.reset()
     if bad := crashed(res, out):
-        return bad, res.err.strip()[-160:]
+        return bad, tail(res, out)
     env.versions["/data/EPIC-KITCHENS/P01/videos/P01_01.MP4"] = _flip((env.data / "EPIC-KITCHENS/P01/videos/P01_01.MP4")
                                                                  .read_bytes())
     path = env.work / "resume-changed.yaml"
@@ -585,7 +595,7 @@ def _resume_changed(env: Env) -> tuple[str, str]:
     finally:
         env.versions.clear()
     if bad := crashed(res, out):
-        return bad, res.err.strip()[-160:]
+        return bad, tail(res, out)
     summary = json.loads((out / "manifest.json").read_text()) if (out / "manifest.json").exists() else {}
     if res.rc == 2 and "changed" in res.err:
         return "clean", next((x for x in res.err.splitlines() if x.startswith("error:")), "")[:160]
@@ -605,11 +615,12 @@ def _cache_swap(env: Env) -> tuple[str, str]:
     entries = [p for p in (cache / "media").iterdir() if p.is_file()] if (cache / "media").exists() else []
     if not entries:
         return "clean", "nothing cached (nothing to trust)"
-    for p in entries:
-        p.write_bytes(_flip(p.read_bytes()))
+    for p in entries:  # other bytes, same size (from a quarter in: the container header stays)
+        data = p.read_bytes()
+        p.write_bytes(data[:len(data) // 4] + bytes(b ^ 0x5A for b in data[len(data) // 4:]))
     res, out = build(env, "cache2", "s3://lab/sample", ("epic",), extra)
     if bad := crashed(res, out):
-        return bad, res.err.strip()[-160:]
+        return bad, tail(res, out)
     if res.rc == 0 and shards(out) == reference(env, ("epic",))["shards"]:
         return "recovered", f"{len(entries)} damaged entries fetched again"
     return "silent", f"exit {res.rc}, rows differ after the cache entries were damaged"
@@ -624,7 +635,7 @@ def _cache_cut(env: Env) -> tuple[str, str]:
         p.write_bytes(p.read_bytes()[:1000])
     res, out = build(env, "cache4", "s3://lab/sample", ("epic",), extra)
     if bad := crashed(res, out):
-        return bad, res.err.strip()[-160:]
+        return bad, tail(res, out)
     if res.rc == 0 and shards(out) == reference(env, ("epic",))["shards"]:
         return "recovered", "short entries fetched again"
     return "silent", "rows differ"
@@ -720,7 +731,7 @@ def _listing(match: str, s3: bool, code: int = 500, times: int | None = None):
         finally:
             faults.reset()
         if bad := crashed(res, out):
-            return bad, (res.err.strip().splitlines() or ["?"])[-1][:160]
+            return bad, tail(res, out)
         ref = reference(env, ("bridge",))
         if res.rc == 0 and shards(out) == ref["shards"]:
             return ("recovered" if times else "silent"), "rows equal the local build"
@@ -783,7 +794,7 @@ def _wait(match: str, action: str, sources, method: str = "GET", workers: int = 
         finally:
             faults.reset()
         if bad := crashed(res, out):
-            return bad, f"{res.seconds:.0f} s" if bad == "hang" else res.err.strip()[-160:]
+            return bad, tail(res, out)
         reasons = {e["reason"] for e in errors(out)}
         line = next((x for x in res.err.splitlines() if x.startswith("error:")), "")
         if reasons & {"remote_read", "timeout"} or (res.rc == 2 and line):
@@ -833,7 +844,7 @@ def _huge_case(s3: bool):
         faults.reset()
         res, out = build(env, name, base, ("bridge",), {"AWS_ENDPOINT_URL": env.s3_proxy})
         if bad := crashed(res, out):
-            return bad, res.err.strip()[-160:]
+            return bad, tail(res, out)
         sent = sum(n for p, n in faults.sent.items() if p.endswith("traj0/images0/im_0.jpg"))
         reasons = {e["reason"] for e in errors(out)}
         if sent > (4 << 20):
@@ -919,7 +930,7 @@ def _inspect_cwd(env: Env) -> tuple[str, str]:
     cwd = Path(tempfile.mkdtemp(dir=env.work))
     res = scr_ft(env, ["inspect", url], cwd=cwd)
     if bad := crashed(res):
-        return bad, res.err.strip()[-160:]
+        return bad, tail(res)
     strays = [p.name for p in cwd.iterdir()]
     if any(":" in s for s in strays):
         return "silent", f"wrote under the working directory: {strays}"
@@ -939,7 +950,7 @@ def _inspect_norange(env: Env) -> tuple[str, str]:
     finally:
         env.http_faults.reset()
     if bad := crashed(res):
-        return bad, (res.err.strip().splitlines() or ["?"])[-1][:160]
+        return bad, tail(res)
     return ("clean", "inspected") if res.rc == 0 else expect_error(res)
 
 
@@ -959,7 +970,7 @@ def _licence_counts(env: Env) -> tuple[str, str]:
     (m / "manifest.json").write_text(text)
     res = scr_ft(env, ["inspect", m, "--verify", "--out", env.work / "insp2"])
     if bad := crashed(res):
-        return bad, res.err.strip()[-160:]
+        return bad, tail(res)
     if res.rc != 0:
         return "clean", next((x for x in res.err.splitlines() if "licen" in x.lower()), res.err.strip()[-120:])[:160]
     return "silent", "inspect --verify passed a manifest.json whose licence counts disagree with the shards"
@@ -973,7 +984,7 @@ def _licence_case(value: str, want_refused: bool):
         if want_refused:
             return expect_error(res, ("license",))
         if bad := crashed(res, out):
-            return bad, res.err.strip()[-160:]
+            return bad, tail(res, out)
         return ("clean", "accepted") if res.rc == 0 else ("silent", f"refused: {res.err.strip()[-120:]}")
 
     return run
@@ -1020,7 +1031,8 @@ def main() -> int:
 
         host, port = s3_url.removeprefix("http://").split(":")
         hserver, http_url = serve(FileHandler, faults=http_faults, versions=versions, root=str(served))
-        pserver, proxy_url = serve(ProxyHandler, faults=s3_faults, upstream=(host, int(port)), on_rewrite=on_rewrite)
+        pserver, proxy_url = serve(ProxyHandler, faults=s3_faults, upstream=(host, int(port)),
+                                   on_rewrite=staticmethod(on_rewrite))
         env = Env(work=work, data=data, http=f"{http_url}/data", served=http_url, versions=versions,
                   s3_direct=s3_url, s3_proxy=proxy_url, http_faults=http_faults, s3_faults=s3_faults,
                   code=args.code)
