@@ -136,7 +136,6 @@ class SCREncoder(nn.Module):
             ValueError: bad config fields, unknown preset, or failed verification.
         """
         from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
-        from transformers import CLIPTextModel, CLIPTokenizer
 
         src = str(path_or_hub_id)
         local = Path(src).is_dir()
@@ -159,8 +158,7 @@ class SCREncoder(nn.Module):
         else:
             unet_model = UNet2DConditionModel.from_pretrained(src, subfolder="unet", use_safetensors=True)
         vae = AutoencoderKL.from_pretrained(src, subfolder="vae", use_safetensors=True)
-        text_encoder = CLIPTextModel.from_pretrained(src, subfolder="text_encoder", use_safetensors=True)
-        tokenizer = CLIPTokenizer.from_pretrained(src, subfolder="tokenizer")
+        text_encoder, tokenizer = _text_parts(src)
         scheduler = DDPMScheduler.from_pretrained(src, subfolder="scheduler")  # the training schedule
         enc = cls(unet_model, vae, text_encoder, tokenizer, scheduler, config)
         return enc.to(device=device, dtype=dtype)
@@ -360,6 +358,45 @@ def model_encoder_file(path_or_hub_id: str | Path) -> dict[str, Any] | None:
 def trained_settings(path_or_hub_id: str | Path) -> dict[str, Any]:
     """What a model folder or hub repo records it was trained with (see `recorded_settings`)."""
     return recorded_settings(model_encoder_file(path_or_hub_id))
+
+
+def _text_parts(src: str):
+    """The CLIP text encoder and tokenizer of a local folder or hub repo.
+
+    transformers 5 writes a CLIPTextModel's weights without the `text_model.` prefix and a
+    tokenizer as tokenizer.json only; transformers 4.x (the one lerobot 0.4's environment takes:
+    huggingface-hub < 0.36) reads neither. A local folder written that way is read under 4.x by
+    adding the prefix back and with the fast tokenizer; everything else loads the usual way.
+    """
+    import transformers
+    from transformers import CLIPTextModel, CLIPTokenizer
+
+    folder = Path(src)
+    if int(transformers.__version__.split(".")[0]) >= 5 or not folder.is_dir():
+        return (CLIPTextModel.from_pretrained(src, subfolder="text_encoder", use_safetensors=True),
+                CLIPTokenizer.from_pretrained(src, subfolder="tokenizer"))
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+    from transformers import CLIPTextConfig, CLIPTokenizerFast
+
+    weights = folder / "text_encoder" / "model.safetensors"
+    keys = []
+    if weights.is_file():
+        with safe_open(str(weights), "pt") as f:
+            keys = list(f.keys())
+    if keys and not any(k.startswith("text_model.") for k in keys):
+        state = load_file(str(weights))
+        text_encoder = CLIPTextModel(CLIPTextConfig.from_pretrained(str(folder / "text_encoder")))
+        missing, unexpected = text_encoder.load_state_dict({f"text_model.{k}": v for k, v in state.items()},
+                                                           strict=False)
+        if unexpected or [k for k in missing if "position_ids" not in k]:  # position_ids: a buffer
+            raise ValueError(f"{weights}: does not match its config.json (missing {missing[:3]}, "
+                             f"unexpected {unexpected[:3]})")
+    else:
+        text_encoder = CLIPTextModel.from_pretrained(src, subfolder="text_encoder", use_safetensors=True)
+    slow_files = (folder / "tokenizer" / "vocab.json").is_file()
+    tokenizer = (CLIPTokenizer if slow_files else CLIPTokenizerFast).from_pretrained(src, subfolder="tokenizer")
+    return text_encoder, tokenizer
 
 
 def _hub_file_folder(repo_id: str) -> str | None:
