@@ -110,7 +110,7 @@ class MiniConfig(TypedConfig):
         base = {"broad_images": 192, "base_steps": 60, "finetune_steps": 20, "batch_size": 8,
                 "train_tasks": ("light_on",), "train_demos_per_task": 2, "seeds": 2, "seed_chunk": 2,
                 "target_se": 0.0, "reference_seeds": 2, "gate": "report",
-                "validation_rows": 16,
+                "validation_rows": 4,  # of the 16 robot rows (1 task x 2 demos x 2 cameras x 4 frames)
                 "probe_overrides": {"demos_per_task": 4, "epochs": 10, "eval_every": 10, "eval_episodes": 4,
                                     "horizon": 60, "video_episodes": 0}}
         return cls(**{**base, **overrides})

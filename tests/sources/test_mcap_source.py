@@ -51,8 +51,10 @@ def _header(t: int) -> dict:
 
 
 def write_ros2(path: Path, n: int, kind: str = "compressed", encoding: str = "rgb8", topic: str = TOPIC,
-               language: list[tuple[int, str]] = (), metadata: dict | None = None, chunk_size: int = 8192) -> list[int]:
-    """A ROS 2 bag with n image messages (message k shows index k) plus a distractor topic."""
+               language: list[tuple[int, str]] = (), metadata: dict | None = None, chunk_size: int = 8192,
+               image_format: str = "jpeg", damaged: frozenset[int] = frozenset()) -> list[int]:
+    """A ROS 2 bag with n image messages (message k shows index k) plus a distractor topic.
+    `image_format`: jpeg or png (compressed); `damaged`: messages whose PNG has a wrong IDAT CRC."""
     from mcap_ros2.writer import Writer
 
     times = frame_times(n)
@@ -67,8 +69,10 @@ def write_ros2(path: Path, n: int, kind: str = "compressed", encoding: str = "rg
         events += [(t, "lang", text) for t, text in language]
         for t, what, value in sorted(events, key=lambda e: e[0]):
             if what == "image" and kind == "compressed":
-                jpeg = encode_jpeg(make_frame(value, W, H, hue=30), 90)
-                w.write_message(topic, image, {"header": _header(t), "format": "jpeg", "data": jpeg}, log_time=t)
+                data = encode_jpeg(make_frame(value, W, H, hue=30), 90) if image_format == "jpeg" else \
+                    png_bytes(make_frame(value, W, H, hue=30), bad_crc=value in damaged)
+                w.write_message(topic, image, {"header": _header(t), "format": image_format, "data": data},
+                                log_time=t)
             elif what == "image":
                 w.write_message(topic, image, {"header": _header(t), **raw_fields(make_frame(value, W, H, hue=30), encoding)},
                                 log_time=t)
@@ -82,6 +86,16 @@ def write_ros2(path: Path, n: int, kind: str = "compressed", encoding: str = "rg
             w.add_metadata(name, data)
         w.finish()
     return times
+
+
+def png_bytes(bgr: np.ndarray, bad_crc: bool = False) -> bytes:
+    """A PNG of `bgr`; `bad_crc`: its first IDAT chunk's CRC wrong (a bit flipped on the way)."""
+    data = bytearray(cv2.imencode(".png", bgr)[1].tobytes())
+    if bad_crc:
+        at = data.index(b"IDAT") - 4
+        length = int.from_bytes(data[at:at + 4], "big")
+        data[at + 8 + length] ^= 0xFF  # first byte of the CRC that follows the chunk data
+    return bytes(data)
 
 
 def raw_fields(bgr: np.ndarray, encoding: str) -> dict:
@@ -339,3 +353,26 @@ def test_recordings_and_sidecars_linked_out_of_the_folder_are_refused(tmp_path):
     (logs / "store" / "kept.segments.json").symlink_to(outside / "segments.json")
     _, _, errors = _build(tmp_path, [{**source, "media": "logs/store", "clips": "sidecar"}], name="sidecar")
     assert [(e["clip_id"], e["reason"]) for e in errors] == [("kept.mcap", "path_escape")]
+
+
+def test_one_corrupt_frame_keeps_the_good_frames_of_its_clip(tmp_path):
+    """A real recording's shape: 3 PNG frames, the first with a bad IDAT CRC: 2 rows, not 0."""
+    (tmp_path / "logs").mkdir()
+    write_ros2(tmp_path / "logs" / "three.mcap", 3, image_format="png", damaged=frozenset({0}))
+    assert cv2.imdecode(np.frombuffer(png_bytes(make_frame(0, W, H), bad_crc=True), np.uint8), cv2.IMREAD_COLOR) is None
+    summary, rows, errors = _build(tmp_path, [{"kind": "mcap", "media": "logs/three.mcap", "image_topic": TOPIC,
+                                               "text": "stack the cups"}], frames_per_clip=4)
+    assert errors == []
+    assert sorted(row["media_frame"] for row in rows) == [1, 2]
+    assert all(_decoded(row) == row["media_frame"] for row in rows)
+
+
+def test_a_corrupt_frame_is_replaced_by_a_neighbour_inside_the_window(tmp_path):
+    (tmp_path / "logs").mkdir()
+    write_ros2(tmp_path / "logs" / "long.mcap", 40, image_format="png", damaged=frozenset(range(14, 26, 2)))
+    _, rows, errors = _build(tmp_path, [{"kind": "mcap", "media": "logs/long.mcap", "image_topic": TOPIC,
+                                         "text": "stack the cups"}], frames_per_clip=4)
+    damaged = set(range(14, 26, 2))
+    assert errors == [] and len(rows) >= 3
+    assert all(_decoded(row) == row["media_frame"] and row["media_frame"] not in damaged for row in rows)
+    assert all(13 <= row["media_frame"] <= 26 for row in rows)  # inside the middle third of 40

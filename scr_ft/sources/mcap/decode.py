@@ -57,8 +57,12 @@ def topic_index(path: str, topic: str | None, allow_truncated: bool) -> TopicInd
     return TopicIndex(path, topic, IMAGE_SCHEMAS[next(iter(keys))], [t for t, _ in stamped], rec.truncated)
 
 
-def decode_ranks(index: TopicIndex, ranks: list[int], allow_truncated: bool) -> dict[int, np.ndarray]:
-    """Pass 2: decode the messages at the given ranks, identified by (log time, n-th at that time)."""
+def decode_ranks(index: TopicIndex, ranks: list[int], allow_truncated: bool,
+                 bad: dict[int, ClipError] | None = None) -> dict[int, np.ndarray]:
+    """Pass 2: decode the messages at the given ranks, identified by (log time, n-th at that time).
+
+    `bad`: where given, a message whose payload or image is corrupt is recorded there (rank ->
+    its error) instead of failing the clip, so the caller can keep the clip's good frames."""
     times = index.times
     wanted = {(times[r], r - bisect.bisect_left(times, times[r])): r for r in ranks}
     seen: dict[int, int] = {}
@@ -73,15 +77,20 @@ def decode_ranks(index: TopicIndex, ranks: list[int], allow_truncated: bool) -> 
                 continue
             where = f"{index.path}:{index.topic}@{msg.log_time}"
             try:
-                decoded = decoders.decode(schema, channel, msg.data)
-            except ClipError:
-                raise
-            except Exception as e:  # a malformed CDR/protobuf/JSON payload
-                raise ClipError("corrupt_message", f"{where}: {type(e).__name__}: {e}") from e
-            out[rank] = message_image(index.kind, decoded, where)
-            if len(out) == len(wanted):
+                try:
+                    decoded = decoders.decode(schema, channel, msg.data)
+                except ClipError:
+                    raise
+                except Exception as e:  # a malformed CDR/protobuf/JSON payload
+                    raise ClipError("corrupt_message", f"{where}: {type(e).__name__}: {e}") from e
+                out[rank] = message_image(index.kind, decoded, where)
+            except ClipError as e:
+                if bad is None or e.reason not in ("corrupt_message", "corrupt_image"):
+                    raise
+                bad[rank] = e  # one damaged message: its neighbours are still good frames
+            if len(out) + len(bad or ()) == len(wanted):
                 break
-    missing = sorted(set(ranks) - set(out))
+    missing = sorted(set(ranks) - set(out) - set(bad or ()))
     if missing:
         raise ClipError("corrupt_mcap", f"{index.path}: messages {missing} of {index.topic} could not be read again")
     return out

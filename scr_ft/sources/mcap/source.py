@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import bisect
+import logging
 import os
 from collections.abc import Iterator
+
+import numpy as np
 
 from ... import remote
 from ...config.recipe import McapConfig
@@ -14,6 +17,8 @@ from ..base import ChoosePositions, Source, inside, walk_inside
 from .clips import clips_of
 from .decode import TopicIndex, decode_ranks, topic_index
 from .schemas import require_mcap
+
+log = logging.getLogger(__name__)
 
 
 class McapSource(Source, config=McapConfig, dataset="MCAP recordings"):
@@ -73,6 +78,31 @@ class McapSource(Source, config=McapConfig, dataset="MCAP recordings"):
             self._index = topic_index(path, self.cfg.image_topic, self.cfg.allow_truncated)
         return self._index
 
+    def _decode_good(self, index: TopicIndex, lo: int, positions: list[int]) -> dict[int, np.ndarray]:
+        """Images of the chosen frames (by rank); a corrupt one is replaced by its nearest unchosen
+        neighbour inside the chosen span (the sampler's window), else left out. Raises the first
+        frame's error when no frame decodes."""
+        bad: dict[int, ClipError] = {}
+        images = decode_ranks(index, [lo + p for p in positions], self.cfg.allow_truncated, bad)
+        if bad:
+            span = range(min(positions), max(positions) + 1)
+            taken = set(positions)
+            spare = []
+            for rank in sorted(bad):
+                near = sorted((p for p in span if p not in taken), key=lambda p: (abs(p - (rank - lo)), p))
+                if near:
+                    taken.add(near[0])
+                    spare.append(lo + near[0])
+            more_bad: dict[int, ClipError] = {}
+            if spare:
+                images.update(decode_ranks(index, spare, self.cfg.allow_truncated, more_bad))
+            log.warning("%s: %d corrupt frame(s) of %s left out (%s)%s", index.path, len(bad), index.topic,
+                        next(iter(bad.values())).detail, f", {len(spare) - len(more_bad)} replaced by a neighbour"
+                        if spare else "")
+            if not images:
+                raise next(iter(bad.values()))
+        return images
+
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
         path = self._path(clip.media_path, clip.clip_id)
         if not remote.is_file(path):
@@ -86,7 +116,8 @@ class McapSource(Source, config=McapConfig, dataset="MCAP recordings"):
             raise ClipSkipped("no_frames", f"{clip.clip_id}: no {index.topic} messages in [{start}, {stop})")
         clip.meta["num_frames"] = hi - lo
         positions = choose(hi - lo)
-        images = decode_ranks(index, [lo + p for p in positions], self.cfg.allow_truncated)
+        images = self._decode_good(index, lo, positions)
+        positions = sorted(r - lo for r in images)
         clip.meta["provenance"] = {"stream": index.topic, "media_truncated": bool(index.truncated)}
         clip.meta["frame_provenance"] = {p: {"log_time_ns": times[lo + p]} for p in positions}
         return [
