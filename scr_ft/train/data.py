@@ -15,6 +15,8 @@ therefore independent of --num-workers.
 
 from __future__ import annotations
 
+import functools
+import os
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from typing import Any, Protocol
@@ -126,6 +128,14 @@ class TrainStream(IterableDataset):
             b += workers
 
 
+def _end_with(parent: int, worker_id: int) -> None:
+    from ..lock import die_with_parent
+
+    # torch's own check of the parent runs only between batches: a worker inside a long read
+    # (a stalled remote shard) would outlive a kill -9 of its rank by as long as the read takes
+    die_with_parent(parent)
+
+
 def make_loader(stream: TrainStream, num_workers: int, pin_memory: bool) -> DataLoader:
     # batch_size=None: the stream already yields whole batches, so the loader only adds workers.
     return DataLoader(
@@ -135,6 +145,7 @@ def make_loader(stream: TrainStream, num_workers: int, pin_memory: bool) -> Data
         pin_memory=pin_memory,
         prefetch_factor=4 if num_workers else None,
         persistent_workers=False,
+        worker_init_fn=functools.partial(_end_with, os.getpid()) if num_workers else None,
     )
 
 

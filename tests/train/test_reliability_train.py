@@ -3,6 +3,7 @@ prune, one writer per run / export, clean errors, and integrity of what training
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -293,3 +294,50 @@ def test_an_explicit_cache_dir_from_another_vae_is_refused(tmp_path, tiny_model,
         run_trainer(cfg)
     with pytest.raises(ManifestError, match="another VAE/text encoder"):
         cache_latents(str(manifest), str(other), 64, str(cache), cpu=True)
+
+
+def test_dataloader_workers_end_with_their_killed_rank(tmp_path):
+    """kill -9 of a training process leaves none of its DataLoader workers behind, even one that is
+    inside a long read (torch's own parent check runs only between batches)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = (
+        "import time, torch\n"
+        "from torch.utils.data import IterableDataset\n"
+        "from scr_ft.train.data import make_loader\n"
+        "class Stalls(IterableDataset):\n"
+        "    def __iter__(self):\n"
+        "        yield {'x': torch.zeros(1)}\n"
+        "        time.sleep(600)  # a read that never returns\n"
+        "        yield {'x': torch.zeros(1)}\n"
+        "it = iter(make_loader(Stalls(), 2, False))\n"
+        "next(it)\n"
+        "print(' '.join(str(w.pid) for w in it._workers), flush=True)\n"
+        "time.sleep(600)\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        pids = [int(p) for p in proc.stdout.readline().split()]
+        assert len(pids) == 2
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+
+        def alive(pid: int) -> bool:
+            try:
+                with open(f"/proc/{pid}/stat") as f:
+                    return f.read().rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has ended
+            except FileNotFoundError:
+                return False
+
+        deadline = time.monotonic() + 30  # a bound on the wait, not a timing claim: it ends at once
+        while any(alive(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not any(alive(p) for p in pids), [p for p in pids if alive(p)]
+    finally:
+        proc.kill()
+        for pid in pids if "pids" in locals() else []:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
