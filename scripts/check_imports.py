@@ -30,7 +30,7 @@ from pathlib import Path
 # and `python -m scr_ft.cli`.
 LAYERS: list[tuple[str, list[str]]] = [
     ("foundation", ["scr_ft.io", "scr_ft.licenses", "scr_ft.remote", "scr_ft.errors", "scr_ft.types", "scr_ft.lock",
-                    "scr_ft.checksums", "scr_ft.killpoints", "scr_ft.config.parse", "scr_ft.config.typed",
+                    "scr_ft.checksums", "scr_ft.killpoints", "scr_ft.settings", "scr_ft.config.parse", "scr_ft.config.typed",
                     "scr_ft.plots"]),
     ("formats", ["scr_ft.media", "scr_ft.manifest", "scr_ft.models", "scr_ft.demo_format"]),
     ("data", ["scr_ft.sources", "scr_ft.sampling", "scr_ft.config", "scr_ft.sample_data"]),

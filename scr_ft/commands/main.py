@@ -146,7 +146,10 @@ def main(argv: list[str] | None = None) -> int:
         # a deprecated key or flag is one line ("warning: ... write learning_rate"), not a source excerpt
         warnings.formatwarning = lambda message, category, *_, **__: f"warning: {message}\n"
     try:
-        return run_command(args.func, args)
+        from ..settings import check_environment
+
+        # SCR_FT_* settings: one error naming the variable before anything is read or written
+        return run_command(lambda a: (check_environment(), a.func(a))[1], args)
     except KeyboardInterrupt:
         print("interrupted: complete shards are kept; rerun with --resume", file=sys.stderr)
         return 130
