@@ -817,8 +817,13 @@ case("wait/http-blackhole-video-worker", "wait")(_wait("1003.webm", "blackhole",
 
 
 def _huge_jpeg(env: Env, folder: Path) -> None:
-    """traj0's im_0.jpg replaced by a JPEG whose header claims 30000 x 30000, padded to 24 MiB."""
-    jpg = folder / "bridge/raw/toykitchen1/2023-05-01_10-00-00/raw/traj_group0/traj0/images0/im_0.jpg"
+    """traj0's middle frames (im_8 ... im_15, where the sampler looks) replaced by JPEGs whose
+    header claims 30000 x 30000, each padded to 4 MiB."""
+    for k in range(8, 16):
+        _claim(folder / f"bridge/raw/toykitchen1/2023-05-01_10-00-00/raw/traj_group0/traj0/images0/im_{k}.jpg")
+
+
+def _claim(jpg: Path) -> None:
     data = bytearray(jpg.read_bytes())
     i = 2
     while i < len(data):
@@ -827,7 +832,7 @@ def _huge_jpeg(env: Env, folder: Path) -> None:
             data[i + 5:i + 9] = (30000).to_bytes(2, "big") + (30000).to_bytes(2, "big")
             break
         i += 2 + length
-    jpg.write_bytes(bytes(data) + b"\0" * (24 << 20))
+    jpg.write_bytes(bytes(data) + b"\0" * (4 << 20))
 
 
 def _huge_case(s3: bool):
@@ -845,9 +850,9 @@ def _huge_case(s3: bool):
         res, out = build(env, name, base, ("bridge",), {"AWS_ENDPOINT_URL": env.s3_proxy})
         if bad := crashed(res, out):
             return bad, tail(res, out)
-        sent = sum(n for p, n in faults.sent.items() if p.endswith("traj0/images0/im_0.jpg"))
+        sent = sum(n for p, n in faults.sent.items() if "traj0/images0/im_" in p)
         reasons = {e["reason"] for e in errors(out)}
-        if sent > (4 << 20):
+        if sent > (2 << 20):
             return "silent", f"{sent / 2**20:.0f} MiB fetched before the size bound ({sorted(reasons)})"
         if reasons - {"no_language"}:
             return "clean", f"refused after {sent} bytes: {sorted(reasons)}"

@@ -42,7 +42,7 @@ def front_matter(template: str, values: dict[str, Any]) -> str:
     def token(m: re.Match) -> str:
         return f"__card_{m.group(1)}__"
 
-    text = re.sub(r"^\{\{(\w+)\}\}$", lambda m: f"- {token(m)}", template, flags=re.M)  # a list's items
+    text = re.sub(r"^\{\{(\w+)\}\}$", lambda m: f"- {token(m)}", template, flags=re.MULTILINE)  # a list's items
     doc = yaml.safe_load(_PLACEHOLDER.sub(token, text)) or {}
     missing = sorted({m for m in _PLACEHOLDER.findall(template) if m not in values})
     if missing:

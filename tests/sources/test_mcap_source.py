@@ -360,7 +360,7 @@ def test_one_corrupt_frame_keeps_the_good_frames_of_its_clip(tmp_path):
     (tmp_path / "logs").mkdir()
     write_ros2(tmp_path / "logs" / "three.mcap", 3, image_format="png", damaged=frozenset({0}))
     assert cv2.imdecode(np.frombuffer(png_bytes(make_frame(0, W, H), bad_crc=True), np.uint8), cv2.IMREAD_COLOR) is None
-    summary, rows, errors = _build(tmp_path, [{"kind": "mcap", "media": "logs/three.mcap", "image_topic": TOPIC,
+    _, rows, errors = _build(tmp_path, [{"kind": "mcap", "media": "logs/three.mcap", "image_topic": TOPIC,
                                                "text": "stack the cups"}], frames_per_clip=4)
     assert errors == []
     assert sorted(row["media_frame"] for row in rows) == [1, 2]
