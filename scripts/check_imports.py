@@ -39,6 +39,7 @@ LAYERS: list[tuple[str, list[str]]] = [
     ("train", ["scr_ft.train"]),
     ("encoder", ["scr_ft.encoder"]),
     ("export", ["scr_ft.export"]),
+    ("policy", ["scr_ft.policy"]),  # the encoder as a module for policy learners (robomimic, diffusion_policy)
     ("probe envs", ["scr_ft.probe.envs"]),  # simulators, scripted experts, demos: no encoder, no BC
     ("probe", ["scr_ft.probe"]),
     ("commands", ["scr_ft.commands", "scr_ft.cli", "scr_ft"]),

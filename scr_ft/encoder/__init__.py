@@ -2,10 +2,12 @@
 
 from .attention import AttentionMaps
 from .config import CONFIG_FILE, LAYER_ORDER, PAPER_LAYERS, PRESETS, EncoderConfig, preset_config
-from .model import SCREncoder, block_channels, build_compression_layer
+from .head import HEAD_NORMS, build_compression_layer, compression_head, fit_compression_dim
+from .model import SCREncoder, block_channels
 
 __all__ = [
            "CONFIG_FILE",
+           "HEAD_NORMS",
            "LAYER_ORDER",
            "PAPER_LAYERS",
            "PRESETS",
@@ -14,5 +16,7 @@ __all__ = [
            "SCREncoder",
            "block_channels",
            "build_compression_layer",
+           "compression_head",
+           "fit_compression_dim",
            "preset_config",
 ]

@@ -20,6 +20,7 @@ from torch import nn
 
 from .attention import AttentionMaps, aggregate, record_cross_attention, word_spans
 from .config import LAYER_ORDER, PROMPTED, EncoderConfig, read_encoder_file, recorded_settings, resolve_config
+from .head import build_compression_layer
 from .preprocess import to_pixels
 
 log = logging.getLogger(__name__)
@@ -64,29 +65,6 @@ def resolve_dtype(dtype: Any, device: torch.device) -> torch.dtype:
     return DTYPES[dtype]
 
 
-def build_compression_layer(in_channels: int, out_dim: int, spatial_size: int) -> nn.Sequential:
-    """Conv3x3(in -> c, no bias, padding 1) -> GroupNorm(1 group, c) -> ReLU -> Flatten.
-
-    c = out_dim / spatial_size^2, so the flattened output has exactly `out_dim` numbers (paper's
-    table: 2048 = 32 x 8 x 8, 3072 = 48 x 8 x 8, 8192 = 128 x 8 x 8). The spatial grid is kept;
-    only channels shrink (the OVRL-v2 / VC-1 "compression layer").
-
-    Raises:
-        ValueError: out_dim is not a multiple of spatial_size^2.
-    """
-    cells = spatial_size * spatial_size
-    if out_dim % cells:
-        raise ValueError(f"out_dim {out_dim} must be a multiple of spatial_size^2 = {cells} "
-                         f"(e.g. {max(1, round(out_dim / cells)) * cells})")
-    c = out_dim // cells
-    return nn.Sequential(
-        nn.Conv2d(in_channels, c, kernel_size=3, padding=1, bias=False),
-        nn.GroupNorm(1, c),
-        nn.ReLU(inplace=True),
-        nn.Flatten(),
-    )
-
-
 class SCREncoder(nn.Module):
     """Frozen SD parts + a representation config. Call it on a batch of images."""
 
@@ -95,6 +73,8 @@ class SCREncoder(nn.Module):
         config.validate()
         self.unet, self.vae, self.text_encoder = unet, vae, text_encoder
         self.tokenizer, self.scheduler, self.config = tokenizer, scheduler, config
+        self.source: str | None = None  # the folder or hub id and preset it was loaded with (from_pretrained)
+        self.preset: str | None = None
         for m in (unet, vae, text_encoder):
             m.requires_grad_(False)
             m.eval()
@@ -140,6 +120,7 @@ class SCREncoder(nn.Module):
 
         src = str(path_or_hub_id)
         local = Path(src).is_dir()
+        _check_source(src, unet)
         if verify:
             from ..checksums import verify_checksums
 
@@ -163,6 +144,7 @@ class SCREncoder(nn.Module):
         tokenizer = CLIPTokenizer.from_pretrained(src, subfolder="tokenizer")
         scheduler = DDPMScheduler.from_pretrained(src, subfolder="scheduler")  # the training schedule
         enc = cls(unet_model, vae, text_encoder, tokenizer, scheduler, config)
+        enc.source, enc.preset = src, preset  # what a policy checkpoint records to load it again
         return enc.to(device=device, dtype=dtype)
 
     def train(self, mode: bool = True) -> SCREncoder:
@@ -333,6 +315,25 @@ class SCREncoder(nn.Module):
         else:
             maps = tokens[:, :0]
         return AttentionMaps(words=words, maps=maps, tokens=tokens)
+
+
+def _check_source(src: str, unet: str | Path | None) -> None:
+    """A local path that is no SD folder fails here, naming it (diffusers would take it for a hub id).
+
+    Raises:
+        FileNotFoundError: no such folder, or a folder without the SD parts.
+    """
+    path = Path(src)
+    if path.is_dir():
+        missing = [p for p in ("vae", "text_encoder", "tokenizer", "scheduler", *(() if unet else ("unet",)))
+                   if not (path / p).is_dir()]
+        if missing:
+            raise FileNotFoundError(f"export {src}: not a diffusers SD folder (an scr-ft export or SD-1.5): "
+                                    f"no {', '.join(p + '/' for p in missing)}")
+    elif path.exists():
+        raise FileNotFoundError(f"export {src}: is a file; give the export's folder")
+    elif path.is_absolute() or src.startswith((".", "~")) or src.count("/") != 1:
+        raise FileNotFoundError(f"export {src}: no such folder (nor a hub id of the form org/name)")
 
 
 def _drop_frozen_parts(module: SCREncoder, state_dict: dict, prefix: str, local_metadata: Any) -> None:

@@ -34,9 +34,9 @@ def _as_float_nchw(images: Any) -> torch.Tensor:
     return t.float()
 
 
-def to_pixels(images: Any, resolution: int, device: torch.device | str = "cpu",
-              dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """Images -> `[B, 3, resolution, resolution]` in [-1, 1] on `device`.
+def to_unit(images: Any, resolution: int, device: torch.device | str = "cpu") -> torch.Tensor:
+    """Images -> `[B, 3, resolution, resolution]` float32 in [0, 1] on `device` (cropped and resized;
+    `to_pixels` of it is `to_pixels` of the images: a square input at `resolution` is not resized again).
 
     Raises:
         ValueError: an unsupported shape or dtype.
@@ -49,4 +49,14 @@ def to_pixels(images: Any, resolution: int, device: torch.device | str = "cpu",
     x = x[..., top:top + side, left:left + side]
     if side != resolution:
         x = F.interpolate(x, size=(resolution, resolution), mode="bilinear", align_corners=False, antialias=True)
-    return (x.clamp(0, 1) * 2 - 1).to(dtype)
+    return x.clamp(0, 1)
+
+
+def to_pixels(images: Any, resolution: int, device: torch.device | str = "cpu",
+              dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Images -> `[B, 3, resolution, resolution]` in [-1, 1] on `device`.
+
+    Raises:
+        ValueError: an unsupported shape or dtype.
+    """
+    return (to_unit(images, resolution, device) * 2 - 1).to(dtype)

@@ -19,26 +19,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..encoder import build_compression_layer
+from ..encoder.head import HEAD_NORMS, compression_head
 from .features import FeatureEncoder, TaskFeatures
 
 LR_SCHEDULES = ("constant", "cosine")
 
 
-HEAD_NORMS = ("group", "batch")
-
-
 def _compression_for(shape: tuple[int, ...], out_dim: int, head_norm: str = "group") -> tuple[nn.Module, int]:
     if len(shape) == 1:  # state vector: no compression
         return nn.Identity(), shape[0]
-    c, s = shape[0], shape[-1]
-    cells = s * s
-    out_dim = max(cells, (out_dim // cells) * cells)  # the layer keeps the grid: a multiple of s^2
-    if head_norm == "group":
-        return build_compression_layer(c, out_dim, s), out_dim
-    # the SCR authors' head: BatchNorm over the batch instead of GroupNorm over each frame's map
-    return nn.Sequential(nn.Conv2d(c, out_dim // cells, kernel_size=3, padding=1, bias=False),
-                         nn.BatchNorm2d(out_dim // cells), nn.ReLU(inplace=True), nn.Flatten()), out_dim
+    return compression_head(shape, out_dim, head_norm)
 
 
 def history_index(lengths: list[int], history: int) -> torch.Tensor:
