@@ -37,7 +37,7 @@ def export_fingerprint(encoder: str) -> str:
     return hashlib.sha256(sums.read_bytes()).hexdigest()[:16] if sums.is_file() else ""
 
 
-def load_backbone(config: SCRConfig, cameras: int):
+def load_backbone(config: SCRConfig, cameras: list[str]):
     """The SCRBackbone of `config`, with the export named in any error."""
     from scr_ft.policy import SCRBackbone
 
@@ -118,7 +118,7 @@ class SCRPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         self.cameras = list(config.image_features)
-        self.backbone = load_backbone(config, len(self.cameras))
+        self.backbone = load_backbone(config, self.cameras)  # by name: its errors name the camera
         state = config.robot_state_feature
         self.state_dim = state.shape[0] if state is not None else 0
         self.action_dim = config.action_feature.shape[0]
