@@ -27,6 +27,12 @@ INSTRUCTIONS: dict[str, str] = {
     "slide_open": "slide the cabinet door open",
     "hinge_open": "open the hinged cabinet door",
     "micro_open": "open the microwave door",
+    # Meta-World's own task descriptions (Yu et al., 2019)
+    "assembly": "pick up a nut and place it onto a peg",
+    "bin-picking": "grasp the puck from one bin and place it into another bin",
+    "button-press-topdown": "press a button from the top",
+    "drawer-open": "open a drawer",
+    "hammer": "hammer a screw on the wall",
 }
 
 

@@ -112,10 +112,19 @@ def cmd_probe_demos(args: argparse.Namespace) -> int:
     if demos_per_task(args) is not None:
         given["per_task"] = demos_per_task(args)
     cfg = DemoConfig(**given)
+    demos_dir = args.demos_dir or args.out
+    if args.format == "lerobot":  # checked before anything is rendered
+        from ..probe.envs.lerobot_format import check_target, require_lerobot
+
+        require_lerobot()
+        check_target(args.out)
+        demos_dir = args.demos_dir or f"{args.out.rstrip('/')}_demos"
+    elif args.demos_dir or args.repo_id:
+        raise ValueError("--demos-dir and --repo-id go with --format lerobot")
     get_suite(cfg.suite).require_sim()
     cfg = cfg.resolve()
-    summary = write_demos(args.out, cfg, progress=not args.quiet)
-    print(f"demos: {args.out} ({', '.join(cfg.cameras) or 'no cameras'}, {cfg.image_size} px)")
+    summary = write_demos(demos_dir, cfg, progress=not args.quiet)
+    print(f"demos: {demos_dir} ({', '.join(cfg.cameras) or 'no cameras'}, {cfg.image_size} px)")
     ok = True
     for task, t in summary["tasks"].items():
         if task in cfg.tasks:
@@ -125,6 +134,12 @@ def cmd_probe_demos(args: argparse.Namespace) -> int:
     if not ok:  # the scripted experts failed, not the input
         return fail("some tasks have fewer demos than --demos-per-task (see the failed seeds in demos.json)",
                     EXIT_INTERNAL)
+    if args.format == "lerobot":
+        from ..probe.envs.lerobot_format import write_lerobot
+
+        facts = write_lerobot(demos_dir, args.out, args.repo_id, progress=not args.quiet)
+        print(f"lerobot: {args.out} (v3.0, {facts['episodes']} episodes, {facts['frames']} frames, {facts['fps']} fps, "
+              f"{facts['seconds']:.1f} s): lerobot-train --dataset.repo_id={facts['repo_id']} --dataset.root={args.out}")
     return 0
 
 
@@ -211,7 +226,15 @@ def register(subparsers) -> None:
                               description="Run the scripted experts (scr-ft's IK experts for Franka-Kitchen, "
                                           "metaworld's own policies for Meta-World) on randomised episodes and keep "
                                           "the successful ones, with per-camera frames. Needs scr-ft[probe].")
-    p.add_argument("--out", required=True, help="demos folder")
+    p.add_argument("--out", required=True, help="demos folder (--format lerobot: the LeRobot dataset's root)")
+    p.add_argument("--format", choices=["demos", "lerobot"], default="demos",
+                   help="demos: scr-ft's demos folder (Parquet + JPEG, what scr-ft probe reads); lerobot: also a "
+                        "LeRobot v3.0 dataset at --out, written by lerobot (run it with the lerobot env's scr-ft, "
+                        "scripts/setup_lerobot_env.sh)")
+    p.add_argument("--demos-dir", help="--format lerobot: the demos folder it is made from, kept (default "
+                                       "<out>_demos; resumed when there, scr-ft probe demos_dir=... trains on it)")
+    p.add_argument("--repo-id", help="--format lerobot: the dataset's repo id (default local/<out's name>; "
+                                     "nothing is pushed)")
     DemoConfig.add_arguments(p)
     p.add_argument("--per-task", type=int, dest="old_per_task", help=argparse.SUPPRESS)  # --demos-per-task's old name
     p.add_argument("--quiet", action="store_true")

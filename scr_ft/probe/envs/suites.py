@@ -42,6 +42,8 @@ class Suite:
     small: dict[str, Any] | None = None  # ProbeConfig fields of --protocol small; None: not defined
     # its env's own settings (ProbeConfig / DemoConfig fields, >= 0, 0: off), name -> what it does
     options: dict[str, str] = field(default_factory=dict)
+    control_hz: float = 12.5  # env steps per simulated second (the kitchen's step is 0.08 s)
+    robot: str = "franka"  # the arm (a LeRobot dataset's robot_type)
 
     def make_env(self, task: str, cameras: tuple[str, ...] = (), image_size: int = 256, horizon: int | None = None,
                  **options: Any):
@@ -109,6 +111,7 @@ METAWORLD = Suite(
     proprio_dim=metaworld.PROPRIO_DIM, action_dim=metaworld.ACTION_DIM,
     proprio_doc="first 4 dims of the observation: hand position (3) + gripper opening (1)",
     preset="metaworld", demo_horizon=metaworld.MAX_PATH_LENGTH, success_at_end=True,
+    control_hz=80.0, robot="sawyer",  # frame_skip 5 x 2.5 ms
     env_factory="scr_ft.probe.envs.metaworld:MetaWorldEnv", expert="scr_ft.probe.envs.metaworld:run_expert",
     sim="scr_ft.probe.envs.metaworld:require_sim",
     # the SCR authors' Metaworld_BC_config.yaml
