@@ -8,8 +8,6 @@ with that interpreter and checks the manifests it built here; without the env it
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 from pathlib import Path
 
 import cv2
@@ -23,9 +21,8 @@ from scr_ft.manifest import Manifest
 from scr_ft.pipeline import BuildError, build_dataset
 from scr_ft.sample_data import decode_index, write_video
 from tests.conftest import write_recipe
+from tests.lerobot_env import REPO, needs_lerobot_env, run_in_lerobot_env
 
-REPO = Path(__file__).resolve().parents[2]
-LEROBOT_PYTHON = Path(os.environ.get("SCR_FT_LEROBOT_PYTHON", REPO / ".venv-lerobot" / "bin" / "python"))
 W, H, FPS = 96, 72, 10
 MAIN, WRIST = "observation.images.image_0", "observation.images.wrist"
 V21_EPISODES = [(24, ["put the carrot in the pot"]), (19, ["wipe the table"]), (15, [])]
@@ -150,17 +147,11 @@ def test_v30_without_lerobot_names_the_extra(tmp_path):
 
 
 @pytest.mark.slow  # a build in lerobot's own environment, in a subprocess
-@pytest.mark.skipif(not LEROBOT_PYTHON.exists(),
-                    reason=f"no lerobot environment at {LEROBOT_PYTHON}: bash scripts/setup_lerobot_env.sh (CI builds it)")
+@needs_lerobot_env
 def test_datasets_written_by_lerobot_build_in_its_environment(tmp_path):
     v21 = write_v21(tmp_path / "v21")
     out = tmp_path / "out"
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(REPO)}
-    env.pop("VIRTUAL_ENV", None)
-    proc = subprocess.run([str(LEROBOT_PYTHON), str(REPO / "tests" / "lerobot_env" / "build_with_lerobot.py"),
-                           str(out), str(v21)], env=env, cwd=REPO, capture_output=True, text=True, timeout=900,
-                          check=False)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-6000:]
+    run_in_lerobot_env([REPO / "tests" / "lerobot_env" / "build_with_lerobot.py", out, v21])
     facts = json.loads((out / "facts.json").read_text())
     assert facts["info"]["codebase_version"] == "v3.0" and facts["lerobot_version"].startswith("0.4")
     # lerobot's own reader sees the frames the fixture wrote (the index code = dataset `index`)
