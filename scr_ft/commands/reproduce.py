@@ -59,6 +59,9 @@ def verdict(paired: dict[str, float]) -> str:
     return "no difference detected"
 
 
+ROBOT_FRAMES = 4  # frames per fine-tuning demo
+
+
 class GateFailed(RuntimeError):
     """The base or fine-tuned model did not learn the images: nothing to probe."""
 
@@ -101,6 +104,12 @@ class MiniConfig(TypedConfig):
              if getattr(self, name) < 1]
         if self.target_se < 0:
             p.append(f"target_se: must be >= 0 (0: all seeds), got {self.target_se}")
+        # the fine-tuning manifest: 4 frames of each demo of each task and camera (_robot_recipe)
+        robot_rows = len(self.train_tasks) * self.train_demos_per_task * len(self.train_cameras) * ROBOT_FRAMES
+        for name, rows in (("robot", robot_rows), ("broad", self.broad_images)):
+            if self.validation_rows >= rows:
+                p.append(f"validation_rows: {self.validation_rows} held-out rows leave none of the {name} manifest's "
+                         f"{rows} rows to train on")
         return p
 
     @classmethod
@@ -276,7 +285,7 @@ def _broad_recipe(media: str, cfg: MiniConfig) -> str:
 
 def _robot_recipe(cfg: MiniConfig) -> str:
     return "\n".join(["# written by scr-ft reproduce --mini: kitchen frames of other tasks and cameras",
-                      "name: mini_robot", "seed: 0", "frames_per_clip: 4", "window: middle_third",
+                      "name: mini_robot", "seed: 0", f"frames_per_clip: {ROBOT_FRAMES}", "window: middle_third",
                       f"image_size: {cfg.image_size}", "clips_per_shard: 64", "sources:", "  - kind: probe_demos",
                       "    media: train_demos", f"    cameras: [{', '.join(cfg.train_cameras)}]",
                       "    embodiment: Robot hand"]) + "\n"

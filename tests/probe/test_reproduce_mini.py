@@ -87,3 +87,22 @@ def test_seed_settings_are_checked_by_name(tmp_path):
     with pytest.raises(ValueError, match="seed_chunk") as err:
         reproduce_mini(tmp_path, MiniConfig(seed_chunk=0, target_se=-1.0), progress=False)
     assert "target_se" in str(err.value) and not any(tmp_path.iterdir())
+
+
+def test_quick_leaves_rows_to_train_on_and_held_out_rows_are_checked():
+    quick = MiniConfig.quick()
+    robot_rows = len(quick.train_tasks) * quick.train_demos_per_task * len(quick.train_cameras) * 4
+    assert 0 < quick.validation_rows < robot_rows  # `--quick` exited 2 when it held all 16 robot rows out
+    assert quick.problems() == []
+    bad = MiniConfig.quick(validation_rows=robot_rows)
+    assert any(p.startswith("validation_rows:") and "robot manifest's 16 rows" in p for p in bad.problems())
+
+
+@pytest.mark.slow  # the documented command itself (README / docs/miniature.md): minutes
+def test_documented_reproduce_mini_quick_runs(tmp_path, capsys):
+    from tests.conftest import cli
+
+    out = tmp_path / "mini"
+    assert cli(["reproduce", "--mini", out, "--quick"]) == 0, capsys.readouterr().err[-2000:]
+    doc = json.loads((out / "results.json").read_text())
+    assert list(doc["summary"]) == list(LABELS) and "fine-tuned-base" in doc["paired"]
