@@ -121,3 +121,82 @@ def test_the_link_check_catches_a_missing_page_or_heading(tmp_path, monkeypatch)
         test_relative_links_between_docs_resolve()
     assert "link missing.md" in str(e.value) and "no heading #nowhere" in str(e.value)
     assert "#title" not in str(e.value)
+
+
+# Documented commands no test passes to `scr-ft` with all their flags: the test file that runs the
+# same thing (through the function the command calls, or at toy size), and a string that file must
+# hold. A command the docs add must be run by a test (cli([...]) with its flags) or be listed here.
+RUN_ELSEWHERE: dict[str, tuple[str, str]] = {
+    "scr-ft probe MODEL [--quick \\| --protocol small]": ("tests/probe/test_bc_batched.py", '"small"'),
+    "scr-ft probe exports/scr-ft-v1 --protocol small --encoder scr,random,pixels,blind,state":
+        ("tests/probe/test_reference_kinds.py", "blind"),
+    "scr-ft probe MODEL --protocol small --encoder scr,random,pixels,blind,state":
+        ("tests/probe/test_reference_kinds.py", "blind"),
+    "scr-ft probe-demos --suite metaworld": ("tests/probe/test_metaworld.py", "write_demos"),
+    "scr-ft probe-demos --suite metaworld --out demos/mw --demos-per-task 25":
+        ("tests/probe/test_metaworld.py", "write_demos"),
+    "scr-ft probe-demos --suite franka-kitchen --out demos/fk --demos-per-task 25":
+        ("tests/probe/test_demos.py", "write_demos"),
+    "scr-ft tiny-model": ("tests/conftest.py", "build_tiny_pipeline"),
+    "scr-ft tiny-model demo/tiny": ("tests/conftest.py", "build_tiny_pipeline"),
+    # the paper's full-size run needs its data and 2 GPUs: the same config file and --gpus 2 at toy size
+    "scr-ft train --config jobs/train_paper.yaml --data manifests/scr_ft_mix --output-dir runs/scr_ft --gpus 2":
+        ("tests/train/test_jobs.py", "train_paper.yaml"),
+    "scr-ft train --config jobs/train_paper.yaml --data manifests/scr_ft_mix --output-dir runs/scr_ft --gpus 2 "
+    "--resume latest": ("tests/train/test_ddp_resume.py", "resume"),
+    "scr-ft build-dataset RECIPE.yaml --out manifests/x --executor ray --workers 16":
+        ("tests/executors/test_executors.py", "test_ray_executor_gives_the_local_shards"),
+    "scr-ft build-dataset RECIPE.yaml --out s3://bucket/x --executor ray --ray-address auto":
+        ("tests/executors/test_executors.py", "test_ray_executor_gives_the_local_shards"),
+    "scr-ft build-dataset ... --retry-failed": ("tests/pipeline/test_reliability.py", "retry_failed"),
+    "scr-ft compare RESULTS... [--baseline LABEL] [--out DIR]": ("tests/probe/test_compare.py", "baseline"),
+    "scr-ft reproduce --mini OUT --resume": ("tests/probe/test_reproduce_mini.py", "resume=True"),
+    "scr-ft probe ... --resume": ("tests/probe/test_probe_resume.py", "test_probe_command_resumes_with_the_flag"),
+    "scr-ft probe TINY --suite metaworld --quick --encoder scr,state --cpu-threads 1":
+        ("tests/probe/test_metaworld.py", '"--cpu-threads", "1"'),
+    "scr-ft probe exports/scr-ft-v1 --suite metaworld --encoder scr,sd-vae,random --cameras top_cap2,corner":
+        ("tests/probe/test_metaworld.py", "cameras"),
+    "scr-ft train ... --probe-every N": ("tests/probe/test_train_hook.py", "probe_every"),
+}
+
+
+def _test_invocations() -> list[tuple[str, set[str]]]:
+    """(command, flags) of every literal argument list in tests/ that starts with a command name
+    (what `cli([...])`, `main([...])` and subprocess calls of `scr-ft` are given)."""
+    import ast
+
+    commands = set(_commands())
+    found = []
+    for path in (ROOT / "tests").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.List, ast.Tuple)):
+                words = [e.value for e in node.elts if isinstance(e, ast.Constant) and isinstance(e.value, str)]
+                if words and words[0] == "scr-ft":
+                    words = words[1:]
+                if words and words[0] in commands:
+                    found.append((words[0], {w.split("=")[0] for w in words if w.startswith("--")}))
+    return found
+
+
+def test_every_documented_command_is_run_by_a_test():
+    runs, problems, listed = _test_invocations(), [], set()
+    for page in DOCS:
+        for piece in _code(page.read_text()):
+            for segment in SEPARATOR.split(piece):
+                m = COMMAND.search(segment)
+                if m is None:
+                    continue
+                cmd, flags, text = m.group(1), set(FLAG.findall(segment[m.end():])), segment.strip()
+                if any(c == cmd and flags <= f for c, f in runs):
+                    continue
+                if text in RUN_ELSEWHERE:
+                    listed.add(text)
+                    path, marker = RUN_ELSEWHERE[text]
+                    if marker not in (ROOT / path).read_text():
+                        problems.append(f"{page.relative_to(ROOT)}: {text!r}: {path} no longer holds {marker!r}")
+                    continue
+                problems.append(f"{page.relative_to(ROOT)}: no test runs {text!r} (cli([...]) with its flags, "
+                                "or an entry in RUN_ELSEWHERE)")
+    problems += [f"RUN_ELSEWHERE: {t!r} is not in the docs any more (or a test now runs it)"
+                 for t in set(RUN_ELSEWHERE) - listed]
+    assert not problems, "\n".join(problems)
