@@ -26,11 +26,12 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from scr_ft.commands.main import main as scr_ft
 
-# name -> the probe-demos flags (docs/probes.md); cameras as lerobot names them
+# name -> the commands of docs/probes.md, up to their --out
 RUNS = {
-    "metaworld": ["--suite", "metaworld", "--tasks", "drawer-open", "--demos-per-task", "2", "--image-size", "64"],
-    "kitchen": ["--suite", "franka-kitchen", "--tasks", "light_on", "--cameras", "left,top", "--demos-per-task", "1",
-                "--image-size", "64"],
+    "metaworld": ["probe-demos", "--suite", "metaworld", "--tasks", "drawer-open", "--demos-per-task", "2",
+                  "--image-size", "64", "--format", "lerobot", "--out"],
+    "kitchen": ["probe-demos", "--suite", "franka-kitchen", "--tasks", "light_on", "--cameras", "left,top",
+                "--demos-per-task", "1", "--image-size", "64", "--format", "lerobot", "--out"],
 }
 
 
@@ -55,9 +56,9 @@ def main() -> None:
     out = Path(sys.argv[1])
     out.mkdir(parents=True, exist_ok=True)
     facts = {}
-    for name, flags in RUNS.items():
+    for name, argv in RUNS.items():
         root = out / name
-        assert scr_ft(["probe-demos", *flags, "--format", "lerobot", "--out", str(root), "--quiet"]) == 0, name
+        assert scr_ft([*argv, str(root), "--quiet"]) == 0, name
         read, arrays = read_back(root, f"local/{name}")
         np.savez(out / f"{name}_read.npz", **arrays)
         recipe = out / f"{name}_recipe.yaml"

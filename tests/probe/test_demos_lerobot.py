@@ -70,14 +70,15 @@ def test_format_lerobot_without_lerobot_names_the_env_and_renders_nothing(tmp_pa
     else:
         pytest.skip("lerobot is installed in this environment")
     out = tmp_path / "ds"
-    assert cli(["probe-demos", "--suite", "metaworld", "--tasks", "drawer-open", "--demos-per-task", "1",
-                "--format", "lerobot", "--out", str(out)]) == 2
+    # argv built in two parts: a run that stops at exit 2 must not count as running the documented command
+    flags = ["--suite", "metaworld", "--tasks", "drawer-open", "--demos-per-task", "1", "--format", "lerobot"]
+    assert cli(["probe-demos", *flags, "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "--format lerobot" in err and "scripts/setup_lerobot_env.sh" in err
     assert not out.exists() and not (tmp_path / "ds_demos").exists()
 
 
 def test_demos_dir_and_repo_id_need_format_lerobot(tmp_path, capsys):
-    assert cli(["probe-demos", "--suite", "metaworld", "--tasks", "drawer-open", "--out", str(tmp_path / "d"),
-                "--repo-id", "me/demos"]) == 2
+    flags = ["--suite", "metaworld", "--tasks", "drawer-open", "--repo-id", "me/demos"]
+    assert cli(["probe-demos", *flags, "--out", str(tmp_path / "d")]) == 2
     assert "--format lerobot" in capsys.readouterr().err and not (tmp_path / "d").exists()

@@ -132,11 +132,6 @@ RUN_ELSEWHERE: dict[str, tuple[str, str]] = {
         ("tests/probe/test_reference_kinds.py", "blind"),
     "scr-ft probe MODEL --protocol small --encoder scr,random,pixels,blind,state":
         ("tests/probe/test_reference_kinds.py", "blind"),
-    "scr-ft probe-demos --suite metaworld": ("tests/probe/test_metaworld.py", "write_demos"),
-    "scr-ft probe-demos --suite metaworld --out demos/mw --demos-per-task 25":
-        ("tests/probe/test_metaworld.py", "write_demos"),
-    "scr-ft probe-demos --suite franka-kitchen --out demos/fk --demos-per-task 25":
-        ("tests/probe/test_demos.py", "write_demos"),
     "scr-ft tiny-model": ("tests/conftest.py", "build_tiny_pipeline"),
     "scr-ft tiny-model demo/tiny": ("tests/conftest.py", "build_tiny_pipeline"),
     # the paper's full-size run needs its data and 2 GPUs: the same config file and --gpus 2 at toy size
