@@ -3,7 +3,8 @@
     python tests/lerobot_env/demos_as_lerobot.py OUT
 
 1. `scr-ft probe-demos ... --format lerobot` (the commands docs/probes.md shows) for a Meta-World
-   and a Franka-Kitchen task: scripted demos, then a LeRobot v3.0 dataset written by lerobot.
+   and a Franka-Kitchen task: scripted demos, then a LeRobot v3.0 dataset written by lerobot;
+   run again into the same root, it must stop (exit 2) and leave the dataset as it was.
 2. Reads each back with lerobot's own `LeRobotDataset(repo_id, root=...)`, offline: counts, fps,
    tasks, every row's state and action, and the middle frame of each episode and camera.
 3. `scr-ft build-dataset` on each with a `kind: lerobot` source (every camera).
@@ -59,6 +60,10 @@ def main() -> None:
     for name, argv in RUNS.items():
         root = out / name
         assert scr_ft([*argv, str(root), "--quiet"]) == 0, name
+        info = (root / "meta" / "info.json").read_text()
+        # a second run into the same root stops before rendering and leaves the dataset as it was
+        assert scr_ft([*argv, str(root), "--quiet"]) == 2 and (root / "meta" / "info.json").read_text() == info
+        assert not root.with_name(f"{name}.partial").exists() and not (root / "images").exists()
         read, arrays = read_back(root, f"local/{name}")
         np.savez(out / f"{name}_read.npz", **arrays)
         recipe = out / f"{name}_recipe.yaml"
