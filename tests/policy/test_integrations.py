@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import importlib
 import inspect
 import re
@@ -106,6 +107,11 @@ def test_the_diffusion_policy_config_builds_a_flat_per_camera_backbone(tiny_mode
     flat = torch.moveaxis(out.reshape(2, 2, -1), 0, 1).reshape(2, -1)
     assert flat.shape == (2, 2 * 2048)
     torch.testing.assert_close(flat[:, :2048], rgb_model(cams[0]), rtol=1e-5, atol=1e-5)
+    # without share_rgb_model it deep-copies rgb_model per camera, and its EMA deep-copies the policy
+    rgb_model.eval()
+    twin = copy.deepcopy(rgb_model)
+    assert twin.encoder.unet is not rgb_model.encoder.unet
+    assert torch.equal(twin(cams[1]), rgb_model(cams[1]))
     try:
         from hydra.utils import instantiate
     except ImportError:
