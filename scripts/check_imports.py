@@ -29,9 +29,9 @@ from pathlib import Path
 # the package imports it (they run inside it already). `scr_ft.cli` is the entry point of `scr-ft`
 # and `python -m scr_ft.cli`.
 LAYERS: list[tuple[str, list[str]]] = [
-    ("foundation", ["scr_ft.io", "scr_ft.licenses", "scr_ft.remote", "scr_ft.errors", "scr_ft.types", "scr_ft.lock",
-                    "scr_ft.checksums", "scr_ft.killpoints", "scr_ft.config.parse", "scr_ft.config.typed",
-                    "scr_ft.plots"]),
+    ("foundation", ["scr_ft.fs", "scr_ft.io", "scr_ft.licenses", "scr_ft.remote", "scr_ft.errors", "scr_ft.types",
+                    "scr_ft.lock", "scr_ft.checksums", "scr_ft.killpoints", "scr_ft.settings", "scr_ft.config.parse",
+                    "scr_ft.config.typed", "scr_ft.plots"]),
     ("formats", ["scr_ft.media", "scr_ft.manifest", "scr_ft.models", "scr_ft.demo_format"]),
     ("data", ["scr_ft.sources", "scr_ft.sampling", "scr_ft.config", "scr_ft.sample_data"]),
     ("executors", ["scr_ft.executors"]),
@@ -39,6 +39,7 @@ LAYERS: list[tuple[str, list[str]]] = [
     ("train", ["scr_ft.train"]),
     ("encoder", ["scr_ft.encoder"]),
     ("export", ["scr_ft.export"]),
+    ("policy", ["scr_ft.policy"]),  # the encoder as a module for policy learners (robomimic, diffusion_policy)
     ("probe envs", ["scr_ft.probe.envs"]),  # simulators, scripted experts, demos: no encoder, no BC
     ("probe", ["scr_ft.probe"]),
     ("commands", ["scr_ft.commands", "scr_ft.cli", "scr_ft"]),

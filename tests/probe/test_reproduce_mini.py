@@ -102,3 +102,22 @@ def test_every_stage_config_comes_from_the_one_mini_config(tmp_path):
     assert probe.encoder_resolution == 96
     train = cfg.train_config(tmp_path, "base", tmp_path / "tiny_model", "broad", 5, 1e-3)
     assert train.resolution is None and train.data == str(tmp_path / "manifests" / "broad")
+
+
+def test_quick_leaves_rows_to_train_on_and_held_out_rows_are_checked():
+    quick = MiniConfig.quick()
+    robot_rows = len(quick.train_tasks) * quick.train_demos_per_task * len(quick.train_cameras) * 4
+    assert 0 < quick.validation_rows < robot_rows  # `--quick` exited 2 when it held all 16 robot rows out
+    assert quick.problems() == []
+    bad = MiniConfig.quick(validation_rows=robot_rows)
+    assert any(p.startswith("validation_rows:") and "robot manifest's 16 rows" in p for p in bad.problems())
+
+
+@pytest.mark.slow  # the documented command itself (README / docs/miniature.md): minutes
+def test_documented_reproduce_mini_quick_runs(tmp_path, capsys):
+    from tests.conftest import cli
+
+    out = tmp_path / "mini"
+    assert cli(["reproduce", "--mini", out, "--quick"]) == 0, capsys.readouterr().err[-2000:]
+    doc = json.loads((out / "results.json").read_text())
+    assert list(doc["summary"]) == list(LABELS) and "fine-tuned-base" in doc["paired"]
