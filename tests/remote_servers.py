@@ -13,6 +13,7 @@ import http.server
 import os
 import socket
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -75,10 +76,14 @@ def http_folder(folder: Path) -> Iterator[str]:
 
 class DroppingProxy:
     """A TCP proxy to `upstream` (host, port). While `drops` > 0, each response longer than
-    `after` bytes is cut there (the connection closed mid-body) and `drops` goes down by one."""
+    `after` bytes is cut there (the connection closed mid-body) and `drops` goes down by one.
+    `delay_s`: each chunk the client sends waits that long before it goes on (a GET, HEAD or LIST
+    is one chunk), as if the store answered every request `delay_s` later; connections wait
+    independently, so concurrent requests overlap as they would on a network."""
 
-    def __init__(self, upstream: tuple[str, int], after: int = 2048):
+    def __init__(self, upstream: tuple[str, int], after: int = 2048, delay_s: float = 0.0):
         self.upstream, self.after, self.drops, self.dropped = upstream, after, 0, 0
+        self.delay_s = delay_s
         self.sock = socket.socket()
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind(("127.0.0.1", 0))
@@ -101,6 +106,8 @@ class DroppingProxy:
         def forward() -> None:
             with contextlib.suppress(OSError):
                 while data := client.recv(65536):
+                    if self.delay_s:
+                        time.sleep(self.delay_s)
                     up.sendall(data)
             with contextlib.suppress(OSError):
                 up.shutdown(socket.SHUT_WR)
