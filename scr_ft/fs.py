@@ -152,7 +152,12 @@ def _client(protocol: str):
     except ImportError as e:  # fsspec comes with the remote extra (and with datasets)
         raise ImportError(f"{protocol}:// paths need fsspec and its backend: pip install 'scr-ft[remote]'") from e
     # one instance per protocol; fsspec reads the standard environment for credentials
-    return fsspec.filesystem(protocol)
+    return fsspec.filesystem(protocol, **_OPTIONS.get(protocol, {}))
+
+
+# s3fs splits a whole-file read of a large object into parallel ranges, so it asks every object's
+# size first: two round trips per small file. Large files are read through RangeFile here anyway.
+_OPTIONS: dict[str, dict[str, Any]] = {"s3": {"max_concurrency": 1}}
 
 
 def filesystem(url: str):
@@ -191,13 +196,40 @@ def _retry(call: Callable[[], Any], url: str, where: str = "", tries: int | None
 
 # --- reading -----------------------------------------------------------------------------------
 
+_REMEMBERED: dict[str, dict | None] | None = None  # info per remote path, inside `remembering()`
+
+
+@contextlib.contextmanager
+def remembering() -> Iterator[None]:
+    """Inside, each remote file's info (size, ETag, whether it exists) is asked of the store once,
+    and a folder listing answers for the files it lists: a shard's clips look up one video or
+    trajectory several times (is it there, how big, open it, probe it), each lookup a round trip.
+    For the span of one shard or one plan, whose inputs do not change under it; nested uses share
+    the outer one."""
+    global _REMEMBERED
+    if _REMEMBERED is not None:
+        yield
+        return
+    _REMEMBERED = {}
+    try:
+        yield
+    finally:
+        _REMEMBERED = None
+
+
 def info(path: str) -> dict | None:
     """A remote file's fsspec info (size, ETag...), or None when it does not exist."""
     fs, p = filesystem(path)
+    memo = _REMEMBERED
+    if memo is not None and path in memo:
+        return memo[path]
     try:
-        return fs.info(p)
+        found = fs.info(p)
     except (FileNotFoundError, OSError):
-        return None
+        found = None
+    if memo is not None:
+        memo[path] = found
+    return found
 
 
 def is_file(path: str) -> bool:
@@ -230,11 +262,13 @@ def _entries(path: str) -> list[tuple[str, bool]]:
         infos = fs.ls(p, detail=True)
     except (FileNotFoundError, OSError):
         return []
-    out = {}
+    out, memo = {}, _REMEMBERED
     for entry in infos:
         name = entry["name"].rstrip("/").rsplit("/", 1)[-1]
         if name and entry["name"].rstrip("/") != p.rstrip("/"):
             out[name] = entry.get("type") == "directory"
+            if memo is not None and not out[name] and "size" in entry:
+                memo.setdefault(join(path, name), entry)  # a listed file: its info came with the listing
     return sorted(out.items())
 
 
@@ -265,16 +299,24 @@ def read_bytes(path: str) -> bytes:
     return _retry(lambda: fs.cat_file(p), path)
 
 
-def read_many(paths: list[str], workers: int | None = None) -> list[bytes]:
-    """`read_bytes` of every path, in order. Remote paths are fetched concurrently, at most
+def read_many(paths: list[str], workers: int | None = None) -> Iterator[bytes]:
+    """`read_bytes` of every path, yielded in order. Remote paths are fetched concurrently, at most
     `workers` (SCR_FT_REMOTE_FETCHES, default 8) at a time, so a clip of many small files costs
-    about one round trip per `workers` files, not one each. The first error is raised (a missing
-    file as FileNotFoundError, a store that keeps failing as RemoteReadError), as one by one."""
+    about one round trip per `workers` files, not one each. A path's error (FileNotFoundError,
+    RemoteReadError...) is raised when the iteration reaches it, as reading one by one would;
+    leaving early cancels the fetches not yet started."""
     workers = int(workers or os.environ.get(FETCHES_ENV) or DEFAULT_FETCHES)
     if len(paths) < 2 or workers < 2 or not any(is_remote(p) for p in paths):
-        return [read_bytes(p) for p in paths]
+        yield from (read_bytes(p) for p in paths)
+        return
     with ThreadPoolExecutor(min(workers, len(paths)), thread_name_prefix="scr-ft-fetch") as pool:
-        return list(pool.map(read_bytes, paths))
+        futures = [pool.submit(read_bytes, p) for p in paths]
+        try:
+            for f in futures:
+                yield f.result()
+        finally:
+            for f in futures:
+                f.cancel()
 
 
 class RangeFile(io.RawIOBase):

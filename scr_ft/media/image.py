@@ -119,11 +119,18 @@ def decode_image(data: bytes, what: str) -> np.ndarray:
 
 
 def read_image_file(path: str) -> np.ndarray:
-    try:
-        data = fs.read_bytes(path)
-    except OSError as e:
-        raise ClipError("missing_media", f"{path}: {e.strerror or e}") from e
-    return decode_image(data, path)
+    return next(read_image_files([path]))
+
+
+def read_image_files(paths: list[str]) -> Iterator[np.ndarray]:
+    """Each image decoded, in order; remote files are fetched together (fs.read_many)."""
+    data = fs.read_many(paths)
+    for path in paths:
+        try:
+            raw = next(data)
+        except OSError as e:
+            raise ClipError("missing_media", f"{path}: {e.strerror or e}") from e
+        yield decode_image(raw, path)
 
 
 def resize_center_crop(img: np.ndarray, size: int) -> np.ndarray:

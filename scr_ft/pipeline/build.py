@@ -20,6 +20,7 @@ from typing import Any
 import yaml
 from tqdm import tqdm
 
+from .. import fs
 from ..config.recipe import DataRecipe, parse_recipe
 from ..errors import ManifestError
 from ..executors import Executor, LocalExecutor
@@ -109,7 +110,8 @@ def plan_clips(recipe: DataRecipe) -> list[tuple[int, Clip]]:
     plan = []
     first: dict[tuple[str, str], Clip] = {}
     for i, cfg in enumerate(recipe.sources):
-        clips = list(build_source(cfg).list_clips())
+        with fs.remembering():  # a source's listing answers its later lookups
+            clips = list(build_source(cfg).list_clips())
         if cfg.max_clips is not None and len(clips) > cfg.max_clips:
             # A seeded subset that grows monotonically with max_clips; plan order is kept.
             def rank(c: Clip) -> bytes:

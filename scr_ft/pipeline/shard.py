@@ -8,6 +8,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from .. import fs
 from ..config.recipe import DataRecipe, SourceConfig, parse_recipe
 from ..errors import ClipError, ClipSkipped
 from ..fs import RemoteReadError
@@ -142,7 +143,7 @@ def run_shard(
     sources: dict[int, Source] | None = None,
 ) -> dict[str, Any]:
     """Process every clip of a shard and write it; `on_clip(position)` is called before each clip."""
-    with max_image_pixels(recipe.max_image_pixels):
+    with max_image_pixels(recipe.max_image_pixels), fs.remembering():  # one lookup per remote file
         return _run_shard(recipe, out_dir, task, on_clip, sources if sources is not None else {})
 
 

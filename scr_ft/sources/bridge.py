@@ -15,7 +15,7 @@ from collections.abc import Iterator
 from .. import fs
 from ..config.recipe import BridgeConfig
 from ..errors import ClipError
-from ..media import read_image_file
+from ..media import read_image_files
 from ..types import Clip, Frame
 from .base import ChoosePositions, Source, SourceError, inside, walk_inside
 
@@ -62,9 +62,11 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
         except ClipError as e:
             clip.reject = ("failed", e.reason, e.detail)
             return clip
-        text = ""
-        if fs.is_file(lang):  # its first line, as text mode reads it (any newline convention)
-            text = io.StringIO(fs.read_bytes(lang).decode("utf-8", errors="replace"), newline=None).readline().strip()
+        try:  # its first line, as text mode reads it (any newline convention); one GET, no lookup first
+            data = fs.read_bytes(lang)
+        except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+            data = b""
+        text = io.StringIO(data.decode("utf-8", errors="replace"), newline=None).readline().strip()
         clip.text = text
         if not text:
             clip.reject = ("skipped", "no_language", f"{rel}: no lang.txt or an empty first line")
@@ -80,9 +82,8 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
         if not numbered:
             raise ClipError("missing_media", f"{folder}: no im_<k>.jpg images")
         clip.meta["num_frames"] = len(numbered)
-        return [
-            Frame(position=p, frame_index=p, timestamp_s=p / BRIDGE_FPS, media_frame=numbered[p][0],
-                  image_bgr=read_image_file(inside(self.cfg.media, f"{clip.media_path}/{numbered[p][1]}",
-                                                   clip.clip_id)))
-            for p in choose(len(numbered))
-        ]
+        positions = choose(len(numbered))
+        paths = [inside(self.cfg.media, f"{clip.media_path}/{numbered[p][1]}", clip.clip_id) for p in positions]
+        # fetched together (remote: concurrently), decoded in order, each error raised where it belongs
+        return [Frame(position=p, frame_index=p, timestamp_s=p / BRIDGE_FPS, media_frame=numbered[p][0], image_bgr=img)
+                for p, img in zip(positions, read_image_files(paths))]

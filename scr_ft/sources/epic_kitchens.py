@@ -23,7 +23,7 @@ from collections.abc import Iterator
 from .. import fs
 from ..config.recipe import EpicKitchensConfig
 from ..errors import ClipError
-from ..media import VideoReader, decode_image, read_image_file, square_bgr, to_bgr
+from ..media import VideoReader, decode_image, read_image_files, square_bgr, to_bgr
 from ..types import Clip, Frame
 from .base import ChoosePositions, Source, SourceError, inside
 
@@ -253,10 +253,9 @@ class EpicKitchensSource(Source, config=EpicKitchensConfig, dataset="EPIC-KITCHE
                 if self._tar is None or self._tar.path != path:
                     self._tar = _TarFrames(path)
                 images = {n: self._tar.read(name) for n, name in zip(numbers, names)}
-            else:  # a frame file may be a symlink
-                images = {n: read_image_file(inside(self.cfg.media, os.path.join(clip.media_path, name),
-                                                    clip.meta["row"]))
-                          for n, name in zip(numbers, names)}
+            else:  # a frame file may be a symlink; remote frames are fetched together
+                paths = [inside(self.cfg.media, os.path.join(clip.media_path, name), clip.meta["row"]) for name in names]
+                images = dict(zip(numbers, read_image_files(paths)))
             media_frames = numbers
         return [
             Frame(position=p, frame_index=n, timestamp_s=(n - start) / grid, media_frame=m, image_bgr=images[m])
