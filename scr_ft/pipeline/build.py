@@ -181,10 +181,16 @@ def build_dataset(
     if executor is not None and workers is not None:
         raise ValueError("build_dataset: pass workers to the executor, not beside it")
     executor = executor or LocalExecutor(1 if workers is None else workers)
-    out = Folder(out_dir)
+    if str(out_dir).split("://", 1)[0].lower() in ("http", "https"):
+        raise BuildError(f"--out {out_dir}: http(s) locations are read-only here; write the manifest to a local "
+                         "folder, s3:// or gs:// (and serve it over http from there)")
     log = (lambda msg: print(msg, file=sys.stderr)) if progress else (lambda msg: None)
-    created = not out.exists()
-    held = _lock_build(out, executor, "build-dataset")
+    try:  # rejected credentials, an unknown bucket: one error naming the output, nothing started
+        out = Folder(out_dir)
+        created = not out.exists()
+        held = _lock_build(out, executor, "build-dataset")
+    except OSError as e:
+        raise BuildError(f"--out {out_dir}: cannot be used as the output folder ({e})") from e
     try:
         return _build_locked(recipe, out, executor, resume, overwrite, retry_failed, log, progress)
     finally:

@@ -63,8 +63,13 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
             clip.reject = ("failed", e.reason, e.detail)
             return clip
         text = ""
-        if remote.is_file(lang):  # its first line, as text mode reads it (any newline convention)
-            text = io.StringIO(remote.read_bytes(lang).decode("utf-8", errors="replace"), newline=None).readline().strip()
+        try:
+            if remote.is_file(lang):  # its first line, as text mode reads it (any newline convention)
+                text = io.StringIO(remote.read_bytes(lang).decode("utf-8", errors="replace"),
+                                   newline=None).readline().strip()
+        except remote.RemoteReadError as e:  # the store failed, not the data: a later --resume reads it again
+            clip.reject = ("failed", "remote_read", str(e))
+            return clip
         clip.text = text
         if not text:
             clip.reject = ("skipped", "no_language", f"{rel}: no lang.txt or an empty first line")
