@@ -191,6 +191,8 @@ class FileHandler(_FaultMixin, http.server.SimpleHTTPRequestHandler):
             return super().do_HEAD() if head else super().do_GET()
         data = self.versions.get(path) or local.read_bytes()
         etag = '"' + hashlib.md5(data).hexdigest() + '"'
+        if self.headers.get("If-Match") not in (None, "*", etag):  # RFC 9110: another version: 412
+            return self._fault_status(Rule("", "status", code=412), head)
         mtime = local.stat().st_mtime + (1 if path in self.versions else 0)
         headers = [("Content-Type", "application/octet-stream"), ("ETag", etag),
                    ("Last-Modified", email.utils.formatdate(mtime, usegmt=True)), ("Connection", "close")]
