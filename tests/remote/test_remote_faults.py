@@ -90,3 +90,113 @@ def test_out_s3_with_rejected_credentials_is_one_error(sample_root, tmp_path, mo
     finally:
         server.shutdown()
         remote.forget_filesystems()
+
+
+def _epic_only(root: Path, url: str) -> dict:
+    return _recipe(root, url, ("epic_kitchens_100",))
+
+
+@pytest.mark.parametrize("rel", ["%2e%2e/outside/P01/videos/P01_01.MP4", "%2E%2E/x", "..%2foutside%2fx",
+                                 "%252e%252e/x", "P01/videos/P01_01.MP4?", "P01/x#frag", "P01\\..\\..\\x",
+                                 "P01%5c..%5c..%5cx", "P01%00/x", "%2fetc/passwd"])
+def test_a_path_from_data_is_checked_after_every_decoding(rel):
+    from scr_ft.fs import PathEscape, inside
+
+    for root in ("http://127.0.0.1:9/data/EPIC-KITCHENS", "s3://lab/sample/EPIC-KITCHENS"):
+        with pytest.raises(PathEscape):
+            inside(root, rel)
+    assert inside("s3://lab/x", "P01/a%20b.jpg") == "s3://lab/x/P01/a%20b.jpg"  # an escape that stays inside
+
+
+def test_a_percent_encoded_escape_reads_nothing_outside_the_root(sample_copy, tmp_path, monkeypatch):
+    planted = sample_copy / "outside" / "P01" / "videos"
+    planted.mkdir(parents=True)
+    (planted / "P01_01.MP4").write_bytes((sample_copy / "EPIC-KITCHENS/P01/videos/P01_01.MP4").read_bytes())
+    csv = sample_copy / "EPIC_100_train.csv"
+    csv.write_text(csv.read_text().replace(",P01,P01_01,", ",%2e%2e/outside/P01,P01_01,"))
+    rules = faults_bench.Faults()
+    server, url = faults_bench.serve(faults_bench.FileHandler, faults=rules, versions={}, root=str(sample_copy))
+    monkeypatch.setenv(remote.CACHE_ENV, str(tmp_path / "cache"))
+    try:
+        out = tmp_path / "m"
+        recipe = write_recipe(tmp_path / "r.yaml", _epic_only(sample_copy, url))
+        assert cli(["build-dataset", recipe, "--out", out, "--workers", "0", "--quiet"]) == 0
+    finally:
+        server.shutdown()
+    escaped = [e for e in _errors(out) if e["reason"] == "path_escape"]
+    assert len(escaped) == 4  # the CSV's four P01_01 narrations
+    sent = [p for p in rules.sent if "outside" in p]
+    assert sent == [], sent  # not one byte of the planted file was served
+
+
+def test_an_object_rewritten_while_the_build_reads_it_fails_as_remote_changed(sample_root, faulty, tmp_path):
+    url, rules = faulty
+    # the video changes (same size, new ETag) after its first GET: its later reads are another version
+    rules.rules = [faults_bench.Rule("P01_01.MP4", "rewrite", method="GET", after=1, times=1)]
+    out = tmp_path / "m"
+    recipe = write_recipe(tmp_path / "r.yaml", _epic_only(sample_root, url))
+    assert cli(["build-dataset", recipe, "--out", out, "--workers", "0", "--quiet"]) == 0
+    changed = [e for e in _errors(out) if e["reason"] == "remote_changed"]
+    assert changed and all("P01_01.MP4" in e["detail"] for e in changed)
+    from scr_ft.manifest import Manifest
+
+    rows = list(Manifest(out).rows(["clip_id"]))
+    assert {r["clip_id"] for r in rows}.isdisjoint({e["clip_id"] for e in changed})
+
+
+def test_a_damaged_cache_entry_is_fetched_again(sample_root, faulty, tmp_path):
+    from scr_ft.fs import MediaCache, info
+
+    url, _ = faulty
+    video = f"{url}/EPIC-KITCHENS/P01/videos/P01_01.MP4"
+    expected = (sample_root / "EPIC-KITCHENS/P01/videos/P01_01.MP4").read_bytes()
+    cache = MediaCache(tmp_path / "c")
+    entry = cache.fetch(video, info(video))
+    assert entry.read_bytes() == expected
+    entry.write_bytes(expected[:1000] + bytes(b ^ 0xFF for b in expected[1000:]))  # other bytes, same size
+    again = cache.fetch(video, info(video))
+    assert again == entry and again.read_bytes() == expected
+
+
+@pytest.mark.parametrize(("code", "reason"), [(503, "remote_read"), (500, "remote_read"), (429, "remote_read"),
+                                              (404, "missing_media")])
+def test_a_failing_lookup_is_transient_and_only_a_404_is_missing(sample_root, faulty, tmp_path, code, reason):
+    url, rules = faulty
+    rules.rules = [faults_bench.Rule("P01_01.MP4", "status", code=code)]
+    out = tmp_path / "m"
+    data = _epic_only(sample_root, url)
+    data["sources"][0]["frames_from"] = "video"
+    recipe = write_recipe(tmp_path / "r.yaml", data)
+    assert cli(["build-dataset", recipe, "--out", out, "--workers", "0", "--quiet"]) == 0
+    p01 = [e for e in _errors(out) if e["clip_id"].startswith("P01_01")]
+    assert len(p01) == 4 and {e["reason"] for e in p01} == {reason}, p01
+
+
+def test_a_listing_that_fails_is_an_error_not_a_smaller_dataset(sample_root, faulty, tmp_path, capsys):
+    url, rules = faulty
+    rules.rules = [faults_bench.Rule("/bridge/raw/toykitchen1/", "status", method="GET", code=500, times=None)]
+    out = tmp_path / "m"
+    recipe = write_recipe(tmp_path / "r.yaml", _recipe(sample_root, url, ("bridge_v2",)))
+    code = cli(["build-dataset", recipe, "--out", out, "--workers", "0", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "planning stopped, a remote read failed" in err, err
+
+
+def test_a_stalled_server_cannot_hold_an_inline_build(sample_root, faulty, tmp_path):
+    """Headers trickled one byte a second: each request has a bound, so the clip ends as
+    remote_read instead of the build waiting (run in a child process, so that a regression is a
+    failed test, not a hung suite)."""
+    import os
+    import subprocess
+    import sys
+
+    url, rules = faulty
+    rules.rules = [faults_bench.Rule("1001.webm", "trickle", method="GET")]
+    out = tmp_path / "m"
+    recipe = write_recipe(tmp_path / "r.yaml", _recipe(sample_root, url, ("ssv2",)))
+    env = {**os.environ, "SCR_FT_REMOTE_TIMEOUT_S": "1", "SCR_FT_REMOTE_RETRIES": "1"}
+    proc = subprocess.run([sys.executable, "-m", "scr_ft.cli", "build-dataset", str(recipe), "--out", str(out),
+                           "--workers", "0", "--quiet"], env=env, capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    failed = [e for e in _errors(out) if e["clip_id"] == "1001"]
+    assert [e["reason"] for e in failed] == ["remote_read"]
