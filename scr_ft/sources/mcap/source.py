@@ -9,7 +9,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from ... import remote
+from ... import fs
 from ...config.recipe import McapConfig
 from ...errors import ClipError, ClipSkipped
 from ...types import Clip, Frame
@@ -34,26 +34,26 @@ class McapSource(Source, config=McapConfig, dataset="MCAP recordings"):
         """(path, inside) of every recording, in order; `inside` False for a linked folder that
         leads out of the root (not entered)."""
         root = self.cfg.media
-        if remote.is_file(root):
+        if fs.is_file(root):
             return [(root, True)]
         found = []
         for dirpath, dirnames, filenames in walk_inside(root):
             if dirnames is None:
                 found.append((dirpath, False))
                 continue
-            found.extend((remote.join(dirpath, f), True) for f in filenames if f.endswith(".mcap"))
+            found.extend((fs.join(dirpath, f), True) for f in filenames if f.endswith(".mcap"))
         return found
 
     def _rel(self, path: str) -> str:
         root = self.cfg.media
-        return os.path.basename(path) if remote.is_file(root) else os.path.relpath(path, root)
+        return os.path.basename(path) if fs.is_file(root) else os.path.relpath(path, root)
 
     def _root(self) -> str:
         root = self.cfg.media
-        return os.path.dirname(root) if remote.is_file(root) else root
+        return os.path.dirname(root) if fs.is_file(root) else root
 
     def _path(self, rel: str, where: str) -> str:
-        if remote.is_file(self.cfg.media):  # the recipe names the recording itself
+        if fs.is_file(self.cfg.media):  # the recipe names the recording itself
             return self.cfg.media
         return inside(self.cfg.media, rel, where)  # a listed recording may be a symlink
 
@@ -105,7 +105,7 @@ class McapSource(Source, config=McapConfig, dataset="MCAP recordings"):
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
         path = self._path(clip.media_path, clip.clip_id)
-        if not remote.is_file(path):
+        if not fs.is_file(path):
             raise ClipError("missing_media", f"{path}: no such file")
         index = self._topic_index(path)
         times = index.times
