@@ -70,8 +70,25 @@ class RemoteReadError(Exception):
     `remote_read`, a failure `--resume` retries, not as bad data."""
 
 
+class RemoteChanged(RemoteReadError):
+    """A remote object is not the version this process first saw (its ETag / generation /
+    Last-Modified and size moved): reading on would mix two versions of one file. Recorded as
+    `remote_changed`."""
+
+
 class PathEscape(ValueError):
     """A path read from data leads outside the folder it belongs to."""
+
+
+def _decodings(rel: str) -> list[str]:
+    """`rel` and what a server may make of it: percent-escapes undone (repeatedly: `%252e` is
+    `%2e` after one decoding, `.` after two)."""
+    from urllib.parse import unquote
+
+    forms = [rel]
+    while (nxt := unquote(forms[-1])) != forms[-1] and len(forms) < 4:
+        forms.append(nxt)
+    return forms
 
 
 # --- locations ---------------------------------------------------------------------------------
@@ -112,9 +129,15 @@ def inside(root: str | os.PathLike, rel: str, real: bool = False) -> str:
     if "://" in rel or rel.startswith("/") or os.path.isabs(rel):
         raise PathEscape(f"path {rel!r} must be relative to {root}")
     if is_remote(root):
+        # a URL is decoded again by the server (and a store's client may read `?`/`#` as a query
+        # or a version): the rule holds for every form the path can take on the way
+        for form in _decodings(rel):
+            norm = posixpath.normpath(form) if form else "."
+            if any(c in form for c in "\\\0?#") or form.startswith("/") or "://" in form \
+                    or norm == ".." or norm.startswith("../"):
+                raise PathEscape(f"path {rel!r} escapes its root {root} (as {form!r})" if form != rel else
+                                 f"path {rel!r} escapes its root {root}")
         norm = posixpath.normpath(rel) if rel else "."
-        if "\\" in rel or norm == ".." or norm.startswith("../"):
-            raise PathEscape(f"path {rel!r} escapes its root {root}")
         return root.rstrip("/") if norm == "." else join(root, norm)
     base = local_path(root)
     real_root = Path(base).resolve()
@@ -151,8 +174,24 @@ def _client(protocol: str):
         import fsspec
     except ImportError as e:  # fsspec comes with the remote extra (and with datasets)
         raise ImportError(f"{protocol}:// paths need fsspec and its backend: pip install 'scr-ft[remote]'") from e
-    # one instance per protocol; fsspec reads the standard environment for credentials
-    return fsspec.filesystem(protocol)
+    # one instance per protocol; fsspec reads the standard environment for credentials. Every
+    # request has a bound (SCR_FT_REMOTE_TIMEOUT_S to connect and between bytes, 4 x that in all),
+    # and the backends' own retries are off: _retry is the one retry loop, so its count holds
+    from .settings import remote_timeout_s
+
+    t = remote_timeout_s()
+    options: dict[str, Any] = {}
+    if protocol in ("http", "https"):
+        import aiohttp
+
+        options["client_kwargs"] = {"timeout": aiohttp.ClientTimeout(total=4 * t, connect=t, sock_connect=t,
+                                                                     sock_read=t)}
+    elif protocol in ("s3", "s3a"):
+        options.update(retries=1, config_kwargs={"connect_timeout": t, "read_timeout": t,
+                                                 "retries": {"max_attempts": 1, "mode": "standard"}})
+    elif protocol in ("gs", "gcs"):
+        options["requests_timeout"] = 4 * t
+    return fsspec.filesystem(protocol, **options)
 
 
 def filesystem(url: str):
@@ -173,31 +212,130 @@ def forget_filesystems() -> None:
             cls.clear_instance_cache()
 
 
+_DEADLINE: list[float] = []  # monotonic time by which the current clip's reads must end (see deadline)
+
+
+@contextlib.contextmanager
+def deadline(seconds: float | None) -> Iterator[None]:
+    """Remote reads inside give up (RemoteReadError) once `seconds` have passed: the bound of
+    one clip when it is read in this process (`--workers 0`), where no watchdog can kill it."""
+    _DEADLINE.append(time.monotonic() + seconds if seconds else float("inf"))
+    try:
+        yield
+    finally:
+        _DEADLINE.pop()
+
+
+def status_of(e: BaseException) -> int | None:
+    """The HTTP status behind a backend's exception (aiohttp's, botocore's), if it says one."""
+    seen = 0
+    while e is not None and seen < 8:
+        status = getattr(e, "status", None) or getattr(e, "code", None)
+        if isinstance(status, int) and 100 <= status < 600:
+            return status
+        meta = (getattr(e, "response", None) or {}) if isinstance(getattr(e, "response", None), dict) else {}
+        code = meta.get("ResponseMetadata", {}).get("HTTPStatusCode")
+        if isinstance(code, int):
+            return code
+        e, seen = e.__cause__ or e.__context__, seen + 1
+    return None
+
+
+def _definitely_missing(e: BaseException) -> bool:
+    """A FileNotFoundError that means the object is not there (a 404 / NoSuchKey, or a local
+    miss), not one a backend made of a failed request (fsspec's http client turns any failed
+    HEAD and GET into FileNotFoundError)."""
+    status = status_of(e)
+    return status is None or status in (404, 410)
+
+
 def _retry(call: Callable[[], Any], url: str, where: str = "", tries: int | None = None):
-    """`call()`, tried again (with backoff) on any error but a missing or forbidden file."""
-    tries = max(1, int(tries or os.environ.get(RETRIES_ENV) or 4))
+    """`call()`, tried again (with backoff) on any error but a missing or forbidden file. A 5xx,
+    429 / SlowDown, timeout or dropped connection is transient: after the last try it is a
+    RemoteReadError (`remote_read`, which --resume retries); only a definite 404 is missing."""
+    from .settings import remote_retries
+
+    tries = max(1, int(tries or remote_retries()))
     problem = ""
     for attempt in range(tries):
         if attempt:
             time.sleep(min(2.0, 0.1 * 2 ** attempt))
+        if _DEADLINE and time.monotonic() > _DEADLINE[-1]:
+            raise RemoteReadError(f"{url}{where}: the clip's time limit passed ({problem or 'waiting'})")
         try:
             return call()
-        except (FileNotFoundError, PermissionError, IsADirectoryError):
+        except FileNotFoundError as e:
+            if _definitely_missing(e):
+                raise
+            problem = f"{type(e.__cause__ or e).__name__} {status_of(e)}: {e.__cause__ or e}"
+        except (PermissionError, IsADirectoryError, RemoteChanged):
             raise
-        except Exception as e:  # noqa: BLE001 - backends raise their own types (aiohttp, botocore)
+        except Exception as e:  # backends raise their own types (aiohttp, botocore)
+            if status_of(e) in (404, 410):
+                raise FileNotFoundError(f"{url}: no such file") from e
+            if status_of(e) in (401, 403):
+                raise PermissionError(f"{url}: access denied ({e})") from e
+            if status_of(e) == 412:
+                raise RemoteChanged(f"{url}{where}: the object changed since it was first read ({e})") from e
             problem = f"{type(e).__name__}: {e}"
     raise RemoteReadError(f"{url}{where}: {problem} (after {tries} tries)")
 
 
 # --- reading -----------------------------------------------------------------------------------
 
-def info(path: str) -> dict | None:
-    """A remote file's fsspec info (size, ETag...), or None when it does not exist."""
-    fs, p = filesystem(path)
+_PINS: list[dict[str, tuple]] = []  # url -> the version first seen, while `pinning` is on (a build)
+
+
+def pinning_on() -> bool:
+    return bool(_PINS)
+
+
+@contextlib.contextmanager
+def pinning(versions: dict[str, tuple] | None = None) -> Iterator[dict[str, tuple]]:
+    """While inside, every remote object keeps the version `info` first saw (url -> (size, tag),
+    in `versions`, which a caller may keep across calls: one build, one worker); a later answer
+    with another version raises RemoteChanged."""
+    _PINS.append({} if versions is None else versions)
     try:
-        return fs.info(p)
-    except (FileNotFoundError, OSError):
+        yield _PINS[-1]
+    finally:
+        _PINS.pop()
+
+
+def version_of(found: dict) -> tuple:
+    """What identifies one version of an object: its size with its ETag, else its generation
+    (gcs), else its modification time."""
+    tag = (found.get("ETag") or found.get("etag") or found.get("generation") or found.get("VersionId")
+           or found.get("LastModified") or found.get("last_modified") or found.get("mtime") or found.get("updated"))
+    return (int(found.get("size") or 0), str(tag) if tag is not None else None)
+
+
+def info(path: str) -> dict | None:
+    """A remote file's fsspec info (size, ETag...), or None when it definitely does not exist
+    (404 / NoSuchKey). A store that fails (5xx, 429, a timeout) is retried and then raises
+    RemoteReadError, never a missing file. Inside `pinning`, the first version seen of each file
+    is kept: a later answer with another version raises RemoteChanged (the plan was made from the
+    first)."""
+    fs, p = filesystem(path)
+
+    def ask() -> dict:
+        try:
+            return fs.info(p)
+        except OSError as e:
+            if isinstance(e, FileNotFoundError) or status_of(e) is None:
+                raise
+            raise RemoteReadError(f"{type(e).__name__}: {e}") from e
+
+    try:
+        found = _retry(ask, path, ": info")
+    except FileNotFoundError:
         return None
+    if found.get("type") == "file" and _PINS:
+        version = version_of(found)
+        first = _PINS[-1].setdefault(path, version)
+        if first != version:
+            raise RemoteChanged(f"{path}: changed while this build read it (was {first}, now {version})")
+    return found
 
 
 def is_file(path: str) -> bool:
@@ -212,8 +350,8 @@ def is_dir(path: str) -> bool:
         return os.path.isdir(local_path(path))
     fs, p = filesystem(path)
     try:
-        return fs.isdir(p)
-    except OSError:
+        return bool(_retry(lambda: fs.isdir(p), path, ": is it a folder"))
+    except FileNotFoundError:
         return False
 
 
@@ -226,9 +364,9 @@ def exists(path: str) -> bool:
 def _entries(path: str) -> list[tuple[str, bool]]:
     """(name, is_dir) of what is directly under the remote folder `path`, sorted by name."""
     fs, p = filesystem(path)
-    try:
-        infos = fs.ls(p, detail=True)
-    except (FileNotFoundError, OSError):
+    try:  # a listing that fails is an error (RemoteReadError), never a smaller dataset
+        infos = _retry(lambda: fs.ls(p, detail=True), path, ": listing")
+    except FileNotFoundError:
         return []
     out = {}
     for entry in infos:
@@ -285,11 +423,16 @@ class RangeFile(io.RawIOBase):
     raises RemoteReadError naming the file and offset.
     """
 
-    def __init__(self, url: str, size: int, retries: int | None = None):
+    def __init__(self, url: str, size: int, retries: int | None = None, etag: str | None = None):
+        from .settings import remote_retries
+
         self.url, self.size, self.pos = url, int(size), 0
-        self.retries = max(1, int(retries or os.environ.get(RETRIES_ENV) or 4))
+        self.retries = max(1, int(retries or remote_retries()))
         self.fs, self._path = filesystem(url)
         self.requests = 0  # ranged GETs made (for tests and benches)
+        # every range of one open must come from one version: over http the server refuses (412)
+        # a range of another; object stores are checked again when the file is closed
+        self._match = {"headers": {"If-Match": etag}} if etag and url.split("://", 1)[0] in ("http", "https") else {}
 
     def readable(self) -> bool:
         return True
@@ -322,7 +465,7 @@ class RangeFile(io.RawIOBase):
     def _range(self, start: int, end: int) -> bytes:
         def get() -> bytes:
             self.requests += 1
-            data = self.fs.cat_file(self._path, start=start, end=end)
+            data = self.fs.cat_file(self._path, start=start, end=end, **self._match)
             if len(data) == end - start:
                 return data
             if len(data) == self.size > end - start:
@@ -363,8 +506,10 @@ class MediaCache:
     """
 
     def __init__(self, root: Path | None = None, max_bytes: int | None = None):
+        from .settings import cache_gb
+
         self.root = Path(root or cache_root()) / "media"
-        gb = float(os.environ.get(CACHE_SIZE_ENV) or DEFAULT_CACHE_GB)
+        gb = cache_gb()
         self.max_bytes = int(max_bytes if max_bytes is not None else gb * 1e9)
         self.seen: set[str] = set()
 
@@ -375,13 +520,26 @@ class MediaCache:
     def path(self, url: str, info: dict) -> Path:
         return self.root / self.key(url, info)
 
+    @staticmethod
+    def digest_path(entry: Path) -> Path:
+        return entry.with_name(f".{entry.name}.sha256")
+
+    def intact(self, entry: Path, size: int) -> bool:
+        """The entry holds the bytes it was stored with: its size, and the sha256 kept beside it."""
+        stored = self.digest_path(entry)
+        if not (entry.is_file() and stored.is_file() and entry.stat().st_size == size):
+            return False
+        return sha256_file(entry) == stored.read_text().strip()
+
     def fetch(self, url: str, info: dict) -> Path:
-        """The cached copy, downloading it (by ranges, each retried) when missing."""
+        """The cached copy, verified against its digest; downloaded again (by ranges, each
+        retried) when missing or damaged."""
         final = self.path(url, info)
-        if final.is_file() and final.stat().st_size == int(info["size"]):
+        if self.intact(final, int(info["size"])):
             os.utime(final)  # recently used: evicted last
             return final
-        download(url, final, int(info["size"]))
+        digest = download(url, final, int(info["size"]))
+        write_bytes_atomic(self.digest_path(final), (digest + "\n").encode())
         self.evict(keep=final)
         return final
 
@@ -394,6 +552,7 @@ class MediaCache:
             if p != keep:
                 total -= p.stat().st_size
                 p.unlink(missing_ok=True)
+                self.digest_path(p).unlink(missing_ok=True)
 
     def open(self, url: str, count: bool = True) -> io.BufferedIOBase:
         """A binary, seekable file: the cached copy if there is one, else ranged reads the first
@@ -408,7 +567,25 @@ class MediaCache:
             return open(self.fetch(url, found), "rb")
         if count:
             self.seen.add(url)
-        return io.BufferedReader(RangeFile(url, found["size"]), buffer_size=RANGE_BYTES)
+        return _Pinned(RangeFile(url, found["size"], etag=version_of(found)[1]), url, version_of(found))
+
+
+class _Pinned(io.BufferedReader):
+    """A remote file read by ranges whose version is asked again when it is closed: ranges from
+    two versions (an object rewritten while it was read) raise RemoteChanged there."""
+
+    def __init__(self, raw: RangeFile, url: str, version: tuple):
+        super().__init__(raw, buffer_size=RANGE_BYTES)
+        self.url, self.version = url, version
+
+    def close(self) -> None:
+        if not self.closed:
+            super().close()
+            fs, p = filesystem(self.url)
+            now = version_of(_retry(lambda: fs.info(p), self.url, ": info"))
+            if now != self.version:
+                raise RemoteChanged(f"{self.url}: changed while it was read (was {self.version}, now {now}): "
+                                    "its ranges may come from two versions")
 
 
 _CACHE: MediaCache | None = None

@@ -23,7 +23,7 @@ from tqdm import tqdm
 from ..config.recipe import DataRecipe, parse_recipe
 from ..errors import ManifestError
 from ..executors import Executor, LocalExecutor
-from ..fs import Folder
+from ..fs import Folder, RemoteReadError, pinning
 from ..lock import LOCK_FILE, FolderLock, leftover_owner, remove_leftovers
 from ..manifest import schema
 from ..manifest.writer import BUILD_FILE, PENDING_FILE, PostPass, finalize, read_shard_stats
@@ -109,7 +109,11 @@ def plan_clips(recipe: DataRecipe) -> list[tuple[int, Clip]]:
     plan = []
     first: dict[tuple[str, str], Clip] = {}
     for i, cfg in enumerate(recipe.sources):
-        clips = list(build_source(cfg).list_clips())
+        try:
+            clips = list(build_source(cfg).list_clips())
+        except RemoteReadError as e:  # a listing or an annotation the store failed to give: no smaller plan
+            raise BuildError(f"sources[{i}] ({cfg.kind}): planning stopped, a remote read failed: {e}; nothing "
+                             "was written, run again once the store answers") from e
         if cfg.max_clips is not None and len(clips) > cfg.max_clips:
             # A seeded subset that grows monotonically with max_clips; plan order is kept.
             def rank(c: Clip) -> bytes:
@@ -192,7 +196,8 @@ def build_dataset(
     except OSError as e:
         raise BuildError(f"--out {out_dir}: cannot be used as the output folder ({e})") from e
     try:
-        return _build_locked(recipe, out, executor, resume, overwrite, retry_failed, log, progress)
+        with pinning():  # the versions the plan saw are the versions every inline read must get
+            return _build_locked(recipe, out, executor, resume, overwrite, retry_failed, log, progress)
     finally:
         if created and out.is_local and all(_is_bookkeeping(n) for n in out.list("")):
             shutil.rmtree(out.root, ignore_errors=True)  # failed before writing anything: leave no folder

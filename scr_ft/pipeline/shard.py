@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import unicodedata
 from collections.abc import Callable
@@ -10,7 +11,7 @@ from typing import Any
 
 from ..config.recipe import DataRecipe, SourceConfig, parse_recipe
 from ..errors import ClipError, ClipSkipped
-from ..fs import RemoteReadError
+from ..fs import RemoteChanged, RemoteReadError, deadline, pinning, pinning_on
 from ..manifest.schema import LICENSE_COLUMNS, PROVENANCE_COLUMNS
 from ..manifest.writer import write_shard
 from ..media import encode_jpeg
@@ -171,11 +172,14 @@ def _run_shard(recipe: DataRecipe, out_dir: str, task: ShardTask, on_clip: Calla
         if src_index not in sources:
             sources[src_index] = build_source(cfg)
         try:
-            rows.extend(clip_rows(recipe, cfg, sources[src_index], clip, rejected))
+            with deadline(recipe.clip_timeout_s):  # inline too: a stalled store cannot hold the clip forever
+                rows.extend(clip_rows(recipe, cfg, sources[src_index], clip, rejected))
         except ClipSkipped as e:
             errors.append(error_row(clip, "skipped", e.reason, e.detail))
         except ClipError as e:
             errors.append(error_row(clip, "failed", e.reason, e.detail))
+        except RemoteChanged as e:  # two versions of one file: never mixed into rows (--retry-failed reads it anew)
+            errors.append(error_row(clip, "failed", "remote_changed", str(e)))
         except RemoteReadError as e:  # the store kept failing after the retries: a later --resume tries again
             errors.append(error_row(clip, "failed", "remote_read", str(e)))
         except Exception as e:  # noqa: BLE001 - one odd file must not end the build; counted, with its type
@@ -196,12 +200,13 @@ class ShardWork:
         self.recipe_data, self.out_dir, self.clip_timeout_s = recipe.to_dict(), out_dir, recipe.clip_timeout_s
         self._recipe: DataRecipe | None = recipe
         self._sources: dict[int, Source] = {}
+        self._versions: dict[str, tuple] = {}
 
     def __getstate__(self) -> dict[str, Any]:
         return {"recipe_data": self.recipe_data, "out_dir": self.out_dir, "clip_timeout_s": self.clip_timeout_s}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state, _recipe=None, _sources={})
+        self.__dict__.update(state, _recipe=None, _sources={}, _versions={})
 
     def prepare(self) -> None:
         if self._recipe is None:
@@ -209,4 +214,6 @@ class ShardWork:
 
     def __call__(self, task: ShardTask, on_clip: Callable[[int], None] | None = None) -> dict[str, Any]:
         self.prepare()
-        return run_shard(self._recipe, self.out_dir, task, on_clip, self._sources)
+        # one version of each remote file for all the shards this process reads (inline: the build's)
+        with contextlib.nullcontext() if pinning_on() else pinning(self._versions):
+            return run_shard(self._recipe, self.out_dir, task, on_clip, self._sources)

@@ -164,9 +164,7 @@ def test_a_failing_lookup_is_transient_and_only_a_404_is_missing(sample_root, fa
     url, rules = faulty
     rules.rules = [faults_bench.Rule("P01_01.MP4", "status", code=code)]
     out = tmp_path / "m"
-    data = _epic_only(sample_root, url)
-    data["sources"][0]["frames_from"] = "video"
-    recipe = write_recipe(tmp_path / "r.yaml", data)
+    recipe = write_recipe(tmp_path / "r.yaml", _epic_only(sample_root, url))
     assert cli(["build-dataset", recipe, "--out", out, "--workers", "0", "--quiet"]) == 0
     p01 = [e for e in _errors(out) if e["clip_id"].startswith("P01_01")]
     assert len(p01) == 4 and {e["reason"] for e in p01} == {reason}, p01
