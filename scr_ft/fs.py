@@ -187,11 +187,14 @@ def _client(protocol: str):
         options["client_kwargs"] = {"timeout": aiohttp.ClientTimeout(total=4 * t, connect=t, sock_connect=t,
                                                                      sock_read=t)}
     elif protocol in ("s3", "s3a"):
-        options.update(retries=1, config_kwargs={"connect_timeout": t, "read_timeout": t,
-                                                 "retries": {"max_attempts": 1, "mode": "standard"}})
+        options["config_kwargs"] = {"connect_timeout": t, "read_timeout": t,
+                                    "retries": {"max_attempts": 1, "mode": "standard"}}
     elif protocol in ("gs", "gcs"):
         options["requests_timeout"] = 4 * t
-    return fsspec.filesystem(protocol, **options)
+    fs = fsspec.filesystem(protocol, **options)
+    if protocol in ("s3", "s3a"):
+        fs.retries = 1  # s3fs's own loop around throttling answers (a class setting, not an argument)
+    return fs
 
 
 def filesystem(url: str):

@@ -132,15 +132,17 @@ def test_media_read_twice_is_cached_and_the_cache_is_bounded(s3, sample_root, tm
     cache.max_bytes = 10**9
     with cache.open(url) as f:  # second read: the whole file, kept locally
         assert f.read() == (sample_root / "EPIC-KITCHENS/P01/videos/P01_01.MP4").read_bytes()
-    kept = list((tmp_path / "c" / "media").iterdir())
+    kept = [p for p in (tmp_path / "c" / "media").iterdir() if not p.name.startswith(".")]  # not the digests
     assert len(kept) == 1
     other = "s3://lab/sample/20bn-something-something-v2/" + min(
         p.name for p in (sample_root / "20bn-something-something-v2").iterdir())
     cache.max_bytes = max(kept[0].stat().st_size, 1)  # room for one file: the older one goes
     cache.open(other, count=True).close()
     cache.open(other).close()
-    names = [p.name for p in (tmp_path / "c" / "media").iterdir()]
+    names = [p.name for p in (tmp_path / "c" / "media").iterdir() if not p.name.startswith(".")]
     assert names == [cache.key(other, fs.info(other))]
+    assert sorted(p.name for p in (tmp_path / "c" / "media").iterdir() if p.name.startswith(".")) == [
+        f".{names[0]}.sha256"]  # the evicted entry's digest went with it
 
 
 @pytest.mark.slow  # three tiny trainings: ~25 s on an idle 2-core machine
