@@ -66,6 +66,9 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
             data = fs.read_bytes(lang)
         except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
             data = b""
+        except fs.RemoteReadError as e:  # the store failed, not the data: a later --resume reads it again
+            clip.reject = ("failed", "remote_read", str(e))
+            return clip
         text = io.StringIO(data.decode("utf-8", errors="replace"), newline=None).readline().strip()
         clip.text = text
         if not text:
