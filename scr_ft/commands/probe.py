@@ -38,8 +38,10 @@ def _file_and_overrides(args: argparse.Namespace) -> tuple[dict, str]:
     """ProbeConfig fields from --config and KEY=VALUE words, and where they came from (for errors)."""
     from ..config.parse import load_config_file, with_overrides
 
-    if args.model and _is_override(args.model):  # `scr-ft probe epochs=2 --encoder state`: no MODEL given
-        args.overrides, args.model = [args.model, *args.overrides], ""
+    # `scr-ft probe epochs=2 --encoder state`: no MODEL given; MODEL words and overrides share the line
+    words = [*_models(args), *args.overrides]
+    args.overrides = [w for w in words if _is_override(w)]
+    args.model = [w for w in words if not _is_override(w)]
     source = args.config or "probe overrides"
     return with_overrides(load_config_file(args.config) if args.config else {}, args.overrides, source), source
 
@@ -72,28 +74,98 @@ def probe_config_from_args(args: argparse.Namespace) -> ProbeConfig:
     return ProbeConfig.for_suite(suite, quick=args.quick, protocol=args.protocol, source=source, **overrides)
 
 
+def _models(args: argparse.Namespace) -> list[str]:
+    return [args.model] if isinstance(args.model, str) else list(args.model or [])
+
+
+def _short(path: str) -> str:
+    """A model's label: its folder name; a checkpoint's U-Net (runs/x/checkpoint-500/unet_ema): checkpoint-500/unet_ema."""
+    p = [x for x in path.rstrip("/").split("/") if x]
+    if len(p) > 1 and p[-1].startswith("unet"):
+        return f"{p[-2]}/{p[-1]}"
+    return p[-1] if p else path
+
+
+def encoder_specs(kinds: tuple[str, ...], models: list[str], unets: list[str], preset: str | None = None,
+                  name: str | None = None) -> list:
+    """The encoders of one `scr-ft probe` call: `scr` on every MODEL (and on every --unet, a checkpoint's
+    U-Net on the first MODEL), `sd-vae` and `random` on every MODEL, the model-free kinds once.
+    One model and one U-Net: labels are the kinds (or --name); more: KIND@FOLDER."""
+    from ..probe.features import MODEL_FREE, EncoderSpec
+
+    models = models or [""]
+    variants: dict[str, list[tuple[str, str | None]]] = {}
+    for k in kinds:
+        if k in MODEL_FREE:
+            variants[k] = [(models[0], None)]
+        elif k == "scr" and unets:
+            variants[k] = [(models[0], u) for u in unets] + [(m, None) for m in models[1:]]
+        else:
+            variants[k] = [(m, None) for m in models]
+    several = any(len(v) > 1 for v in variants.values())
+    specs = []
+    for k, items in variants.items():
+        for model, unet in items:
+            label = f"{k}@{_short(unet or model)}" if several and k not in MODEL_FREE else k
+            if not several and len(kinds) == 1 and name:
+                label = name
+            specs.append(EncoderSpec(kind=k, path=model, preset=preset, unet=unet, name=label))
+    return specs
+
+
 def cmd_probe(args: argparse.Namespace) -> int:
     from ..probe.envs.suites import get_suite
-    from ..probe.features import EncoderSpec
     from ..probe.report import results_markdown
-    from ..probe.run import run_probe
 
     cfg = probe_config_from_args(args)
     get_suite(cfg.suite).require_sim()  # after the config is checked: its errors need no simulator
     kinds = _csv(args.encoder)
-    specs = [EncoderSpec(kind=k, path=args.model, preset=args.preset, unet=args.unet,
-                         name=k if len(kinds) > 1 else (args.name or k)) for k in kinds]
+    specs = encoder_specs(kinds, _models(args), args.unet or [], args.preset, args.name)
     cfg = cfg.resolve()
-    print(f"probe: {', '.join(kinds)} on {args.model} -> {cfg.out} ({len(cfg.tasks)} task(s) x "
-          f"{len(cfg.cameras)} camera(s) x {len(cfg.seeds)} seed(s), {cfg.demos_per_task} demos/task, "
-          f"{cfg.epochs} epochs, device {cfg.device})")
-    result = run_probe(specs, cfg, resume=args.resume)
+    print(f"probe: {', '.join(s.label for s in specs)} on {', '.join(_models(args)) or '-'} -> {cfg.out} "
+          f"({len(cfg.tasks)} task(s) x {len(cfg.cameras)} camera(s) x {len(cfg.seeds)} seed(s), "
+          f"{cfg.demos_per_task} demos/task, {cfg.epochs} epochs, device {cfg.device})")
+    result = _run_units(args, specs, cfg)
+    if result is None:
+        return 0
     if result.resumed:
         print(f"resumed: {result.resumed['units']} finished unit(s) kept from {cfg.out}/units")
     print(results_markdown(result))
     print("seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in result.seconds.items()))
     print(f"outputs: {cfg.out}/results.json, results.csv, results.png, results.md, videos/")
     return 0
+
+
+def _run_units(args: argparse.Namespace, specs: list, cfg: ProbeConfig):
+    """The probe in this process (no --executor), on an executor, planned (--plan) or merged (--merge);
+    None where no results.json is written (a plan, a SLURM array task)."""
+    from ..probe.run import plan_units, run_probe
+
+    given = [flag for flag, on in (("--plan", args.plan), ("--merge", args.merge),
+                                   (f"--executor {args.executor}", args.executor)) if on]
+    if len(given) > 1:
+        raise ValueError(f"{' and '.join(given)}: give one")
+    if args.plan:
+        from ..probe.run import ensure_demos
+
+        plan = plan_units(specs, cfg)
+        ensure_demos(cfg)  # written once, before any array task starts
+        for u in plan:
+            print(f"  unit {u.index}: {u.encoder} {u.task} seeds {list(u.seeds)}")
+        print(f"units: {len(plan)} (SLURM: sbatch --array=0-{len(plan) - 1} jobs/slurm/probe.sbatch ...)")
+        return None
+    if args.merge:
+        from ..probe.units import merge_units
+
+        return merge_units(specs, cfg)
+    if args.executor:
+        from ..executors import make_executor
+        from ..probe.units import probe_on_executor
+
+        executor = make_executor(args.executor, workers=args.workers, ray_address=args.ray_address,
+                                 per_index=True)
+        return probe_on_executor(executor, specs, cfg, resume=args.resume)
+    return run_probe(specs, cfg, resume=args.resume)
 
 
 def demos_per_task(args: argparse.Namespace) -> int | None:
@@ -185,15 +257,16 @@ def register(subparsers) -> None:
         description="Judge an encoder by behaviour cloning on its frozen features in MuJoCo: the Franka Kitchen "
                     "or Meta-World (offline: scripted demos, rendered on CPU or GPU). Needs scr-ft[probe]. Defaults "
                     "are each suite's published protocol (hours on a GPU); --quick is a minutes-long CPU check.")
-    p.add_argument("model", nargs="?", default="", help="scr-ft export, diffusers SD folder or hub id "
-                                                        "(not needed for --encoder state)")
+    p.add_argument("model", nargs="*", default=[], help="scr-ft exports, diffusers SD folders or hub ids, one or "
+                                                        "more (not needed for --encoder state)")
     p.add_argument("--config", help="YAML (or JSON) file of ProbeConfig fields, applied over the suite's "
                                     "protocol; KEY=VALUE overrides and flags take precedence over it")
     add_overrides_arg(p, "probe config", "epochs=50 tasks=[light_on]")
     p.add_argument("--encoder", default="scr", help=ENCODER_HELP)
     p.add_argument("--preset", help="SCREncoder preset (default: the one the export was made with, else the suite's, "
                                       "franka_kitchen / metaworld)")
-    p.add_argument("--unet", help="U-Net folder replacing MODEL's unet/ (a training checkpoint)")
+    p.add_argument("--unet", nargs="+", help="U-Net folders replacing MODEL's unet/ (training checkpoints, e.g. "
+                                             "runs/x/checkpoint-*/unet_ema): each is one more scr encoder")
     p.add_argument("--name", help="label of the encoder in tables (one encoder)")
     p.add_argument("--protocol", choices=["full", "small", "quick"],
                    help="full: the suite's published protocol (default; hours on a GPU); small: the Franka-Kitchen "
@@ -205,6 +278,17 @@ def register(subparsers) -> None:
     p.add_argument("--lr", type=float, help=argparse.SUPPRESS)  # the old name of --learning-rate
     p.add_argument("--resume", action="store_true", help="keep what a killed probe into the same --out finished: "
                    "each encoder x task x chunk of --seed-chunk seeds whose settings, weights and demos are unchanged")
+    p.add_argument("--executor", choices=["local", "ray", "slurm"],
+                   help="run each unit (encoder x task x seed chunk) as a task, then merge the units as --resume "
+                        "does: local worker processes, ray (one task per unit; a GPU each where there are GPUs), "
+                        "slurm (this array task's unit, SLURM_ARRAY_TASK_ID; see jobs/slurm/probe.sbatch)")
+    p.add_argument("--workers", type=int, default=1, help="--executor local: units at a time (each with its "
+                   "--env-workers processes); ray: CPUs of a local cluster")
+    p.add_argument("--ray-address", help="Ray cluster to join (default: start a local one with --workers CPUs)")
+    p.add_argument("--plan", action="store_true", help="print the units and their number (the SLURM array size), "
+                                                       "write the demos, run nothing")
+    p.add_argument("--merge", action="store_true", help="write results.json & co. from the finished units alone; "
+                                                        "exit 2 naming the unfinished ones (their array indices)")
     p.set_defaults(func=_reported(cmd_probe))
 
     p = subparsers.add_parser("probe-demos", help="write scripted demos of a probe suite (Parquet + JPEG)",

@@ -4,7 +4,8 @@ workers and which shards are its job's (`job_index`/`num_jobs`, any executor):
 - `LocalExecutor`: worker processes on this machine (a watchdog per clip).
 - `RayExecutor`: one Ray task per shard, on a cluster or a local one (optional extra `ray`).
 - `SlurmExecutor`: one task of a SLURM job array builds its slice with local workers, the slice
-  read from SLURM_ARRAY_TASK_ID/COUNT; then `scr-ft merge-manifests` writes the summary.
+  read from SLURM_ARRAY_TASK_ID/COUNT; then `scr-ft merge-manifests` writes the summary. With
+  `per_index` (the probe's units) an array task runs the one task its SLURM_ARRAY_TASK_ID names.
 
 A new executor is a subclass of `Executor` in its own module here, plus a line in `make_executor`.
 """
@@ -19,8 +20,9 @@ EXECUTORS = ("local", "ray", "slurm")
 
 def make_executor(name: str, workers: int = 1, clip_timeout_s: float | None = None,
                   ray_address: str | None = None, job_index: int | None = None,
-                  num_jobs: int | None = None) -> Executor:
-    """The executor `--executor NAME` names, from the command's flags.
+                  num_jobs: int | None = None, per_index: bool = False) -> Executor:
+    """The executor `--executor NAME` names, from the command's flags. `per_index`: a SLURM array
+    task owns the task of its own SLURM_ARRAY_TASK_ID (the probe's units), not a slice.
 
     Raises:
         ExecutorError: a bad slice, or `slurm` outside an array task without one.
@@ -30,7 +32,7 @@ def make_executor(name: str, workers: int = 1, clip_timeout_s: float | None = No
     if name == "local":
         return LocalExecutor(workers, clip_timeout_s, **job_slice)
     if name == "slurm":
-        return SlurmExecutor(workers, clip_timeout_s, **job_slice)
+        return SlurmExecutor(workers, clip_timeout_s, per_index=per_index, **job_slice)
     if name == "ray":
         return RayExecutor(workers, clip_timeout_s, address=ray_address, **job_slice)
     raise ValueError(f"unknown executor {name!r}: one of {', '.join(EXECUTORS)}")

@@ -81,8 +81,10 @@ class _Pool:
         wid, self.next_wid = self.next_wid, self.next_wid + 1
         q = self.ctx.Queue()
         receiver, sender = self.ctx.Pipe(duplex=False)
+        # a work whose tasks start processes of their own (a probe unit's env workers) cannot run in a
+        # daemon process; die_with_parent still ends it with this one
         p = self.ctx.Process(target=_worker, args=(self.work, q, sender, wid, os.getpid()),
-                             daemon=True)
+                             daemon=not getattr(self.work, "spawns_processes", False))
         p.start()
         sender.close()  # the worker holds it now: its death ends the pipe
         self.procs[wid] = (p, q)

@@ -32,6 +32,13 @@ def _run_one(work: ShardWork, task: Task, clip_timeout_s: float) -> dict[str, An
     return done[0]
 
 
+def task_resources(work: ShardWork, ray) -> dict[str, float]:
+    """What one task reserves: `work.cpus_per_task` CPUs (default 1) and, where the cluster has GPUs,
+    `work.gpus_per_task` (default 0); Ray then sets CUDA_VISIBLE_DEVICES to the task's own GPU."""
+    gpus = getattr(work, "gpus_per_task", 0) if ray.cluster_resources().get("GPU", 0) else 0
+    return {"num_cpus": getattr(work, "cpus_per_task", 1), "num_gpus": gpus}
+
+
 class RayExecutor(Executor):
     """`address`: the Ray cluster to join; None starts a local one with `workers` CPUs."""
 
@@ -49,7 +56,7 @@ class RayExecutor(Executor):
             # a local cluster sized to --workers unless an address is given
             ray.init(address=self.address, num_cpus=None if self.address else self.workers,
                      include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
-        remote = ray.remote(num_cpus=1, max_retries=_RETRIES, retry_exceptions=True)(_run_one)
+        remote = ray.remote(max_retries=_RETRIES, retry_exceptions=True, **task_resources(work, ray))(_run_one)
         timeout = self.timeout_for(work)
         refs = {remote.remote(work, task, timeout): task for task in tasks}
         failures: list[ShardFailure] = []

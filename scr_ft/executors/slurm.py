@@ -26,6 +26,9 @@ class SlurmExecutor(LocalExecutor):
     """Local workers on this array task's slice. An explicit `job_index`/`num_jobs` wins over the
     environment (`environ`, default os.environ).
 
+    `per_index=True` (the probe's units): array task ID owns task ID alone, whatever the array's
+    size, so `sbatch --array=3,7` reruns exactly tasks 3 and 7 (`array_index`; `owns`).
+
     Raises:
         ExecutorError: not inside a SLURM array task and no slice given, or a slice out of range.
     """
@@ -33,10 +36,42 @@ class SlurmExecutor(LocalExecutor):
     name = "slurm"
 
     def __init__(self, workers: int = 1, clip_timeout_s: float | None = None, *, job_index: int | None = None,
-                 num_jobs: int | None = None, environ: Mapping[str, str] | None = None):
-        if job_index is None and num_jobs is None:
-            job_index, num_jobs = array_task_slice(os.environ if environ is None else environ)
+                 num_jobs: int | None = None, environ: Mapping[str, str] | None = None, per_index: bool = False):
+        env = os.environ if environ is None else environ
+        self.array_index: int | None = None
+        if per_index:
+            self.array_index = job_index if job_index is not None else array_task_id(env)
+            job_index = num_jobs = None
+        elif job_index is None and num_jobs is None:
+            job_index, num_jobs = array_task_slice(env)
         super().__init__(workers, clip_timeout_s, job_index=job_index, num_jobs=num_jobs)
+
+    def owns(self, shard: int) -> bool:
+        return shard == self.array_index if self.array_index is not None else super().owns(shard)
+
+    def describe(self) -> str:
+        if self.array_index is None:
+            return super().describe()
+        return f"{self.name}, {self.workers} worker(s), array index {self.array_index}"
+
+
+def array_task_id(env: Mapping[str, str]) -> int:
+    """SLURM_ARRAY_TASK_ID as given (not relative to the array's first index).
+
+    Raises:
+        ExecutorError: not set, not an integer, or negative.
+    """
+    text = env.get("SLURM_ARRAY_TASK_ID")
+    if text is None:
+        raise ExecutorError("--executor slurm needs a SLURM array task (SLURM_ARRAY_TASK_ID not set); "
+                            "see jobs/slurm/probe.sbatch")
+    try:
+        index = int(text)
+    except ValueError:
+        raise ExecutorError(f"--executor slurm: SLURM_ARRAY_TASK_ID {text!r} is not an integer") from None
+    if index < 0:
+        raise ExecutorError(f"--executor slurm: SLURM_ARRAY_TASK_ID {index} is negative")
+    return index
 
 
 def array_task_slice(env: Mapping[str, str]) -> tuple[int, int]:

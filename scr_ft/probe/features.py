@@ -191,10 +191,7 @@ class TaskFeatures:
 def demo_features(encoder: FeatureEncoder, demos, task: str, camera: str, cache_dir: str | Path | None,
                   batch: int = 32, limit: int | None = None) -> TaskFeatures:
     """Features of every demo frame of `task` from `camera`, from the cache when present."""
-    import torch
-    from safetensors.torch import load_file, save
-
-    from ..io import write_bytes_atomic, write_json_atomic
+    from safetensors.torch import load_file
 
     eps = demos.episodes(task, cameras=(camera,) if encoder.is_image else (), limit=limit)
     proprio = np.concatenate([e.proprio for e in eps])
@@ -202,15 +199,36 @@ def demo_features(encoder: FeatureEncoder, demos, task: str, camera: str, cache_
     lengths = [len(e.action) for e in eps]
     if not encoder.is_image:
         return TaskFeatures(encoder.vector_features(np.concatenate([e.state for e in eps])), proprio, action, lengths)
-    path = None
-    if cache_dir is not None:
-        key = cache_key(encoder, demos.fingerprint())
-        path = Path(cache_dir) / key / f"{task}__{camera}{'' if limit is None else f'__first{limit}'}.safetensors"
+    if cache_dir is None:
+        return _encoded(encoder, demos, eps, camera, None, batch, proprio, action, lengths)
+    from ..lock import FolderLock
+
+    key = cache_key(encoder, demos.fingerprint())
+    path = Path(cache_dir) / key / f"{task}__{camera}{'' if limit is None else f'__first{limit}'}.safetensors"
+
+    def cached() -> TaskFeatures | None:
         if path.is_file():
             t = load_file(str(path))
             if t["lengths"].tolist() == lengths:
                 return TaskFeatures(t["features"].float(), proprio, action, lengths)
             log.warning("%s: cached episode lengths differ from the demos; recomputing", path)
+        return None
+
+    if (hit := cached()) is not None:  # a read needs no lock (nor a writable cache)
+        return hit
+    # probe units side by side (probe/units.py) take turns: the first encodes, the others read its file
+    with FolderLock(path.parent, "probe features", name=f".{path.name}.lock", wait=True):
+        hit = cached() if path.is_file() else None
+        return hit or _encoded(encoder, demos, eps, camera, path, batch, proprio, action, lengths)
+
+
+def _encoded(encoder, demos, eps, camera, path, batch, proprio, action, lengths) -> TaskFeatures:
+    """Encode the episodes' frames (and cache them at `path`, unless None)."""
+    import torch
+    from safetensors.torch import save
+
+    from ..io import write_bytes_atomic, write_json_atomic
+
     frames = np.concatenate([e.frames(camera) for e in eps])
     feats = encoder.encode(frames, batch=batch)
     if path is not None:

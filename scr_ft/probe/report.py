@@ -39,6 +39,7 @@ class ProbeResult:
     features_computed: int = 0  # frames encoded this run (0 when everything came from the cache)
     out: str = ""
     resumed: dict[str, Any] = field(default_factory=dict)  # {"units", "kept": {unit file: seconds}} of an earlier run
+    eval_frames: int = 0  # frames the evaluation rendered in this run (kept units' are in their unit files)
 
     def mean_se(self, encoder: str, task: str | None = None) -> tuple[float, float]:
         """Mean +- standard error over seeds of the success averaged over tasks (or one task) and cameras."""
@@ -65,7 +66,8 @@ class ProbeResult:
         """Read back a results.json written by `to_dict` (e.g. for a model card)."""
         return cls(config=doc["config"], encoders=doc["encoders"], rows=[RunRow(**r) for r in doc["runs"]],
                    expert=doc.get("expert_success", {}), seconds=doc.get("seconds", {}),
-                   features_computed=doc.get("features_computed", 0), resumed=doc.get("resumed", {}))
+                   features_computed=doc.get("features_computed", 0), resumed=doc.get("resumed", {}),
+                   eval_frames=doc.get("eval_frames", 0))
 
     @staticmethod
     def is_results_doc(doc: Any) -> bool:
@@ -76,7 +78,7 @@ class ProbeResult:
                        "per_task": {t: dict(zip(("mean", "se"), self.mean_se(e, t), strict=True)) for t in self.tasks}}
                    for e in self.encoder_names}
         return {"config": self.config, "encoders": self.encoders, "summary": summary, "expert_success": self.expert,
-                "seconds": self.seconds, "features_computed": self.features_computed,
+                "seconds": self.seconds, "features_computed": self.features_computed, "eval_frames": self.eval_frames,
                 **({"resumed": self.resumed} if self.resumed else {}), "runs": [asdict(r) for r in self.rows]}
 
 

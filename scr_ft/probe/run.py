@@ -8,7 +8,10 @@ Stages and their cost (each timed into results.json `seconds`):
 
 Each (encoder, task, chunk of `seed_chunk` seeds) is a unit: its rows go to <out>/units/ as soon as it
 finishes, keyed by everything that shapes them (the protocol, the encoder's weights, the demos, the
-seeds), so `resume=True` keeps finished units and computes only the rest.
+seeds), so `resume=True` keeps finished units and computes only the rest. `plan_units` numbers the
+units (encoder, then task, then chunk: the config alone decides it), `only=` computes some of them and
+writes no outputs (probe/units.py runs them on an executor), `require_kept=True` merges finished
+units and computes nothing.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import json
 import logging
 import re
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from ..io import write_json_atomic
@@ -35,8 +38,45 @@ UNITS_DIR = "units"
 _NOT_SHAPING = ("seeds", "seed_chunk", "out", "demos_dir", "cache_dir", "cpu_threads", "bc_threads", "env_workers")
 
 
+class UnitsMissing(ValueError):
+    """A merge (`require_kept=True`) found units not finished: `indices` (plan_units numbering)."""
+
+    def __init__(self, message: str, indices: list[int]):
+        super().__init__(message)
+        self.indices = indices
+
+
+@dataclass(frozen=True)
+class UnitPlan:
+    """One unit: its number (a SLURM array index), encoder label, task and seeds."""
+
+    index: int
+    encoder: str
+    task: str
+    seeds: tuple[int, ...]
+
+
+def plan_units(encoders, cfg: ProbeConfig, seeds: dict[str, tuple[int, ...]] | None = None) -> list[UnitPlan]:
+    """Every unit of a probe, numbered encoder by encoder, then task, then seed chunk (no model is read)."""
+    out = []
+    for spec in _as_specs(encoders):
+        for task in cfg.tasks:
+            for chunk in seed_chunks(tuple((seeds or {}).get(spec.label, cfg.seeds)), cfg.seed_chunk):
+                out.append(UnitPlan(len(out), spec.label, task, chunk))
+    return out
+
+
 def ensure_demos(cfg: ProbeConfig, progress: bool = True) -> DemoSet:
-    """The demos `cfg` needs, generating (or finishing) them when the folder falls short."""
+    """The demos `cfg` needs, generating (or finishing) them when the folder falls short. Units run
+    side by side (probe/units.py) take turns here: one writes, the others then find the demos."""
+    from ..lock import FolderLock
+
+    with FolderLock(Path(cfg.demos_dir).parent, "probe demos", name=f".{Path(cfg.demos_dir).name}.demos.lock",
+                    wait=True):
+        return _ensure_demos(cfg, progress)
+
+
+def _ensure_demos(cfg: ProbeConfig, progress: bool) -> DemoSet:
     doc = read_summary(cfg.demos_dir, missing_ok=True)
     if doc is not None and doc.get("suite", "franka-kitchen") != cfg.suite:
         raise ValueError(f"{cfg.demos_dir}: holds {doc.get('suite', 'franka-kitchen')} demos, the probe runs "
@@ -65,7 +105,8 @@ def _as_specs(encoders) -> list[EncoderSpec]:
 
 def run_probe(encoders, cfg: ProbeConfig | None = None, progress: bool = True,
               loaded: dict[str, FeatureEncoder] | None = None, resume: bool = False,
-              seeds: dict[str, tuple[int, ...]] | None = None) -> ProbeResult:
+              seeds: dict[str, tuple[int, ...]] | None = None, only: set[int] | None = None,
+              require_kept: bool = False) -> ProbeResult | None:
     """Run the probe for one or more encoders (a folder / hub id, an EncoderSpec, or a list).
 
     `loaded` may map a spec label to an already built FeatureEncoder (tests count its calls).
@@ -73,6 +114,9 @@ def run_probe(encoders, cfg: ProbeConfig | None = None, progress: bool = True,
     finished under cfg.out. `seeds` may give an encoder (by label) other seeds than cfg.seeds, e.g.
     references that need less power than the arms compared.
     Writes results.json/.csv/.png/.md, units/ and videos/ under cfg.out.
+    `only`: compute just these units (`plan_units` numbers; finished ones kept when `resume`), write
+    their unit files and nothing else, return None. `require_kept`: merge finished units only
+    (implies resume); raises UnitsMissing naming the others.
     """
     import torch
 
@@ -81,7 +125,7 @@ def run_probe(encoders, cfg: ProbeConfig | None = None, progress: bool = True,
     if cfg.cpu_threads:
         torch.set_num_threads(cfg.cpu_threads)
     try:
-        return _run(encoders, cfg, progress, loaded, resume, seeds or {})
+        return _run(encoders, cfg, progress, loaded, resume or require_kept, seeds or {}, only, require_kept)
     finally:
         torch.set_num_threads(threads)
 
@@ -112,7 +156,8 @@ def _read_unit(path: Path, key: str) -> dict | None:
     return doc if isinstance(doc, dict) and doc.get("key") == key else None
 
 
-def _run(encoders, cfg: ProbeConfig, progress: bool, loaded, resume: bool, seeds_by_label: dict) -> ProbeResult:
+def _run(encoders, cfg: ProbeConfig, progress: bool, loaded, resume: bool, seeds_by_label: dict,
+         only: set[int] | None = None, require_kept: bool = False) -> ProbeResult | None:
     from ..encoder.model import trained_settings
     from .envs.suites import get_suite
 
@@ -137,6 +182,7 @@ def _run(encoders, cfg: ProbeConfig, progress: bool, loaded, resume: bool, seeds
         raise ValueError(f"seeds: given for {unknown}, which are not among the encoders {labels}")
     out = Path(cfg.out)
     seconds = {"demos": 0.0, "load": 0.0, "features": 0.0, "envs": 0.0, "train": 0.0, "eval": 0.0, "report": 0.0}
+    index = {(u.encoder, u.task, u.seeds): u.index for u in plan_units(specs, cfg, seeds_by_label)}
     t0 = time.perf_counter()
     demos = ensure_demos(cfg, progress)
     seconds["demos"] = time.perf_counter() - t0
@@ -148,24 +194,49 @@ def _run(encoders, cfg: ProbeConfig, progress: bool, loaded, resume: bool, seeds
     eval_seeds = [EVAL_SEED_BASE + k for k in range(cfg.eval_episodes)]
     pools: dict[tuple, EnvPool] = {}  # per task: made once, shared by the encoders
     resumed = {"units": 0, "kept": {}}  # kept: unit file name -> the BC and evaluation seconds it recorded
+    # which units this call computes: plan indices (all but the kept; none for a merge)
+    todo = {"only": only, "missing": [] if require_kept else None, "index": index, "frames": 0}
     try:
         for spec in specs:
             seeds = tuple(seeds_by_label.get(spec.label, cfg.seeds))
+            if only is not None and not any(index[(spec.label, t, c)] in only for t in cfg.tasks
+                                            for c in seed_chunks(seeds, cfg.seed_chunk)):
+                continue  # none of this encoder's units is asked for: not even loaded
             rows, computed = _run_encoder(cfg, spec, seeds, demos, loaded, pools, cache, eval_seeds, out, seconds,
-                                          identities, rows, computed, progress, resume, resumed)
+                                          identities, rows, computed, progress, resume, resumed, todo)
     finally:
         for pool in pools.values():
             pool.close()
+    if todo["missing"]:
+        missing = todo["missing"]
+        raise UnitsMissing(f"{out / UNITS_DIR}: {len(missing)} of {len(index)} unit(s) not finished (plan indices "
+                           f"{_ranges(missing)}); run them (jobs/slurm/probe.sbatch: sbatch --array="
+                           f"{_ranges(missing)}), then merge again", missing)
+    if only is not None:
+        return None
     t0 = time.perf_counter()
     result = ProbeResult(config=cfg.to_dict(), encoders=identities, rows=rows, expert=expert, seconds=seconds,
-                         features_computed=computed, out=str(out), resumed=resumed if resumed["units"] else {})
+                         features_computed=computed, out=str(out), resumed=resumed if resumed["units"] else {},
+                         eval_frames=todo["frames"])
     seconds["report"] = time.perf_counter() - t0  # the outputs below are written with the final timings
     write_outputs(result, out)
     return result
 
 
+def _ranges(indices: list[int]) -> str:
+    """[0, 1, 2, 5, 7, 8] -> '0-2,5,7-8' (sbatch --array's syntax)."""
+    parts, start = [], None
+    for k, i in enumerate(indices):
+        if start is None:
+            start = i
+        if k + 1 == len(indices) or indices[k + 1] != i + 1:
+            parts.append(str(start) if start == i else f"{start}-{i}")
+            start = None
+    return ",".join(parts)
+
+
 def _run_encoder(cfg, spec, seeds, demos, loaded, pools, cache, eval_seeds, out, seconds, identities, rows, computed,
-                 progress, resume, resumed):
+                 progress, resume, resumed, todo):
     """One encoder on every task: cached demo features, then BC + evaluation of every camera x seed,
     a chunk of seeds at a time; each finished chunk is written to <out>/units/ (kept by `resume`)."""
     import torch
@@ -180,9 +251,15 @@ def _run_encoder(cfg, spec, seeds, demos, loaded, pools, cache, eval_seeds, out,
     for task in cfg.tasks:
         pending, done = [], {}  # done: chunk -> its rows, joined in seed order at the end
         for chunk in chunks:
+            i = todo["index"][(spec.label, task, chunk)]
+            if todo["only"] is not None and i not in todo["only"]:
+                continue  # another call's unit
             key = unit_key(cfg, identities[-1], task, chunk, demos)
             path = _unit_path(out, spec.label, task, key)
             kept = _read_unit(path, key) if resume else None
+            if kept is None and todo["missing"] is not None:
+                todo["missing"].append(i)
+                continue
             if kept is None:
                 pending.append((chunk, path, key))
                 continue
@@ -193,8 +270,8 @@ def _run_encoder(cfg, spec, seeds, demos, loaded, pools, cache, eval_seeds, out,
                 print(f"  {spec.label} {task} seeds {list(chunk)}: kept from {path}", flush=True)
         if pending:
             computed = _run_chunks(cfg, enc, spec, task, seeds, chunks, pending, demos, cams, comp, pools, cache,
-                                   eval_seeds, out, seconds, computed, done, progress)
-        rows += [r for chunk in chunks for r in done[chunk]]
+                                   eval_seeds, out, seconds, computed, done, progress, todo)
+        rows += [r for chunk in chunks for r in done.get(chunk, [])]  # all chunks, unless `only` or missing
     if enc.scr is not None:
         enc.scr.to("cpu")
         del enc
@@ -204,7 +281,7 @@ def _run_encoder(cfg, spec, seeds, demos, loaded, pools, cache, eval_seeds, out,
 
 
 def _run_chunks(cfg, enc, spec, task, seeds, chunks, pending, demos, cams, comp, pools, cache, eval_seeds, out,
-                seconds, computed, done, progress) -> int:
+                seconds, computed, done, progress, todo) -> int:
     """Cached demo features of `task`, then BC + evaluation of each pending chunk, each written as a unit."""
     from .envs.suites import get_suite
 
@@ -228,12 +305,14 @@ def _run_chunks(cfg, enc, spec, task, seeds, chunks, pending, demos, cams, comp,
         pools[pool_key] = EnvPool(cfg.suite, task, n_envs, cfg.image_size, cfg.horizon, workers, options)
         seconds["envs"] += time.perf_counter() - t0
     for chunk, path, key in pending:
-        before = seconds["train"], seconds["eval"]
+        before, frames = (seconds["train"], seconds["eval"]), pools[pool_key].frames
         new = _train_jobs(cfg, enc, spec, task, datas, pools[pool_key], comp, eval_seeds, out, seconds, progress,
                           chunk, video_seed=seeds[0], stop_at_success=not suite.success_at_end)
         done[chunk] = new
+        frames = pools[pool_key].frames - frames
+        todo["frames"] += frames
         write_json_atomic(path, {"key": key, "encoder": spec.label, "task": task, "seeds": list(chunk),
-                                 "rows": [asdict(r) for r in new],
+                                 "rows": [asdict(r) for r in new], "eval_frames": frames,
                                  "seconds": {"train": seconds["train"] - before[0],
                                              "eval": seconds["eval"] - before[1]}})
     return computed

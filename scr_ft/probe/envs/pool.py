@@ -117,6 +117,7 @@ class EnvPool:
         horizon = horizon or s.demo_horizon
         options = options or {}
         self.n_envs, self.workers = n_envs, min(workers, n_envs)
+        self.frames = 0  # frames rendered (observations carrying an image), for the bench's render floor
         self._local, self._procs, self._conns = None, [], []
         if self.workers <= 0:
             self._local = _Envs([s.make_env(task, (), image_size, horizon, **options) for _ in range(n_envs)])
@@ -155,14 +156,16 @@ class EnvPool:
         return self.n_envs
 
     def reset(self, items: list[tuple]) -> list[Obs]:
-        if self._local is not None:
-            return self._local.reset(items)
-        return self._call("reset", items)
+        return self._counted(self._local.reset(items) if self._local is not None else self._call("reset", items))
 
     def step(self, items: list[tuple], stop_at_success: bool = True) -> list[Obs]:
         if self._local is not None:
-            return self._local.step(items, stop_at_success)
-        return self._call("step", items, stop_at_success)
+            return self._counted(self._local.step(items, stop_at_success))
+        return self._counted(self._call("step", items, stop_at_success))
+
+    def _counted(self, obs: list[Obs]) -> list[Obs]:
+        self.frames += sum(o.image is not None for o in obs)
+        return obs
 
     def _call(self, op: str, items: list[tuple], *extra) -> list[Obs]:
         shares: list[list[tuple]] = [[] for _ in self._conns]

@@ -1,0 +1,118 @@
+"""Probe units on executors: Ray tasks and SLURM array tasks give the rows a local probe gives; one
+array index is one unit, a missing unit stops the merge by name, a bad index or executor is an error."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from scr_ft.probe import EncoderSpec, ProbeConfig, run_probe
+from scr_ft.probe.run import UNITS_DIR, UnitsMissing, plan_units
+from scr_ft.probe.units import ProbeUnits, UnitTask, merge_units, probe_on_executor
+from tests.conftest import cli
+
+# the resume tests' smallest probe: 2 encoders (one renders) x 1 task x 2 chunks of one seed = 4 units
+SETTINGS = {"epochs": 2, "eval_every": 2, "eval_episodes": 2, "horizon": 8, "video_episodes": 0, "seed_chunk": 1,
+            "seeds": (0, 1), "env_workers": 0, "cpu_threads": 1, "bc_threads": 1}
+WORDS = ["--encoder", "state,pixels", "--quick", "--seeds", "2", "--seed-chunk", "1", "epochs=2", "eval_every=2",
+         "eval_episodes=2", "horizon=8", "video_episodes=0", "env_workers=0", "cpu_threads=1", "bc_threads=1"]
+
+
+def _cfg(out, demos):
+    return ProbeConfig.quick(out=str(out), demos_dir=str(demos), **SETTINGS)
+
+
+def _specs():
+    return [EncoderSpec("state", name="state"), EncoderSpec("pixels", name="pixels")]
+
+
+def _runs(out):
+    doc = json.loads((out / "results.json").read_text())
+    return doc["runs"], doc["summary"]
+
+
+@pytest.fixture(scope="module")
+def local(light_demos, tmp_path_factory):
+    """The reference: the same probe in this process, no executor."""
+    out = tmp_path_factory.mktemp("local")
+    run_probe(_specs(), _cfg(out, light_demos), progress=False)
+    return _runs(out)
+
+
+def test_units_are_numbered_encoder_task_chunk(light_demos, tmp_path):
+    plan = plan_units(_specs(), _cfg(tmp_path, light_demos))
+    assert [(u.index, u.encoder, u.task, u.seeds) for u in plan] == [
+        (0, "state", "light_on", (0,)), (1, "state", "light_on", (1,)),
+        (2, "pixels", "light_on", (0,)), (3, "pixels", "light_on", (1,))]
+
+
+@pytest.mark.slow
+def test_ray_units_merge_to_the_local_rows(light_demos, tmp_path, local):
+    pytest.importorskip("ray", reason="the Ray executor needs the ray extra: pip install 'scr-ft[ray]'")
+    from scr_ft.executors import RayExecutor
+
+    result = probe_on_executor(RayExecutor(workers=2), _specs(), _cfg(tmp_path, light_demos), progress=False)
+    assert result.resumed["units"] == 4  # every row came from a unit file a Ray task wrote
+    assert _runs(tmp_path) == local
+    assert len(list((tmp_path / UNITS_DIR).glob("*.json"))) == 4
+
+
+def test_slurm_array_one_unit_per_index_then_merge(light_demos, tmp_path, local, monkeypatch, capsys):
+    out = tmp_path / "p"
+    words = ["probe", *WORDS, "--out", str(out), "--demos-dir", str(light_demos), "--workers", "0"]
+    assert cli([*words, "--plan"]) == 0
+    assert "units: 4 (SLURM: sbatch --array=0-3" in capsys.readouterr().out
+    for index in (3, 0, 2):  # out of order; index 1 "failed"
+        monkeypatch.setenv("SLURM_ARRAY_TASK_ID", str(index))
+        assert cli([*words, "--executor", "slurm", "--resume"]) == 0
+    assert len(list((out / UNITS_DIR).glob("*.json"))) == 3 and not (out / "results.json").exists()
+    capsys.readouterr()
+    assert cli([*words, "--merge"]) == 2
+    assert "3 of 4 unit(s) not finished" not in (err := capsys.readouterr().err) and "1 of 4 unit(s)" in err
+    assert "sbatch --array=1" in err and not (out / "results.json").exists()
+    monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "1")  # the failed index, rerun alone
+    assert cli([*words, "--executor", "slurm", "--resume"]) == 0
+    assert "probe units: 1 of 4" in capsys.readouterr().out
+    assert cli([*words, "--merge"]) == 0
+    assert _runs(out) == local
+    # scr-ft compare ranks the merged encoders
+    capsys.readouterr()
+    assert cli(["compare", str(out / "results.json"), "--baseline", "state"]) == 0
+    table = capsys.readouterr().out
+    assert "pixels" in table and "state" in table
+
+
+def test_bad_array_index_and_bad_executor_are_clear_errors(light_demos, tmp_path, monkeypatch, capsys):
+    words = ["probe", *WORDS, "--out", str(tmp_path), "--demos-dir", str(light_demos), "--workers", "0"]
+    monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "4")
+    assert cli([*words, "--executor", "slurm"]) == 2
+    assert "SLURM_ARRAY_TASK_ID 4: the probe plans 4 unit(s), array indices 0-3" in capsys.readouterr().err
+    monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "x")
+    assert cli([*words, "--executor", "slurm"]) == 2
+    assert "SLURM_ARRAY_TASK_ID 'x' is not an integer" in capsys.readouterr().err
+    monkeypatch.delenv("SLURM_ARRAY_TASK_ID")
+    assert cli([*words, "--executor", "slurm"]) == 2
+    assert "SLURM_ARRAY_TASK_ID not set" in capsys.readouterr().err
+    assert cli([*words, "--executor", "dask"]) == 2
+    assert "invalid choice: 'dask'" in capsys.readouterr().err
+    assert cli([*words, "--executor", "local", "--merge"]) == 2
+    assert "--merge and --executor local: give one" in capsys.readouterr().err
+    assert not list(tmp_path.glob(f"{UNITS_DIR}/*.json"))  # nothing ran
+
+
+def test_local_executor_units_and_a_crashed_unit_is_reported_alone(light_demos, tmp_path, local):
+    from scr_ft.executors import LocalExecutor
+
+    cfg = _cfg(tmp_path, light_demos)
+    result = probe_on_executor(LocalExecutor(workers=0), _specs(), cfg, progress=False)
+    assert result.resumed["units"] == 4 and _runs(tmp_path) == local
+    # a unit whose worker died is reported, with its index, not rerun forever
+    work = ProbeUnits(cfg.resolve().to_dict(), _specs(), {}, resume=True)
+    with pytest.raises(RuntimeError, match="unit 2: worker_crashed"):
+        work(UnitTask(2, forced={0: ("worker_crashed", "the worker died")}))
+    [unit] = [p for p in (tmp_path / UNITS_DIR).glob("pixels_*") if json.loads(p.read_text())["seeds"] == [0]]
+    unit.unlink()
+    with pytest.raises(UnitsMissing, match=r"plan indices 2\b") as e:
+        merge_units(_specs(), cfg.resolve())
+    assert e.value.indices == [2]
