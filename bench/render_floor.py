@@ -27,7 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 PARTS = {"scene": (0, 1, 2), "arm (group 0)": (0,), "kitchen (group 1)": (1,), "nothing": ()}
 
 
-def _time_parts(camera: str, size: int, frames: int, barrier=None) -> dict[str, float]:
+def _time_parts(camera: str, size: int, frames: int, barrier=None, parts: tuple[str, ...] = tuple(PARTS)
+                ) -> dict[str, float]:
     from scr_ft.probe.envs.kitchen import KitchenEnv
 
     env = KitchenEnv("knob_on", (camera,), image_size=size)
@@ -35,7 +36,8 @@ def _time_parts(camera: str, size: int, frames: int, barrier=None) -> dict[str, 
     env.render(camera)  # the renderer is made on first use
     option = env._renderer._scene_option
     out = {}
-    for name, groups in PARTS.items():
+    for name in parts:
+        groups = PARTS[name]
         for g in range(6):
             option.geomgroup[g] = int(g in groups)
         env.render(camera)
@@ -49,9 +51,25 @@ def _time_parts(camera: str, size: int, frames: int, barrier=None) -> dict[str, 
     return out
 
 
-def _worker(args, barrier, queue) -> None:
+def _worker(args, barrier, queue, parts=tuple(PARTS)) -> None:
     os.environ.setdefault("LP_NUM_THREADS", "0")
-    queue.put(_time_parts(*args, barrier=barrier))
+    queue.put(_time_parts(*args, barrier=barrier, parts=parts))
+
+
+def side_by_side(camera: str, size: int, frames: int, procs: int, parts: tuple[str, ...] = tuple(PARTS)
+                 ) -> dict[str, float]:
+    """ms per frame of each part with `procs` renderers at once (one per process, as the env workers),
+    averaged over the processes."""
+    ctx = mp.get_context("spawn")
+    barrier, queue = ctx.Barrier(procs), ctx.Queue()
+    workers = [ctx.Process(target=_worker, args=((camera, size, frames), barrier, queue, parts))
+               for _ in range(procs)]
+    for p in workers:
+        p.start()
+    side = [queue.get() for _ in workers]
+    for p in workers:
+        p.join()
+    return {k: sum(s[k] for s in side) / len(side) for k in parts}
 
 
 def main() -> None:
@@ -64,16 +82,7 @@ def main() -> None:
     os.environ.setdefault("LP_NUM_THREADS", "0")  # as the probe's workers on 2 cores (probe/envs/pool.py)
     load0 = os.getloadavg()[0]
     alone = _time_parts(args.camera, args.size, args.frames)
-    ctx = mp.get_context("spawn")
-    barrier, queue = ctx.Barrier(args.procs), ctx.Queue()
-    procs = [ctx.Process(target=_worker, args=((args.camera, args.size, args.frames), barrier, queue))
-             for _ in range(args.procs)]
-    for p in procs:
-        p.start()
-    side = [queue.get() for _ in procs]
-    for p in procs:
-        p.join()
-    together = {k: sum(s[k] for s in side) / len(side) for k in PARTS}
+    together = side_by_side(args.camera, args.size, args.frames, args.procs)
 
     from scr_ft.probe import ProbeConfig
 

@@ -97,7 +97,7 @@ def encoder_specs(kinds: tuple[str, ...], models: list[str], unets: list[str], p
     variants: dict[str, list[tuple[str, str | None]]] = {}
     for k in kinds:
         if k in MODEL_FREE:
-            variants[k] = [(models[0], None)]
+            variants[k] = [("", None)]
         elif k == "scr" and unets:
             variants[k] = [(models[0], u) for u in unets] + [(m, None) for m in models[1:]]
         else:

@@ -40,22 +40,37 @@ def local(light_demos, tmp_path_factory):
     return _runs(out)
 
 
-def test_units_are_numbered_encoder_task_chunk(light_demos, tmp_path):
-    plan = plan_units(_specs(), _cfg(tmp_path, light_demos))
+def test_units_are_numbered_encoder_task_chunk(tmp_path):
+    plan = plan_units(_specs(), _cfg(tmp_path, tmp_path / "demos"))  # the config alone: no demos read
     assert [(u.index, u.encoder, u.task, u.seeds) for u in plan] == [
         (0, "state", "light_on", (0,)), (1, "state", "light_on", (1,)),
         (2, "pixels", "light_on", (0,)), (3, "pixels", "light_on", (1,))]
 
 
 @pytest.mark.slow
-def test_ray_units_merge_to_the_local_rows(light_demos, tmp_path, local):
+def test_ray_units_merge_to_the_local_rows(light_demos, tmp_path, local, capsys):
     pytest.importorskip("ray", reason="the Ray executor needs the ray extra: pip install 'scr-ft[ray]'")
-    from scr_ft.executors import RayExecutor
-
-    result = probe_on_executor(RayExecutor(workers=2), _specs(), _cfg(tmp_path, light_demos), progress=False)
-    assert result.resumed["units"] == 4  # every row came from a unit file a Ray task wrote
-    assert _runs(tmp_path) == local
+    words = ["probe", *WORDS, "--out", str(tmp_path), "--demos-dir", str(light_demos)]
+    assert cli([*words, "--executor", "ray", "--workers", "2"]) == 0  # a local Ray cluster, in-process
+    out = capsys.readouterr().out
+    assert "probe units: 4 of 4 on ray, 2 worker(s)" in out and "resumed: 4 finished unit(s)" in out
+    assert _runs(tmp_path) == local  # every row came from a unit file a Ray task wrote
     assert len(list((tmp_path / UNITS_DIR).glob("*.json"))) == 4
+
+
+def test_several_models_and_checkpoints_are_one_encoder_each():
+    from scr_ft.commands.probe import encoder_specs
+
+    specs = encoder_specs(("scr", "random", "state"), ["base", "exports/b"],
+                          ["runs/x/checkpoint-500/unet_ema", "runs/x/checkpoint-1000/unet_ema"])
+    assert [(s.label, s.path, s.unet) for s in specs] == [
+        ("scr@checkpoint-500/unet_ema", "base", "runs/x/checkpoint-500/unet_ema"),
+        ("scr@checkpoint-1000/unet_ema", "base", "runs/x/checkpoint-1000/unet_ema"),
+        ("scr@b", "exports/b", None), ("random@base", "base", None), ("random@b", "exports/b", None),
+        ("state", "", None)]
+    # one model: the kinds are the labels, as before; --name labels a lone encoder
+    assert [s.label for s in encoder_specs(("scr", "pixels"), ["m"], [])] == ["scr", "pixels"]
+    assert [s.label for s in encoder_specs(("scr",), ["m"], [], name="mine")] == ["mine"]
 
 
 def test_slurm_array_one_unit_per_index_then_merge(light_demos, tmp_path, local, monkeypatch, capsys):
@@ -116,3 +131,22 @@ def test_local_executor_units_and_a_crashed_unit_is_reported_alone(light_demos, 
     with pytest.raises(UnitsMissing, match=r"plan indices 2\b") as e:
         merge_units(_specs(), cfg.resolve())
     assert e.value.indices == [2]
+
+
+def test_a_unit_takes_one_gpu_and_renders_on_it(monkeypatch):
+    import torch
+
+    from scr_ft.probe.units import place_on_gpu
+
+    chosen = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setattr(torch.cuda, "set_device", chosen.append)
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,5")
+    monkeypatch.delenv("MUJOCO_EGL_DEVICE_ID", raising=False)
+    assert place_on_gpu(3) == 1 and chosen == [1]
+    import os
+
+    assert os.environ["MUJOCO_EGL_DEVICE_ID"] == "5"  # EGL numbers the machine's GPUs
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert place_on_gpu(3) is None and chosen == [1]
