@@ -41,7 +41,8 @@ def _file_and_overrides(args: argparse.Namespace) -> tuple[dict, str]:
     # `scr-ft probe epochs=2 --encoder state`: no MODEL given; MODEL words and overrides share the line
     words = [*_models(args), *args.overrides]
     args.overrides = [w for w in words if _is_override(w)]
-    args.model = [w for w in words if not _is_override(w)]
+    args.models = [w for w in words if not _is_override(w)]
+    args.model = args.models[0] if args.models else ""  # the first MODEL, for what reads one
     source = args.config or "probe overrides"
     return with_overrides(load_config_file(args.config) if args.config else {}, args.overrides, source), source
 
@@ -75,7 +76,10 @@ def probe_config_from_args(args: argparse.Namespace) -> ProbeConfig:
 
 
 def _models(args: argparse.Namespace) -> list[str]:
-    return [args.model] if isinstance(args.model, str) else list(args.model or [])
+    """Every MODEL given (`args.models` once the words are sorted from the overrides)."""
+    if getattr(args, "models", None) is not None:
+        return list(args.models)
+    return [args.model] if isinstance(args.model, str) and args.model else list(args.model or [])
 
 
 def _short(path: str) -> str:
