@@ -36,7 +36,10 @@ def _runs(out):
 def local(light_demos, tmp_path_factory):
     """The reference: the same probe in this process, no executor."""
     out = tmp_path_factory.mktemp("local")
-    run_probe(_specs(), _cfg(out, light_demos), progress=False)
+    result = run_probe(_specs(), _cfg(out, light_demos), progress=False)
+    # pixels renders every step but the last of 2 seeds x 2 episodes of 8 steps (2 BC epochs succeed at
+    # nothing), state renders nothing: the frames the bench's render floor multiplies
+    assert result.eval_frames == json.loads((out / "results.json").read_text())["eval_frames"] == 2 * 2 * 8
     return _runs(out)
 
 
@@ -122,6 +125,8 @@ def test_local_executor_units_and_a_crashed_unit_is_reported_alone(light_demos, 
     cfg = _cfg(tmp_path, light_demos)
     result = probe_on_executor(LocalExecutor(workers=0), _specs(), cfg, progress=False)
     assert result.resumed["units"] == 4 and _runs(tmp_path) == local
+    units = [json.loads(p.read_text()) for p in (tmp_path / UNITS_DIR).glob("*.json")]
+    assert sum(u["eval_frames"] for u in units) == 2 * 2 * 8  # each unit records what it rendered
     # a unit whose worker died is reported, with its index, not rerun forever
     work = ProbeUnits(cfg.resolve().to_dict(), _specs(), {}, resume=True)
     with pytest.raises(RuntimeError, match="unit 2: worker_crashed"):
