@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from .. import remote
+from .. import fs
 from ..errors import RecipeError, quote_value
 from ..media.image import DEFAULT_MAX_IMAGE_PIXELS
 from .parse import from_dict, read_config_data, with_overrides
@@ -281,7 +281,7 @@ def parse_recipe(data: Any, origin: str, base_dir: Path, check_paths: bool = Tru
         if check_paths:
             for name, p in cfg.paths():
                 try:
-                    found = not isinstance(p, str) or remote.exists(p)
+                    found = not isinstance(p, str) or fs.exists(p)
                 except Exception as e:  # noqa: BLE001 - a remote store's own errors (credentials, endpoint)
                     problems.append(f"{key}.{name}: cannot read {p}: {type(e).__name__}: {e}")
                     continue
@@ -293,6 +293,13 @@ def parse_recipe(data: Any, origin: str, base_dir: Path, check_paths: bool = Tru
             problems.append(f"{key}.frames_per_clip: must be >= 1, got {cfg.frames_per_clip}")
         if cfg.caption_template is not None:
             _check_template(cfg.caption_template, f"{key}.caption_template", problems)
+        if cfg.license is not None:
+            from ..licenses import license_problem, spdx_id
+
+            if (why := license_problem(str(cfg.license))) is not None:
+                problems.append(f"{key}.license: {why}")
+            else:
+                cfg.license = spdx_id(str(cfg.license))
         cfg.check(key, problems)
         sources.append(cfg)
     top = {k: v for k, v in data.items() if k != "sources"}
@@ -324,9 +331,9 @@ def _resolve_path(value: str, key: str, base_dir: Path, problems: list[str]) -> 
     if not isinstance(value, str):
         return value
     expanded = _expand(value, key, problems)
-    if remote.is_remote(expanded):  # s3://, gs://, http(s)://: read where it is (scr_ft.remote)
+    if fs.is_remote(expanded):  # s3://, gs://, http(s)://: read where it is (scr_ft.remote)
         return expanded.rstrip("/")
-    expanded = remote.local_path(expanded)
+    expanded = fs.local_path(expanded)
     return str((base_dir / expanded).resolve()) if not os.path.isabs(expanded) else expanded
 
 

@@ -227,7 +227,7 @@ def _encoded(encoder, demos, eps, camera, path, batch, proprio, action, lengths)
     import torch
     from safetensors.torch import save
 
-    from ..io import write_bytes_atomic, write_json_atomic
+    from ..fs import write_bytes_atomic, write_json_atomic
 
     frames = np.concatenate([e.frames(camera) for e in eps])
     feats = encoder.encode(frames, batch=batch)
