@@ -19,6 +19,11 @@
     `seconds`), closed-loop steps/s, and the hours the full Meta-World protocol's 1.875 M closed-loop
     steps take at that rate. Skipped (with the reason) when the simulator does not import
     (`bash bench/gpu_check.sh --download-wheels` fetches its wheels into .whl-probe/).
+(e) the memory model behind the default micro-batch (scr_ft/train/memory.py): for plain and
+    gradient-checkpointed bf16 steps, the micro-batch the model fits on this card and two below
+    it, each run as two accumulated micro-batches and an AdamW step (the model's worst case:
+    gradients, moments and activations alive together); measured peak memory against the
+    model's estimate, and whether the model's choice ran without running out of memory.
 Prints one JSON line per measurement, then a table; `--json PATH` writes them all.
 MFU counts 537 GFLOP per image (SD-1.5 U-Net forward + backward at 256 px, torch FlopCounterMode).
 """
@@ -295,6 +300,67 @@ def part_d(args, device, work: Path, results) -> None:
                    "success": result.rows[0].best_success})
 
 
+def part_e(args, device, results) -> None:
+    """(e) peak memory of accumulated bf16 steps against the memory model's estimate."""
+    import torch
+    from diffusers import DDPMScheduler, UNet2DConditionModel
+
+    from scr_ft.models import sd15_unet_config
+    from scr_ft.models.tiny import SD15_SCHEDULER
+    from scr_ft.train.memory import GIB, sd15_memory_model
+    from scr_ft.train.objective import denoising_loss
+
+    cuda = device.type == "cuda"
+    cfg = sd15_unet_config() if cuda else _tiny_unet_config()
+    sched = DDPMScheduler(**{k: v for k, v in SD15_SCHEDULER.items() if k not in ("skip_prk_steps", "set_alpha_to_one")})
+    if cuda:
+        torch.cuda.empty_cache()
+        free, total = torch.cuda.mem_get_info()
+    else:
+        free, total = 24 * 10**9, 24 * 10**9  # the dry run: a nominal card, the tiny U-Net
+    for ckpt in (False, True):
+        torch.manual_seed(0)
+        with device:
+            unet = UNet2DConditionModel.from_config(cfg).train()
+        params = sum(p.numel() for p in unet.parameters())
+        model = sd15_memory_model("bf16", ckpt, 256, params)
+        fits = model.largest_micro(free)
+        if ckpt:
+            unet.enable_gradient_checkpointing()
+        opt = torch.optim.AdamW(unet.parameters(), lr=1e-4, fused=cuda)
+        for micro in sorted({max(1, fits), max(1, fits // 2), max(1, fits // 4)}, reverse=True)[: 1 if not cuda else 3]:
+            micro = min(micro, 2) if not cuda else micro
+            record = {"part": "e", "checkpointing": ckpt, "micro_batch": micro, "model_fits": fits,
+                      "free_gib": round(free / GIB, 2), "total_gib": round(total / GIB, 2),
+                      "model_estimate_gib": round(model.bytes_at(micro) / GIB, 2)}
+            latents = torch.randn(micro, 4, 32, 32, device=device)
+            text = torch.randn(micro, 77, unet.config.cross_attention_dim, device=device)
+            gen = torch.Generator(device=device).manual_seed(0)
+            if cuda:
+                torch.cuda.reset_peak_memory_stats()
+            t0, loss = time.perf_counter(), None
+            try:
+                for _ in range(2):  # two accumulated micro-batches, then the step
+                    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cuda):
+                        loss = denoising_loss(unet, sched, latents, text, gen)
+                    (loss / 2).backward()
+                opt.step()
+                opt.zero_grad(set_to_none=False)  # keep the gradients: the next step's first backward has them
+                if cuda:
+                    torch.cuda.synchronize()
+                record["images_per_s"] = 2 * micro / (time.perf_counter() - t0)
+                if cuda:
+                    record["peak_mem_gib"] = round(torch.cuda.max_memory_allocated() / GIB, 2)
+                    record["peak_over_estimate"] = round(record["peak_mem_gib"] / record["model_estimate_gib"], 3)
+            except torch.cuda.OutOfMemoryError:
+                record["error"] = "out of memory"
+            del loss
+            emit(results, record)
+        del unet, opt
+        if cuda:
+            torch.cuda.empty_cache()
+
+
 def table(results: list[dict], name: str, peak) -> None:
     print(f"\n{name}; dense bf16 peak {peak} TFLOP/s")
     print("| part | setting | images/s | TFLOP/s | MFU | vs bare | peak GiB |")
@@ -308,6 +374,10 @@ def table(results: list[dict], name: str, peak) -> None:
             setting = f"U-Net step, micro {r['micro_batch']}, {r['variant']}"
         elif r["part"] == "b":
             setting = f"scr-ft train, micro {r['micro_batch']}, {r['steps']} steps"
+        elif r["part"] == "e":
+            setting = (f"memory model, bf16 {'checkpointing' if r['checkpointing'] else 'plain'}, micro "
+                       f"{r['micro_batch']} (model fits {r['model_fits']} in {r['free_gib']} GiB free; estimate "
+                       f"{r['model_estimate_gib']} GiB)")
         elif r["part"] == "d":
             setting = (f"probe closed loop, {r['task']} x {r['camera']}, {r['closed_loop_steps']} steps (images/s = steps/s)"
                        f" (stage s: {r['seconds']}; full protocol eval "
@@ -345,6 +415,7 @@ def main(argv=None) -> int:
         if args.dry_run:
             raise
         emit(results, {"part": "d", "error": f"{type(e).__name__}: {e}"})
+    part_e(args, device, results)
     if time.perf_counter() - t0 < args.compile_after_s:
         part_a(args, device, torch.bfloat16, peak, results, a_settings(args, compiled=True))
     elif args.compile_micro:

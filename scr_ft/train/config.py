@@ -41,7 +41,9 @@ class TrainConfig(TypedConfig):
     max_steps: int = _f(5000, "optimizer steps (paper: 5000)")
     batch_size: int = _f(512, "GLOBAL batch per optimizer step, over all processes (paper: 512)")
     micro_batch_size: int | None = _f(
-        None, "images per process per forward; default: the per-process batch capped at 64 (GPU) or 8 (CPU)"
+        None, "images per process per forward; default: the largest divisor of the per-process batch that the "
+              "memory model fits in the GPU's free memory (docs/training.md), or 8 on CPU; halved on an "
+              "out-of-memory error in the first steps"
     )
     learning_rate: float = _f(1e-4, "AdamW learning rate (paper: 1e-4)")
     adam_beta1: float = _f(0.9, "AdamW beta1")
@@ -194,22 +196,44 @@ def resolve_pretrained(pretrained: str) -> str:
 
 @dataclass(frozen=True)
 class BatchPlan:
-    """How the global batch splits: global = world_size x micro_batch x grad_accum."""
+    """How the global batch splits: global = world_size x micro_batch x grad_accum.
+
+    `reason` says who chose the micro-batch: "user" (micro_batch_size), "model" (the largest
+    divisor the memory model fits on the card, train/memory.py), "cpu cap", or "back-off" (halved
+    after a CUDA out-of-memory error in the first steps).
+    """
 
     world_size: int
     micro_batch: int
     grad_accum: int
+    reason: str = "user"
 
     @property
     def global_batch(self) -> int:
         return self.world_size * self.micro_batch * self.grad_accum
 
+    def halved(self) -> BatchPlan:
+        """The largest divisor of the micro-batch up to its half (its half when even), the accumulation
+        raised to match: the same global batch, and each old micro-batch splits into whole new ones."""
+        m = self.micro_batch
+        if m < 2:
+            raise ValueError("micro-batch 1 cannot be smaller")
+        new = max(d for d in range(1, m // 2 + 1) if m % d == 0)
+        return BatchPlan(self.world_size, new, self.grad_accum * (m // new), "back-off")
 
-def plan_batch(cfg: TrainConfig, world_size: int, on_gpu: bool) -> BatchPlan:
+
+CPU_MICRO_CAP = 8  # keeps a CPU step short
+
+
+def plan_batch(cfg: TrainConfig, world_size: int, on_gpu: bool, fits: int | None = None) -> BatchPlan:
     """Derive per-process micro-batch and gradient accumulation from the global batch.
 
+    Without micro_batch_size the micro-batch is the largest divisor of the per-process batch up to
+    `fits` (on GPU: what the memory model says the card holds; unset: no limit, for a check before
+    the model is loaded) or CPU_MICRO_CAP on CPU.
+
     Raises:
-        ConfigError: the global batch does not split evenly.
+        ConfigError: the global batch does not split evenly, or nothing fits the card.
     """
     if cfg.batch_size % world_size:
         raise ConfigError("train config", [
@@ -217,14 +241,16 @@ def plan_batch(cfg: TrainConfig, world_size: int, on_gpu: bool) -> BatchPlan:
         ])
     per_rank = cfg.batch_size // world_size
     if cfg.micro_batch_size is not None:
-        micro = cfg.micro_batch_size
+        micro, reason = cfg.micro_batch_size, "user"
         if per_rank % micro:
             msg = (f"micro_batch_size: {micro} must divide the per-process batch {per_rank} "
                    f"(batch_size {cfg.batch_size} / {world_size} processes)")
             raise ConfigError("train config", [msg])
     else:
-        # Largest divisor of the per-process batch under a cap that fits SD-1.5 at 256 px in bf16
-        # on an 80 GB card without checkpointing (GPU), or keeps a CPU step short.
-        cap = 64 if on_gpu else 8
+        if on_gpu and fits is not None and fits < 1:
+            raise ConfigError("train config", [
+                "micro_batch_size: the memory model fits no image on this GPU beside the weights, gradients "
+                "and AdamW state (docs/training.md, 'Memory'); free the card or set micro_batch_size to try anyway"])
+        cap, reason = (per_rank if fits is None else fits, "model") if on_gpu else (CPU_MICRO_CAP, "cpu cap")
         micro = max(d for d in range(1, min(cap, per_rank) + 1) if per_rank % d == 0)
-    return BatchPlan(world_size=world_size, micro_batch=micro, grad_accum=per_rank // micro)
+    return BatchPlan(world_size=world_size, micro_batch=micro, grad_accum=per_rank // micro, reason=reason)

@@ -1,6 +1,6 @@
 """Training errors with messages that say what to do (`exit_code`: see scr_ft.errors.EXIT_*)."""
 
-from ..errors import EXIT_BAD_INPUT, EXIT_DIVERGED
+from ..errors import EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_INTERNAL
 
 
 class LaunchError(RuntimeError):
@@ -25,3 +25,9 @@ class CheckpointError(RuntimeError):
     """A checkpoint file is damaged (sha256 differs from COMPLETE.json) or cannot be deserialised."""
 
     exit_code = EXIT_BAD_INPUT
+
+
+class TrainingOutOfMemory(RuntimeError):
+    """CUDA ran out of memory at micro-batch 1, or after the first steps: nothing left to back off to."""
+
+    exit_code = EXIT_INTERNAL

@@ -25,12 +25,13 @@ from ..io import write_json_atomic
 from .cache import LatentCacheRows, build_cache, default_cache_dir, finalize_cache, read_cache_info
 from .checkpoint import Checkpointer, resolve_resume
 from .components import frozen_fingerprint, load_frozen, load_noise_scheduler, load_unet
-from .config import TrainConfig, plan_batch, resolve_pretrained
+from .config import BatchPlan, TrainConfig, plan_batch, resolve_pretrained
 from .data import TrainStream, make_loader
 from .distributed import check_process_group, resolve_precision
 from .ema import EMA
-from .errors import TrainingDiverged
+from .errors import TrainingDiverged, TrainingOutOfMemory
 from .heldout import HeldOutLoss, split_validation
+from .memory import GIB, sd15_memory_model
 from .hooks import CheckpointHook
 from .metrics import MetricsLog, plot_loss
 from .objective import denoising_loss, lr_lambda, step_generator
@@ -47,6 +48,7 @@ from .rows import (
 from .run_layout import RUN_FILE, TENSORBOARD_DIR, log_file, unet_dir
 
 log = logging.getLogger("scr_ft.train")
+BACKOFF_STEPS = 3  # optimizer steps of each start in which an out-of-memory error backs off
 
 
 class Trainer:
@@ -70,7 +72,7 @@ class Trainer:
         self._setup_logging()
         # 2. data: a bad --data path, an empty manifest or a wrong schema fail here, cheaply
         self.manifest = open_training_manifest(cfg.data)
-        self.plan = plan_batch(cfg, self.world, on_gpu=self.device.type == "cuda")
+        plan_batch(cfg, self.world, on_gpu=self.device.type == "cuda")  # a batch that does not split fails here
         self.weight_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.acc.mixed_precision,
                                                                                  torch.float32)
         # 3. what we resume from (a full path is kept as given: never reduced to its basename), once
@@ -85,6 +87,8 @@ class Trainer:
         # 4. models: the trainable U-Net, the frozen parts (or the cache that replaces them)
         self.noise_scheduler = load_noise_scheduler(cfg.pretrained)
         self.unet = self._setup_unet()
+        self.plan, self.memory = self._plan_micro_batch()
+        self.back_offs: list[dict[str, Any]] = []
         self.frozen, self.cache_info = self._setup_frozen_or_cache()
         # 5. data loader, starting exactly after the last consumed sample
         self.start_step = int(self.resume_state["step"]) if self.resume_state else 0
@@ -173,6 +177,28 @@ class Trainer:
         unet.train()
         return unet.to(self.device)
 
+    def _plan_micro_batch(self) -> tuple[BatchPlan, dict[str, Any] | None]:
+        """The batch plan; on CUDA without micro_batch_size, its micro-batch is the largest the memory
+        model fits in the free memory of the smallest card of the run (the U-Net already on it)."""
+        cfg = self.cfg
+        if self.device.type != "cuda" or cfg.micro_batch_size is not None:
+            return plan_batch(cfg, self.world, on_gpu=self.device.type == "cuda"), None
+        free, total = torch.cuda.mem_get_info(self.device)
+        params = sum(p.numel() for p in self.unet.parameters())
+        model = sd15_memory_model(self.acc.mixed_precision, cfg.gradient_checkpointing, cfg.resolution or 256,
+                                  params, cfg.ema)
+        # the U-Net's fp32 weights are on the card already: free memory no longer holds them
+        fits = model.largest_micro(free + 4 * params)
+        if self.world > 1:
+            from accelerate.utils import gather_object
+
+            fits = min(gather_object([fits]))
+        plan = plan_batch(cfg, self.world, on_gpu=True, fits=fits)
+        memory = {"free_gib": round(free / GIB, 2), "total_gib": round(total / GIB, 2), "model_fits": fits,
+                  "model_estimate_gib": round(model.bytes_at(plan.micro_batch) / GIB, 2)}
+        log.info("micro-batch %d by the memory model (%s)", plan.micro_batch, memory)
+        return plan, memory
+
     def _setup_frozen_or_cache(self):
         cfg = self.cfg
         if not cfg.cache_latents:
@@ -241,6 +267,7 @@ class Trainer:
         stream = TrainStream(source, transform, plan.micro_batch, cfg.seed, self.rank, self.world,
                              start_sample=start_sample, shuffle_buffer=cfg.shuffle_buffer)
         self.rows_per_rank = stream.order.length
+        self.load_micro = plan.micro_batch  # rows per loaded batch; a back-off splits them
         self.train_rows = sum(source.shard_sizes)  # the manifest's rows less those left out
         return make_loader(stream, cfg.num_workers, pin_memory=self.device.type == "cuda")
 
@@ -294,7 +321,8 @@ class Trainer:
         epoch_steps = self.train_rows / plan.global_batch
         self.derived = {
             "world_size": plan.world_size, "micro_batch": plan.micro_batch, "grad_accum": plan.grad_accum,
-            "global_batch": plan.global_batch, "mixed_precision": self.acc.mixed_precision,
+            "global_batch": plan.global_batch, "micro_batch_reason": plan.reason, "memory": self.memory,
+            "back_offs": self.back_offs, "mixed_precision": self.acc.mixed_precision,
             "rows": self.train_rows, "rows_per_rank": self.rows_per_rank,
             "steps_per_epoch": round(epoch_steps, 3), "epochs": round(cfg.max_steps / epoch_steps, 3),
             "cached_latents": self.cache_info is not None,
@@ -308,7 +336,7 @@ class Trainer:
         }
         if self.acc.is_main_process:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(self.run_dir / RUN_FILE, {"config": cfg.to_dict(), "derived": self.derived})
+            self._write_run_file()
             self.metrics = MetricsLog(self.run_dir, self.start_step)
             log.info("run %s: %s", self.run_dir, self.derived)
         if cfg.trackers():
@@ -316,6 +344,9 @@ class Trainer:
             # wandb writes under the run folder (RUN/wandb/), named after it, like tensorboard's RUN/tensorboard
             self.acc.init_trackers("scr_ft", config=flat, init_kwargs={
                 "wandb": {"dir": str(self.run_dir), "name": self.run_dir.name}})
+
+    def _write_run_file(self) -> None:
+        write_json_atomic(self.run_dir / RUN_FILE, {"config": self.cfg.to_dict(), "derived": self.derived})
 
     # ------------------------------------------------------------------------------------------
     def _prepare_heldout(self) -> None:
@@ -371,19 +402,18 @@ class Trainer:
         if self.start_step == 0:
             self._log_heldout(0)  # the untrained model's: where the curve starts
         for step in range(self.start_step, cfg.max_steps):
-            loss_sum = torch.zeros((), device=self.device)
-            for micro in range(plan.grad_accum):
-                batch = next(data)
-                gen = step_generator(cfg.seed, self.rank, step, micro, self.device)
-                last = micro == plan.grad_accum - 1
-                # gradients are all-reduced only on the last micro-batch of the step
-                with nullcontext() if last else acc.no_sync(self.unet):
-                    with acc.autocast():
-                        latents, text = self._latents_and_text(batch, gen)
-                        loss = denoising_loss(self.unet, self.noise_scheduler, latents, text, gen,
-                                              cfg.snr_gamma, cfg.noise_offset)
-                    acc.backward(loss / plan.grad_accum)
-                loss_sum += loss.detach()
+            loaded = [next(data) for _ in range(plan.micro_batch * plan.grad_accum // self.load_micro)]
+            while True:
+                # in the first steps an out-of-memory error halves the micro-batch and the step is redone
+                probing = step < self.start_step + BACKOFF_STEPS
+                loss_sum, oom = self._accumulate(step, loaded, probing)
+                if probing and self.world > 1:  # every rank backs off together, or none does
+                    oom_any = acc.reduce(torch.tensor(float(oom is not None), device=self.device), reduction="sum")
+                    oom = oom or ("out of memory on another rank" if float(oom_any) > 0 else None)
+                if oom is None:
+                    break
+                self._back_off(step, oom)
+            plan = self.plan
             loss_value = acc.reduce(loss_sum / plan.grad_accum, reduction="mean").item()
             if not math.isfinite(loss_value):
                 self.optimizer.zero_grad(set_to_none=True)
@@ -420,6 +450,70 @@ class Trainer:
         if acc.is_main_process:
             plot_loss(self.run_dir)
         return {"step": cfg.max_steps, "loss": loss_value}
+
+    def _accumulate(self, step: int, loaded: list[dict[str, torch.Tensor]], probing: bool):
+        """Forward and backward over one step's micro-batches, gradients summed in .grad.
+
+        Returns (loss sum, None), or, when `probing`, (None, the error's first line) on a CUDA
+        out-of-memory error. A probing step syncs gradients itself after every micro-batch has
+        run, so that no rank waits in DDP's all-reduce for a rank that ran out of memory.
+        """
+        cfg, acc, plan = self.cfg, self.acc, self.plan
+        chunks = [{k: v[i : i + plan.micro_batch] for k, v in batch.items()}
+                  for batch in loaded for i in range(0, self.load_micro, plan.micro_batch)]
+        loss_sum = torch.zeros((), device=self.device)
+        error = None
+        for micro, batch in enumerate(chunks):
+            gen = step_generator(cfg.seed, self.rank, step, micro, self.device)
+            sync = micro == len(chunks) - 1 and not probing
+            try:
+                # gradients are all-reduced only on the last micro-batch of the step
+                with nullcontext() if sync else acc.no_sync(self.unet):
+                    with acc.autocast():
+                        latents, text = self._latents_and_text(batch, gen)
+                        loss = denoising_loss(self.unet, self.noise_scheduler, latents, text, gen,
+                                              cfg.snr_gamma, cfg.noise_offset)
+                    acc.backward(loss / plan.grad_accum)
+            except torch.cuda.OutOfMemoryError as e:
+                if not probing:
+                    raise
+                error = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+                break  # the frames of the failed step are let go when this returns
+            loss_sum += loss.detach()
+        if error is None and probing and self.world > 1:
+            import torch.distributed as dist
+
+            for p in self.unet.parameters():  # what DDP's reducer does: divide, then sum over ranks
+                if p.grad is not None:
+                    p.grad.div_(self.world)
+                    dist.all_reduce(p.grad)
+        return (None, error) if error is not None else (loss_sum, None)
+
+    def _back_off(self, step: int, error: str) -> None:
+        """Halve the micro-batch (double the accumulation) after an out-of-memory error, and say so."""
+        self.optimizer.zero_grad(set_to_none=True)
+        if torch.cuda.is_available():
+            torch.cuda.empty_cache()
+        old = self.plan
+        try:
+            self.plan = old.halved()
+        except ValueError:
+            raise TrainingOutOfMemory(
+                f"out of memory at step {step + 1} with micro-batch {old.micro_batch} ({error}): nothing smaller "
+                "to try; turn on --gradient-checkpointing, lower --resolution, or use a card with more memory"
+            ) from None
+        record = {"step": step + 1, "from": old.micro_batch, "to": self.plan.micro_batch,
+                  "grad_accum": self.plan.grad_accum, "chosen_by": old.reason, "error": error}
+        self.back_offs.append(record)
+        log.warning("step %d: out of memory at micro-batch %d (%s); retrying the step at micro-batch %d with "
+                    "gradient accumulation %d (global batch %d unchanged)", step + 1, old.micro_batch, error,
+                    self.plan.micro_batch, self.plan.grad_accum, self.plan.global_batch)
+        if self.heldout is not None:
+            self.heldout.micro_batch = min(self.heldout.micro_batch, self.plan.micro_batch)
+        self.derived.update(micro_batch=self.plan.micro_batch, grad_accum=self.plan.grad_accum,
+                            micro_batch_reason=self.plan.reason)
+        if self.acc.is_main_process:
+            self._write_run_file()
 
     def _diverged_message(self, step: int, loss: float) -> str:
         from .checkpoint import list_checkpoints

@@ -26,6 +26,9 @@ def test_dry_run_runs_every_part_on_cpu(tmp_path):
     parts = [r["part"] for r in results]
     assert parts.count("a") == 2 and parts.count("b") == 1 and parts.count("c") == 1  # plain + channels_last
     assert parts.count("d") == 1
+    memory = [r for r in results if r["part"] == "e"]  # the memory model's check, plain and checkpointed
+    assert [r["checkpointing"] for r in memory] == [False, True]
+    assert all(r["model_fits"] > 0 and r["model_estimate_gib"] > 0 and r["images_per_s"] > 0 for r in memory)
     probe = next(r for r in results if r["part"] == "d")
     if "error" not in probe:  # the closed-loop probe ran (the simulator is installed here)
         assert probe["closed_loop_steps"] == 2 * 20 and probe["seconds"]["eval"] > 0

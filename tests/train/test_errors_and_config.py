@@ -117,7 +117,8 @@ def test_unknown_yaml_key(tmp_path):
 
 def test_batch_plan():
     cfg = TrainConfig()
-    assert plan_batch(cfg, 2, on_gpu=True).__dict__ == {"world_size": 2, "micro_batch": 64, "grad_accum": 4}
+    assert plan_batch(cfg, 2, on_gpu=True, fits=64).__dict__ == {"world_size": 2, "micro_batch": 64, "grad_accum": 4,
+                                                                  "reason": "model"}
     plan = plan_batch(TrainConfig(micro_batch_size=128), 2, on_gpu=True)
     assert (plan.micro_batch, plan.grad_accum, plan.global_batch) == (128, 2, 512)
     with pytest.raises(ConfigError, match="micro_batch_size: 48 must divide the per-process batch 256"):
