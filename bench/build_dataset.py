@@ -8,6 +8,8 @@ look like), `--segments` narrations of 2-8 s, 4 frames each from the middle thir
 frames/s/core figures, measured interleaved in one run (`--rounds` rounds, every decoder on one
 thread):
   scr-ft        a whole `build_dataset` (decode + crop/resize + JPEG + Parquet), inline worker
+  scr-ft-noskip the same build with H.264's non-reference frames decoded too (the reader before it
+                skipped them between targets); its shards must be hash-equal to scr-ft's
   decode-all    PyAV decoding every frame of the video, converting only the sampled ones
   keyframe-seek a reference reader: one open per video; for each target, seek to the keyframe
                 before it and decode forward; no work shared between targets
@@ -40,6 +42,7 @@ import numpy as np
 from scr_ft.config.recipe import parse_recipe
 from scr_ft.executors import make_executor
 from scr_ft.media import to_bgr
+from scr_ft.media import video as video_module
 from scr_ft.pipeline import build_dataset
 from scr_ft.sample_data import (
     decode_index,
@@ -174,11 +177,35 @@ def bench_build(root: Path, workers: int, executor: str = "local", clips_per_sha
     return summary["total_rows"] / dt, [s["sha256"] for s in summary["shards"]]
 
 
+def check_rows(out: Path) -> int:
+    """Every row's frame against its pixels (the frames encode their index); returns the row count."""
+    from scr_ft.manifest import Manifest
+
+    n = 0
+    for row in Manifest(out).rows():
+        img = cv2.imdecode(np.frombuffer(row["image"], np.uint8), cv2.IMREAD_COLOR)
+        assert decode_index(img) == row["media_frame"], (row["sample_id"], decode_index(img), row["media_frame"])
+        n += 1
+    return n
+
+
+def bench_build_noskip(root: Path) -> tuple[float, list[str]]:
+    """bench_build with the reader decoding every frame between targets (no NONREF skipping)."""
+    codecs = video_module._SKIP_NONREF_CODECS
+    video_module._SKIP_NONREF_CODECS = ()
+    try:
+        return bench_build(root, workers=0)
+    finally:
+        video_module._SKIP_NONREF_CODECS = codecs
+
+
 def long_video(work: Path, minutes: float, width: int = 1920, height: int = 1080, gop: int = 30) -> tuple[Path, int]:
     """The EPIC-layout test video (written once into `work`, reused when its size matches)."""
     video = work / "EPIC-KITCHENS" / "P01" / "videos" / "P01_01.MP4"
+    video.parent.mkdir(parents=True, exist_ok=True)
     num_frames = int(minutes * 60 * FPS)
-    if video.exists():
+    stamp = video.with_suffix(".gop")
+    if video.exists() and stamp.exists() and stamp.read_text() == str(gop):
         with av.open(str(video)) as c:
             s = c.streams.video[0]
             if (s.frames, s.width, s.height) == (num_frames, width, height):
@@ -187,6 +214,7 @@ def long_video(work: Path, minutes: float, width: int = 1920, height: int = 1080
     tmp = video.with_suffix(".tmp.MP4")
     write_video(tmp, num_frames, FPS, width, height, gop=gop)
     tmp.rename(video)
+    stamp.write_text(str(gop))
     print(f"wrote {video} ({num_frames} frames, {width}x{height}, H.264 GOP {gop} with B-frames) "
           f"in {time.perf_counter() - t0:.1f} s")
     return video, num_frames
@@ -228,6 +256,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of every figure")
     parser.add_argument("--small-clips", type=int, default=16, help="SS-v2 / Bridge clips timed")
     parser.add_argument("--no-opencv", action="store_true", help="skip the OpenCV seek figure")
+    parser.add_argument("--no-small", action="store_true", help="skip the SS-v2 / Bridge figures and the budget")
     parser.add_argument("--workdir", help="keep the videos here (default: a temp folder)")
     args = parser.parse_args()
 
@@ -237,19 +266,26 @@ def main() -> None:
     clips = make_clips(num_frames, args.segments)
     per_clip = targets_for(clips, float(FPS))
     write_epic_csv(work / "ann.csv", [epic_row(f"P01_01_{i}", a, b, "open drawer") for i, (a, b) in enumerate(clips)])
-    small = small_sources(work, args.small_clips)
+    small = {} if args.no_small else small_sources(work, args.small_clips)
     targets = sum(map(len, per_clip))
     print(f"EPIC: {targets} frames from {args.segments} segments of a {args.minutes:g} min {args.width}x{args.height} "
           f"59.94 fps H.264 video (GOP {args.gop}, B-frames; one target per {num_frames / targets:.0f} frames); "
           f"1 thread, {pinned}; {args.rounds} interleaved rounds")
     print(f"load before: {load()}")
 
-    figures: dict[str, list[float]] = {"scr-ft": [], "decode-all": [], "keyframe-seek": []}
+    figures: dict[str, list[float]] = {"scr-ft": [], "scr-ft-noskip": [], "decode-all": [], "keyframe-seek": []}
     if not args.no_opencv:
         figures["opencv-seek"] = []
     small_rates: dict[str, list[float]] = {"ssv2": [], "bridge_v2": []}
+    hashes = set()
     for r in range(args.rounds):
-        figures["scr-ft"].append(bench_build(work, workers=0)[0])
+        rate, shas = bench_build(work, workers=0)
+        figures["scr-ft"].append(rate)
+        if r == 0:
+            print(f"  every row's frame matches its pixels: {check_rows(work / 'out-local-0-epic_kitchens_100')} rows")
+        rate, shas_noskip = bench_build_noskip(work)
+        figures["scr-ft-noskip"].append(rate)
+        hashes.update([tuple(shas), tuple(shas_noskip)])
         figures["decode-all"].append(bench_decode_all(video, per_clip))
         figures["keyframe-seek"].append(bench_keyframe_seek(video, per_clip))
         if "opencv-seek" in figures:
@@ -264,12 +300,18 @@ def main() -> None:
         print(f"  {name:14s} {statistics.median(values):8.2f}   ({min(values):.2f}-{max(values):.2f})")
     ratio = {name: [s / v for s, v in zip(figures["scr-ft"], values)] for name, values in figures.items()}
     print(f"ratio scr-ft / decode-all:    {spread(ratio['decode-all'])}   goal >= 5")
-    print(f"ratio scr-ft / keyframe-seek: {spread(ratio['keyframe-seek'])}   goal >= 0.8")
+    print(f"ratio scr-ft / keyframe-seek: {spread(ratio['keyframe-seek'])}   goal >= 1.2")
+    print(f"ratio scr-ft / scr-ft-noskip: {spread(ratio['scr-ft-noskip'])}")
+    print(f"shards hash-equal with and without skipping, every round: {len(hashes) == 1} "
+          f"({len(next(iter(hashes)))} shards)")
+    assert len(hashes) == 1, "skipping non-reference frames changed the shards"
     if "opencv-seek" in figures:
         ocv = [k / o for k, o in zip(figures["keyframe-seek"], figures["opencv-seek"])]
         print(f"ratio scr-ft / opencv-seek:   {spread(ratio['opencv-seek'])}")
         print(f"ratio keyframe-seek (PyAV) / opencv-seek: {spread(ocv)}")
 
+    if args.no_small:
+        return
     # -- budget ---------------------------------------------------------------------------------
     epic_s = 1 / statistics.median(figures["scr-ft"])  # s per frame per core, 1080p
     ssv2_s = 4 / statistics.median(small_rates["ssv2"])  # s per clip (4 rows)

@@ -15,6 +15,13 @@ decoder. The tests check exactness on H.264 with B-frames, HEVC, VP8 and VP9 at 
 plain keyframe-seek reader, and against OpenCV's CAP_PROP_POS_FRAMES seek, which PyAV replaces
 because OpenCV lands on a keyframe before target-16 and decodes ~2x the frames it needs.
 
+Between targets, H.264 and HEVC frames that no other frame references are not decoded at all:
+each packet is sent with the decoder's skip_frame at NONREF unless its presentation timestamp is
+a target, so what comes out is still identified by its pts and a target is never skipped (a
+skipped target would show up as "frame missing", never as a wrong frame). A target whose packet
+already went by under NONREF (read ahead of a later call) is read again from its keyframe. VP8
+and VP9 are decoded whole: nearly all of their frames are references.
+
 Decoding is single-threaded by default: a build runs one worker per core, and frame threads
 add a pipeline of frames to drain after every seek.
 """
@@ -33,6 +40,8 @@ from ..errors import ClipError
 from .image import check_pixels
 
 _AV_ERRORS = (av.error.FFmpegError, OSError, ValueError)
+# decoders whose NONREF skip drops only frames that no other frame references
+_SKIP_NONREF_CODECS = ("h264", "hevc")
 
 
 def to_bgr(frame: av.VideoFrame) -> np.ndarray:
@@ -105,6 +114,7 @@ class VideoReader:
         except (*_AV_ERRORS, IndexError) as e:
             raise ClipError("unreadable_video", f"{path}: cannot open (truncated or not a video): {e}") from e
         self._stream.codec_context.thread_count = threads
+        self._skip_nonref = self._stream.codec_context.name in _SKIP_NONREF_CODECS
         stream = self._stream
         try:  # the size the stream header declares, before any frame is decoded
             check_pixels(stream.codec_context.width, stream.codec_context.height, path)
@@ -128,6 +138,8 @@ class VideoReader:
         self._frames = None  # the decode iterator, positioned after frame self._last
         self._last = -1  # index of the last frame decoded (-1: none yet, at the start)
         self._probe = None  # demux-only handle for keyframe lookups
+        self._wanted: set[int] = set()  # targets of the current frames_at call: never skipped
+        self._skipped_sent: set[int] = set()  # frames sent under NONREF since the last seek
         self.decoded = 0  # frames decoded so far (for benches and tests)
         self.seeks = 0
 
@@ -175,13 +187,27 @@ class VideoReader:
     def _seek_to_keyframe(self, key: int) -> None:
         self._container.seek(max(self._pts(key), self._start), stream=self._stream, backward=True,
                              any_frame=False)
-        self._frames = self._container.decode(self._stream)
+        self._frames = self._decode()
         self._last = key - 1  # frames before the keyframe may still come out (open GOP): skipped
+        self._skipped_sent.clear()
         self.seeks += 1
+
+    def _decode(self):
+        """Frames in presentation order, from demuxed packets; between targets, non-reference
+        frames are skipped (see the module docstring)."""
+        ctx = self._stream.codec_context
+        for packet in self._container.demux(self._stream):
+            if self._skip_nonref:  # only inside frames_at: decode_all decodes everything
+                index = self._index(packet.pts) if packet.pts is not None else None
+                skip = bool(self._wanted) and index is not None and index not in self._wanted
+                ctx.skip_frame = "NONREF" if skip else "DEFAULT"
+                if skip:
+                    self._skipped_sent.add(index)
+            yield from ctx.decode(packet)
 
     def _next_frame(self) -> av.VideoFrame | None:
         if self._frames is None:
-            self._frames = self._container.decode(self._stream)
+            self._frames = self._decode()
         try:
             frame = next(self._frames)
         except StopIteration:
@@ -195,19 +221,28 @@ class VideoReader:
     def frames_at(self, indices: Iterable[int]) -> dict[int, av.VideoFrame]:
         """Decoded (unconverted) frames at the given 0-based indices, any order."""
         out: dict[int, av.VideoFrame] = {}
-        for index in sorted(set(indices)):
+        targets = sorted(set(indices))
+        for index in targets:
             if index < 0 or (self.reported_frames > 0 and index >= self.reported_frames):
                 raise ClipError(
                     "frame_out_of_range", f"{self.path}: frame {index} outside 0..{self.reported_frames - 1}"
                 )
-            if index <= self._last:  # behind the decoder: back to the keyframe before it
-                self._seek_to_keyframe(self._keyframe_at_or_before(index))
-            elif index > self._last + 1:
-                key = self._keyframe_at_or_before(index)
-                if key > self._last + 1:  # a keyframe lies between: skip the frames before it
-                    self._seek_to_keyframe(key)
-            out[index] = self._decode_until(index)
+        self._wanted = set(targets)
+        try:
+            for index in targets:
+                out[index] = self._read_one(index)
+        finally:
+            self._wanted = set()
         return out
+
+    def _read_one(self, index: int) -> av.VideoFrame:
+        if index <= self._last or index in self._skipped_sent:  # behind the decoder: back to its keyframe
+            self._seek_to_keyframe(self._keyframe_at_or_before(index))
+        elif index > self._last + 1:
+            key = self._keyframe_at_or_before(index)
+            if key > self._last + 1:  # a keyframe lies between: skip the frames before it
+                self._seek_to_keyframe(key)
+        return self._decode_until(index)
 
     def _decode_until(self, index: int) -> av.VideoFrame:
         while True:
@@ -222,6 +257,7 @@ class VideoReader:
             if got > index:
                 raise ClipError("decode_failed", f"{self.path}: frame {index} is missing (decoded {got} next)")
             self._last = got
+            self._skipped_sent.discard(got)
             if got == index:
                 return frame
 

@@ -12,6 +12,7 @@ from scr_ft.config import load_recipe
 from scr_ft.errors import ClipError
 from scr_ft.manifest import Manifest
 from scr_ft.media import VideoReader
+from scr_ft.media import video as video_module
 from scr_ft.pipeline import build_dataset
 from scr_ft.sample_data import decode_index, epic_row, write_epic_csv, write_video
 from scr_ft.sources import epic_kitchens, ssv2
@@ -76,6 +77,35 @@ def test_targets_between_keyframes_are_decoded_forward_not_sought(tmp_path):
         assert reader.seeks == 1 and reader.decoded <= 17 + 1 + 4
         reader.read_at([keys[5] + 1])  # past two keyframes: seek
         assert reader.seeks == 2
+
+
+@pytest.mark.parametrize("codec, ext", [("libx264", "mp4"), ("libx265", "mp4")])
+def test_non_reference_frames_between_targets_are_skipped_and_every_frame_stays_exact(tmp_path, monkeypatch,
+                                                                                      codec, ext):
+    path = tmp_path / f"v.{ext}"
+    write_video(path, 240, NTSC, 128, 96, codec=codec, gop=120)
+    targets = [7, 50, 51, 118, 131, 200, 239]
+    counts = {}
+    for skip in (True, False):
+        if not skip:
+            monkeypatch.setattr(video_module, "_SKIP_NONREF_CODECS", ())
+        with VideoReader(str(path)) as reader:
+            frames = reader.read_at(targets)
+            assert {t: decode_index(f) for t, f in frames.items()} == {t: t for t in targets}
+            counts[skip] = reader.decoded
+            assert [decode_index(f) for f in reader.read_all()] == list(range(240))  # decode_all skips nothing
+    assert counts[True] < 0.8 * counts[False], counts  # 2 B-frames in 3 are not references
+    monkeypatch.undo()
+    # a later call asks for frames whose packets went by under NONREF in an earlier one: read again, exact
+    with VideoReader(str(path)) as reader:
+        reader.read_at([60])
+        seeks = reader.seeks
+        for t in range(40, 60):
+            assert decode_index(reader.read_at([t])[t]) == t
+        assert reader.seeks > seeks
+        # a target not yet sent to the decoder is decoded forward, not sought
+        seeks = reader.seeks
+        assert decode_index(reader.read_at([90])[90]) == 90 and reader.seeks == seeks
 
 
 def test_out_of_range_and_decode_errors_name_the_file(tmp_path):
