@@ -6,7 +6,8 @@ import json
 import os
 from collections.abc import Iterator
 
-from ... import remote
+from ... import fs
+from ...config.recipe import McapConfig
 from ...errors import ClipError, ClipSkipped
 from ...types import Clip
 from ..base import inside
@@ -14,7 +15,7 @@ from .pixels import msg_field
 from .recording import Recording
 from .schemas import Decoders
 
-KIND = "mcap"
+KIND = McapConfig.kind_name  # the Clip.source of every clip
 
 
 def make_clip(rel: str, suffix: str, text: str, start: int | None, stop: int | None) -> Clip:
@@ -103,7 +104,7 @@ def sidecar_clips(cfg, path: str, rel: str, root: str) -> Iterator[Clip]:
     side_rel = os.path.join(os.path.dirname(rel), cfg.sidecar.format(stem=stem))
     side = inside(root, side_rel, rel)  # the sidecar may be a symlink
     try:
-        entries = json.loads(remote.read_bytes(side).decode("utf-8"))
+        entries = json.loads(fs.read_bytes(side).decode("utf-8"))
     except FileNotFoundError as e:
         raise ClipError("missing_annotations", f"{rel}: no sidecar {os.path.basename(side)}") from e
     except (OSError, json.JSONDecodeError) as e:
