@@ -1,7 +1,7 @@
 """The LeRobot policy `scr` (plugins/lerobot_policy_scr) end to end in lerobot's own environment.
 
-The probe's scripted demos become a LeRobot v3.0 dataset (lerobot's writer), `lerobot-train
---policy.type=scr --policy.encoder=<tiny export>` trains 3 steps on CPU offline and saves, the
+The probe's scripted demos become a LeRobot v3.0 dataset (`scr-ft probe-demos --format lerobot`),
+`lerobot-train --policy.type=scr --policy.encoder=<tiny export>` trains 3 steps on CPU offline and saves, the
 checkpoint reloads (`SCRPolicy.from_pretrained`, and as `--policy.path` loads it) with the same
 actions, and `scr-ft probe --policy CHECKPOINT` evaluates it in the kitchen on the probe's
 episodes, beside `scr-ft probe EXPORT` on the same demos (`scr-ft compare`). These are the
@@ -47,11 +47,11 @@ def test_lerobot_trains_saves_reloads_and_evaluates_the_scr_policy(exported, tmp
     if not _plugin_installed():
         pytest.fail(f"{LEROBOT_PYTHON}: lerobot_policy_scr is not installed there; bash scripts/setup_lerobot_env.sh "
                     "installs plugins/lerobot_policy_scr")
-    from scr_ft.probe.envs.demos import DemoConfig, write_demos
-
     demos, dataset = tmp_path / "demos", tmp_path / "lerobot_demos"
-    write_demos(demos, DemoConfig(tasks=("light_on",), cameras=("left",), per_task=3, image_size=128), progress=False)
-    proc = _in_lerobot_env("tests/lerobot_env/probe_demos_for_policy.py", str(demos), str(dataset), "scr-ft/light_on")
+    proc = _in_lerobot_env("-m", "scr_ft.cli", *["probe-demos", "--tasks", "light_on", "--cameras", "left",
+                                                 "--demos-per-task", "3", "--image-size", "128", "--format", "lerobot",
+                                                 "--out", str(dataset), "--demos-dir", str(demos),
+                                                 "--repo-id", "scr-ft/light_on", "--quiet"])
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     info = json.loads((dataset / "meta" / "info.json").read_text())
     assert info["codebase_version"] == "v3.0" and info["total_episodes"] == 3
@@ -85,7 +85,8 @@ def test_lerobot_trains_saves_reloads_and_evaluates_the_scr_policy(exported, tmp
     policy_out, probe_out = tmp_path / "probe_policy", tmp_path / "probe_bc"
     settings = ["tasks=[light_on]", "cameras=[left]", "image_size=128", "eval_episodes=2", "horizon=12",
                 "video_episodes=0", "parallel_envs=2", "env_workers=0"]
-    proc = _in_lerobot_env("-m", "scr_ft.cli", "probe", "--policy", str(ckpt), "--out", str(policy_out), *settings)
+    proc = _in_lerobot_env("-m", "scr_ft.cli", *["probe", "--policy", str(ckpt), "--quick", "--out", str(policy_out)],
+                           *settings)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-6000:]
     assert "| lerobot-scr |" in proc.stdout and "light_on left: success" in proc.stdout
     doc = json.loads((policy_out / "results.json").read_text())
