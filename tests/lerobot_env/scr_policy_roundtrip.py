@@ -6,7 +6,8 @@
    checkpoint it saves, its config (encoder, fingerprint) and its weights (heads + MLP, no SD part).
 2. The checkpoint loaded twice, as `SCRPolicy.from_pretrained` and as `--policy.path` loads it
    (PreTrainedConfig.from_pretrained -> make_policy): both equal the saved tensors, same actions.
-3. A policy trained here by hand for 2 steps (the original), saved and reloaded: the same actions.
+3. A policy trained here by hand for 2 steps (the original), saved and reloaded: the same actions;
+   its feature cache encodes the batch's frames at the first step and serves them at the second.
 4. Errors: another export's fingerprint, a batch without the policy's camera.
 Writes OUT/facts.json for the calling test.
 """
@@ -78,7 +79,7 @@ def main(out: str, export: str, root: str, repo_id: str) -> None:
     facts["action_shape"] = list(a1.shape)
 
     # the original: trained here, saved, reloaded
-    cfg = SCRConfig(encoder=export, device="cpu")
+    cfg = SCRConfig(encoder=export, device="cpu", feature_cache=str(out_dir / "feature_cache"))
     policy = make_policy(cfg, ds_meta=dataset.meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
     train_batch = batch_of(dataset, pre, 8)
@@ -92,6 +93,12 @@ def main(out: str, export: str, root: str, repo_id: str) -> None:
         opt.zero_grad()
         loss.backward()
         opt.step()
+    # the feature cache: the first step encoded the 8 frames, the second read them back
+    facts["cache_misses_hits"] = [policy.cache.misses, policy.cache.hits]
+    with torch.no_grad():
+        fresh = policy.backbone.features(policy.camera_images(train_batch))
+    cached = torch.from_numpy(policy.cache.maps[train_batch["index"].numpy()].astype("float32"))
+    facts["cache_max_rel_err"] = float((cached - fresh).abs().max() / fresh.abs().max())
     facts["frozen_unchanged"] = all(torch.equal(v, dict(policy.backbone.named_parameters())[k])
                                     for k, v in frozen_before.items()) and len(frozen_before) > 0
     facts["trainable_params"] = sum(p.numel() for p in policy.get_optim_params())

@@ -77,6 +77,7 @@ def test_lerobot_trains_saves_reloads_and_evaluates_the_scr_policy(exported, tmp
     assert facts["reload_weights_equal_saved"] and facts["reload_same_actions"]
     assert facts["action_shape"] == [4, 1, 9]
     assert facts["frozen_unchanged"] and facts["trainable_params"] > 0
+    assert facts["cache_misses_hits"] == [8, 8] and facts["cache_max_rel_err"] < 1e-2  # float16 maps
     assert facts["trained_vs_initial_max_diff"] > 0 and facts["original_vs_reloaded_max_diff"] == 0.0
     assert str(exported) in facts["wrong_export_error"] and "fingerprint" in facts["wrong_export_error"]
     assert "observation.images.left" in facts["missing_camera_error"]
