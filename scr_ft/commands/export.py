@@ -66,7 +66,7 @@ def _probe_into_card(args: argparse.Namespace, out_dir) -> int:
     return 0
 
 
-def probe_for_export(export_dir: str | Path, spec: str = "franka-kitchen", out: str | Path | None = None,
+def probe_for_export(export_dir: str | Path, spec: str | None = None, out: str | Path | None = None,
                      **overrides) -> tuple[ProbeResult, str]:
     """Run the probe on an export; returns (result, markdown table). Outputs (with a feature cache
     that can reach GBs) go to `out`, default `probes/<export folder name>`: outside the export, so
@@ -76,15 +76,15 @@ def probe_for_export(export_dir: str | Path, spec: str = "franka-kitchen", out: 
         ValueError: a bad spec; ImportError: the probe extra is missing.
     """
     from ..probe import EncoderSpec, ProbeConfig, results_markdown, run_probe
-    from ..probe.envs.suites import get_suite
+    from ..probe.envs.suites import DEFAULT_SUITE, get_suite
 
-    cfg = ProbeConfig.from_spec(spec, out=str(out or Path("probes") / Path(export_dir).resolve().name), **overrides)
+    cfg = ProbeConfig.from_spec(spec or DEFAULT_SUITE, out=str(out or Path("probes") / Path(export_dir).resolve().name), **overrides)
     get_suite(cfg.suite).require_sim()
     result = run_probe(EncoderSpec(kind="scr", path=str(export_dir), name="this model"), cfg, progress=False)
     return result, results_markdown(result)
 
 
-def probes_for_export(export_dir: str | Path, spec: str = "franka-kitchen", out: str | Path | None = None,
+def probes_for_export(export_dir: str | Path, spec: str | None = None, out: str | Path | None = None,
                       **overrides) -> tuple[list[ProbeResult], str, Path]:
     """`probe_for_export` for each suite of `spec` (e.g. `metaworld,franka-kitchen,quick`).
 
@@ -97,8 +97,9 @@ def probes_for_export(export_dir: str | Path, spec: str = "franka-kitchen", out:
     """
     from ..fs import write_json_atomic
     from ..probe import ProbeConfig
-    from ..probe.envs.suites import get_suite
+    from ..probe.envs.suites import DEFAULT_SUITE, get_suite
 
+    spec = spec or DEFAULT_SUITE
     base = Path(out or Path("probes") / Path(export_dir).resolve().name)
     suites = [c.suite for c in ProbeConfig.from_specs(spec)]
     for name in suites:

@@ -60,10 +60,11 @@ def probe_config_from_args(args: argparse.Namespace) -> ProbeConfig:
         ConfigError: bad keys or values (each named with the file); ValueError: contradicting flags.
     """
     from ..probe.config import ProbeConfig
+    from ..probe.envs.suites import DEFAULT_SUITE
 
     overrides, source = _file_and_overrides(args)
     given = ProbeConfig.given(args)
-    suite = given.pop("suite", None) or overrides.pop("suite", None) or "franka-kitchen"
+    suite = given.pop("suite", None) or overrides.pop("suite", None) or DEFAULT_SUITE
     if args.lr is not None:
         warnings.warn("--lr is deprecated, use --learning-rate", FutureWarning, stacklevel=2)
         given.setdefault("learning_rate", args.lr)

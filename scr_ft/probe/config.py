@@ -65,7 +65,7 @@ class ProbeConfig(TypedConfig):
                                     "is encoded at the side it was trained at")
     encode_batch: int = _f(32, "images per encoder forward")
     video_episodes: int = _f(2, "episodes of the best evaluation saved as MP4 per task x camera (first seed)")
-    out: str = _f("probes/franka-kitchen", "output folder: results.json/.csv/.png, videos/")
+    out: str = _f(f"probes/{DEFAULT_SUITE}", "output folder: results.json/.csv/.png, videos/")
     demos_dir: str = _f("", "demos folder (default: <out>/demos; generated when missing)")
     cache_dir: str = _f("", "feature cache (default: <out>/features); '-' disables it")
     cpu_threads: int = _f(0, "torch CPU threads during the probe; 0: torch's default (1 is faster on a busy machine)")

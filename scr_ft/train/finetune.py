@@ -44,6 +44,7 @@ from .rows import (
     open_training_manifest,
     rows_without_duplicates,
     shard_sizes,
+    training_resolution,
 )
 from .run_layout import RUN_FILE, TENSORBOARD_DIR, log_file, unet_dir
 
@@ -72,6 +73,8 @@ class Trainer:
         self._setup_logging()
         # 2. data: a bad --data path, an empty manifest or a wrong schema fail here, cheaply
         self.manifest = open_training_manifest(cfg.data)
+        if cfg.resolution is None:  # run_train resolves it; a Trainer made directly gets the same rule
+            cfg.resolution = training_resolution(self.manifest)
         plan_batch(cfg, self.world, on_gpu=self.device.type == "cuda")  # a batch that does not split fails here
         self.weight_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.acc.mixed_precision,
                                                                                  torch.float32)
@@ -185,7 +188,7 @@ class Trainer:
             return plan_batch(cfg, self.world, on_gpu=self.device.type == "cuda"), None
         free, total = torch.cuda.mem_get_info(self.device)
         params = sum(p.numel() for p in self.unet.parameters())
-        model = sd15_memory_model(self.acc.mixed_precision, cfg.gradient_checkpointing, cfg.resolution or 256,
+        model = sd15_memory_model(self.acc.mixed_precision, cfg.gradient_checkpointing, cfg.resolution,
                                   params, cfg.ema)
         # the U-Net's fp32 weights are on the card already: free memory no longer holds them
         fits = model.largest_micro(free + 4 * params)

@@ -23,6 +23,8 @@ from typing import Any
 
 import torch
 
+from ..types import PAPER_IMAGE_SIZE
+
 GIB = 1024**3
 SD15_PARAMS = 859_520_964
 # Measured by `bench/train_memory.py` (torch 2.13, diffusers 0.43, 256 px, micro-batch 1 and 2, CUDA's
@@ -30,6 +32,7 @@ SD15_PARAMS = 859_520_964
 # a plain forward, a gradient-checkpointed one, and the checkpointed blocks' recompute (the largest
 # per-image and the largest fixed part over the blocks: an upper bound on any one block).
 # "fixed" is mostly autocast's bf16 weight copies (2P without checkpointing).
+MEASURED_RESOLUTION = 256  # the side SD15_ACTIVATIONS_256 was measured at; activations scale with its area
 SD15_ACTIVATIONS_256: dict[str, dict[str, tuple[int, int]]] = {
     "bf16": {"plain": (317148160, 1678996480), "checkpointing": (46135680, 220206080), "block": (22052096, 98304000)},
     "no": {"plain": (473820032, 0), "checkpointing": (77530112, 0), "block": (37223936, 0)},
@@ -71,17 +74,17 @@ def memory_model(figures: dict[str, tuple[int, int]], checkpointing: bool, param
                        ema=ema)
 
 
-def sd15_memory_model(precision: str, checkpointing: bool, resolution: int = 256, params: int = SD15_PARAMS,
-                      ema: bool = False) -> MemoryModel:
+def sd15_memory_model(precision: str, checkpointing: bool, resolution: int = PAPER_IMAGE_SIZE,
+                      params: int = SD15_PARAMS, ema: bool = False) -> MemoryModel:
     """The model for an SD-1.5 U-Net (activations scale with the latent area); another U-Net's
     activations are scaled by its parameter count (a rough guess: the back-off corrects it)."""
     figures = SD15_ACTIVATIONS_256["no" if precision == "no" else "bf16"]  # fp16 saves what bf16 saves
     size = params / SD15_PARAMS
     scaled = {k: (v[0] * size, round(v[1] * size)) for k, v in figures.items()}
-    return memory_model(scaled, checkpointing, params, (resolution / 256) ** 2, ema)
+    return memory_model(scaled, checkpointing, params, (resolution / MEASURED_RESOLUTION) ** 2, ema)
 
 
-def fitting_micro(free_bytes: int, precision: str, checkpointing: bool, resolution: int = 256,
+def fitting_micro(free_bytes: int, precision: str, checkpointing: bool, resolution: int = PAPER_IMAGE_SIZE,
                   params: int = SD15_PARAMS, ema: bool = False) -> int:
     """The largest micro-batch the model fits in `free_bytes` (the card's free memory before the
     U-Net is placed on it); 0: not even one image."""

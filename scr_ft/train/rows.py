@@ -17,6 +17,7 @@ import torch
 from ..errors import ClipError, ManifestError
 from ..manifest import Manifest
 from ..media.image import decode_image, resize_center_crop
+from ..types import PAPER_IMAGE_SIZE
 from .data import ShardLRU
 
 log = logging.getLogger(__name__)
@@ -124,9 +125,6 @@ def open_training_manifest(path: str | Path) -> Manifest:
     return manifest
 
 
-DEFAULT_RESOLUTION = 256  # the paper's, for a manifest that records no image_size
-
-
 def training_resolution(manifest: Manifest, resolution: int | None = None, allow_resize: bool = False) -> int:
     """The side training resizes to: `resolution`, or the manifest's `image_size` when unset.
 
@@ -140,7 +138,7 @@ def training_resolution(manifest: Manifest, resolution: int | None = None, allow
     size = manifest.summary.get("image_size")
     size = size if isinstance(size, int) and not isinstance(size, bool) else None
     if resolution is None:
-        return size or DEFAULT_RESOLUTION
+        return size or PAPER_IMAGE_SIZE  # a manifest that records no image_size
     if size is None or size == resolution:
         return resolution
     message = (f"--data {manifest.root}: its images are {size} px (manifest.json image_size) but --resolution is "
