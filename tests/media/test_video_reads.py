@@ -228,8 +228,8 @@ def test_bridge_decodes_only_the_sampled_jpegs(sample_root, tmp_path, monkeypatc
     from scr_ft.sources import bridge
 
     decoded = []
-    real = bridge.read_image_file
-    monkeypatch.setattr(bridge, "read_image_file", lambda p: decoded.append(p) or real(p))
+    real = bridge.read_image_files  # a clip's frames are read together: every path it is given is decoded
+    monkeypatch.setattr(bridge, "read_image_files", lambda paths: decoded.extend(paths) or real(paths))
     recipe = load_recipe(write_recipe(tmp_path / "r.yaml", {"name": "b", "sources": [
         {"kind": "bridge_v2", "media": str(sample_root / "bridge" / "raw")}]}))
     summary = build_dataset(recipe, tmp_path / "m", workers=0, progress=False)
