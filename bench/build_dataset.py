@@ -28,7 +28,6 @@ import argparse
 import fractions
 import os
 import statistics
-import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -241,9 +240,9 @@ def spread(values: list[float]) -> str:
 
 def load() -> str:
     try:
-        return subprocess.run(["uptime"], check=False, capture_output=True, text=True).stdout.strip()
+        return "loadavg " + Path("/proc/loadavg").read_text().strip()
     except OSError:
-        return "load: unknown"
+        return "loadavg unknown"
 
 
 def main() -> None:
@@ -277,19 +276,29 @@ def main() -> None:
     if not args.no_opencv:
         figures["opencv-seek"] = []
     small_rates: dict[str, list[float]] = {"ssv2": [], "bridge_v2": []}
+    bench_build(work, workers=0)  # untimed: the first build in a process pays one-time setup
+    print(f"  every row's frame matches its pixels: {check_rows(work / 'out-local-0-epic_kitchens_100')} rows")
     hashes = set()
+    # frames per CPU-second beside the wall-clock rate: on a loaded shared machine the CPU time a
+    # single-threaded reader spends is the steadier figure
+    cpu: dict[str, list[float]] = {name: [] for name in figures}
+
+    def timed(name, fn, *fn_args):
+        c0 = time.process_time()
+        out = fn(*fn_args)
+        cpu[name].append(targets / (time.process_time() - c0))
+        return out
+
     for r in range(args.rounds):
-        rate, shas = bench_build(work, workers=0)
-        figures["scr-ft"].append(rate)
-        if r == 0:
-            print(f"  every row's frame matches its pixels: {check_rows(work / 'out-local-0-epic_kitchens_100')} rows")
-        rate, shas_noskip = bench_build_noskip(work)
-        figures["scr-ft-noskip"].append(rate)
-        hashes.update([tuple(shas), tuple(shas_noskip)])
-        figures["decode-all"].append(bench_decode_all(video, per_clip))
-        figures["keyframe-seek"].append(bench_keyframe_seek(video, per_clip))
+        # the two builds alternate which goes first
+        for name in ("scr-ft", "scr-ft-noskip") if r % 2 == 0 else ("scr-ft-noskip", "scr-ft"):
+            rate, shas = timed(name, bench_build, work, 0) if name == "scr-ft" else timed(name, bench_build_noskip, work)
+            figures[name].append(rate)
+            hashes.add(tuple(shas))
+        figures["decode-all"].append(timed("decode-all", bench_decode_all, video, per_clip))
+        figures["keyframe-seek"].append(timed("keyframe-seek", bench_keyframe_seek, video, per_clip))
         if "opencv-seek" in figures:
-            figures["opencv-seek"].append(bench_opencv_seek(video, per_clip))
+            figures["opencv-seek"].append(timed("opencv-seek", bench_opencv_seek, video, per_clip))
         for kind, source in small.items():
             small_rates[kind].append(bench_build(work, workers=0, source=source)[0])
         print(f"  round {r + 1}: " + ", ".join(f"{k} {v[-1]:.2f}" for k, v in figures.items()) + " frames/s/core")
@@ -302,6 +311,12 @@ def main() -> None:
     print(f"ratio scr-ft / decode-all:    {spread(ratio['decode-all'])}   goal >= 5")
     print(f"ratio scr-ft / keyframe-seek: {spread(ratio['keyframe-seek'])}   goal >= 1.2")
     print(f"ratio scr-ft / scr-ft-noskip: {spread(ratio['scr-ft-noskip'])}")
+    print("frames per CPU-second (median, min-max over rounds):")
+    for name, values in cpu.items():
+        print(f"  {name:14s} {statistics.median(values):8.2f}   ({min(values):.2f}-{max(values):.2f})")
+    cpu_ratio = {name: [s / v for s, v in zip(cpu["scr-ft"], values)] for name, values in cpu.items()}
+    for name in ("decode-all", "keyframe-seek", "scr-ft-noskip"):
+        print(f"CPU-time ratio scr-ft / {name}: {spread(cpu_ratio[name])}")
     print(f"shards hash-equal with and without skipping, every round: {len(hashes) == 1} "
           f"({len(next(iter(hashes)))} shards)")
     assert len(hashes) == 1, "skipping non-reference frames changed the shards"
