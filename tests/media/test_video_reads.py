@@ -225,11 +225,11 @@ def test_ssv2_converts_only_the_sampled_frames(sample_root, tmp_path, monkeypatc
 
 
 def test_bridge_decodes_only_the_sampled_jpegs(sample_root, tmp_path, monkeypatch):
-    from scr_ft.sources import bridge
+    from scr_ft.media import image
 
-    decoded = []
-    real = bridge.read_image_file
-    monkeypatch.setattr(bridge, "read_image_file", lambda p: decoded.append(p) or real(p))
+    decoded = []  # every JPEG decode of the build (bridge reads a clip's frames with read_image_files)
+    real = image.decode_image
+    monkeypatch.setattr(image, "decode_image", lambda raw, path, *a, **k: decoded.append(path) or real(raw, path, *a, **k))
     recipe = load_recipe(write_recipe(tmp_path / "r.yaml", {"name": "b", "sources": [
         {"kind": "bridge_v2", "media": str(sample_root / "bridge" / "raw")}]}))
     summary = build_dataset(recipe, tmp_path / "m", workers=0, progress=False)
