@@ -118,7 +118,7 @@ def test_docs_table_is_the_models_output():
     """docs/training.md's card table is what fitting_micro says (rerun bench/train_memory.py and
     update both when the measurement changes)."""
     text = (ROOT / "docs" / "training.md").read_text()
-    rows = re.findall(r"^\| (\d+) GB \| (\d+) \| (\d+) \| (\d+) \| (\d+) \|", text, re.M)
+    rows = re.findall(r"^\| (\d+) GB \| (\d+) \| (\d+) \| (\d+) \| (\d+) \|", text, re.MULTILINE)
     assert [int(r[0]) for r in rows] == [24, 40, 48, 80], rows
     for gb, *cells in rows:
         free = int(gb) * 10**9
@@ -137,6 +137,36 @@ def test_plan_takes_the_largest_divisor_that_fits_and_says_why():
     assert plan.halved().__dict__ == {"world_size": 2, "micro_batch": 16, "grad_accum": 16, "reason": "back-off"}
     odd = plan_batch(TrainConfig(batch_size=12, micro_batch_size=3), 1, on_gpu=True)
     assert (odd.halved().micro_batch, odd.halved().grad_accum) == (1, 12)
+
+
+def test_on_cuda_the_micro_batch_is_the_models_fit_in_the_free_memory(monkeypatch):
+    """Trainer._plan_micro_batch on a (pretended) 24 GB card with the full-size U-Net's parameter
+    count: the plan's micro-batch is the largest divisor the model fits and run.json's memory record
+    says so; the U-Net's weights already on the card count as free for the model."""
+    from types import SimpleNamespace
+
+    from scr_ft.train.memory import SD15_PARAMS, sd15_memory_model
+
+    unet = torch.nn.Module()
+    unet.w = torch.nn.Parameter(torch.empty(SD15_PARAMS, device="meta"))  # counted, never allocated
+    free = 24 * 10**9 - 4 * SD15_PARAMS  # the fp32 weights are on the card already
+    monkeypatch.setattr(torch.cuda, "mem_get_info", lambda device=None: (free, 24 * 10**9))
+    got = {}
+    for ckpt in (False, True):
+        stub = SimpleNamespace(cfg=TrainConfig(batch_size=512, gradient_checkpointing=ckpt), world=1, unet=unet,
+                               device=torch.device("cuda", 0), acc=SimpleNamespace(mixed_precision="bf16"))
+        plan, memory = finetune.Trainer._plan_micro_batch(stub)
+        fits = fitting_micro(24 * 10**9, "bf16", ckpt)
+        want = max(d for d in range(1, fits + 1) if 512 % d == 0)
+        assert (plan.micro_batch, plan.grad_accum, plan.reason) == (want, 512 // want, "model")
+        assert memory == {"free_gib": round(free / GIB, 2), "total_gib": round(24 * 10**9 / GIB, 2), "model_fits": fits,
+                          "model_estimate_gib": round(sd15_memory_model("bf16", ckpt).bytes_at(want) / GIB, 2)}
+        got[ckpt] = plan.micro_batch
+    assert got[False] < got[True]
+    # a micro-batch the user sets is theirs: no memory record
+    stub.cfg = TrainConfig(batch_size=512, micro_batch_size=4)
+    plan, memory = finetune.Trainer._plan_micro_batch(stub)
+    assert (plan.micro_batch, plan.reason, memory) == (4, "user", None)
 
 
 # -- the back-off ------------------------------------------------------------------------------------
