@@ -22,6 +22,7 @@ from typing import Any
 import torch
 
 from ..fs import write_json_atomic
+from ..types import PAPER_IMAGE_SIZE
 from .cache import LatentCacheRows, build_cache, default_cache_dir, finalize_cache, read_cache_info
 from .checkpoint import Checkpointer, resolve_resume
 from .components import frozen_fingerprint, load_frozen, load_noise_scheduler, load_unet
@@ -188,7 +189,8 @@ class Trainer:
             return plan_batch(cfg, self.world, on_gpu=self.device.type == "cuda"), None
         free, total = torch.cuda.mem_get_info(self.device)
         params = sum(p.numel() for p in self.unet.parameters())
-        model = sd15_memory_model(self.acc.mixed_precision, cfg.gradient_checkpointing, cfg.resolution,
+        model = sd15_memory_model(self.acc.mixed_precision, cfg.gradient_checkpointing,
+                                  cfg.resolution or PAPER_IMAGE_SIZE,  # unset before setup resolves it
                                   params, cfg.ema)
         # the U-Net's fp32 weights are on the card already: free memory no longer holds them
         fits = model.largest_micro(free + 4 * params)
