@@ -31,7 +31,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from scr_ft import fs
+from scr_ft import fs, settings
 from scr_ft.config.recipe import parse_recipe
 from scr_ft.pipeline.build import build_dataset
 from scr_ft.sample_data import make_sample_data
@@ -125,7 +125,7 @@ def main() -> None:
                 times["local"].append(t_local)
                 for name, url in (("s3", endpoint), ("s3+delay", proxy.url)):
                     os.environ["AWS_ENDPOINT_URL"] = url
-                    os.environ[fs.CACHE_ENV] = str(work / f"cache-{name}{r}")  # empty: every GET counted
+                    os.environ[settings.CACHE_DIR_ENV] = str(work / f"cache-{name}{r}")  # empty: every GET counted
                     fs.forget_filesystems()
                     t, _ = build(s3_recipe, work / f"{name}{r}", args.workers)
                     local_shards = sorted((work / f"local{r}/shards").iterdir())

@@ -52,13 +52,9 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .settings import cache_dir, cache_gb, remote_fetches, remote_retries, remote_timeout_s
+
 HOST = socket.gethostname()  # in temporary names: whose file it is
-CACHE_ENV = "SCR_FT_CACHE_DIR"  # default ~/.cache/scr-ft
-CACHE_SIZE_ENV = "SCR_FT_CACHE_GB"  # default 50 (GB of media kept; least recently used removed first)
-RETRIES_ENV = "SCR_FT_REMOTE_RETRIES"  # tries per remote read (default 4)
-FETCHES_ENV = "SCR_FT_REMOTE_FETCHES"  # remote files fetched at once by read_many (default 8)
-DEFAULT_CACHE_GB = 50.0
-DEFAULT_FETCHES = 8
 RANGE_BYTES = 4 << 20  # one ranged GET per 4 MiB buffer fill
 
 
@@ -108,10 +104,6 @@ def join(root: str, rel: str) -> str:
     return f"{root.rstrip('/')}/{rel}" if is_remote(root) else os.path.join(local_path(root), rel)
 
 
-def cache_root() -> Path:
-    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "scr-ft")
-
-
 def inside(root: str | os.PathLike, rel: str, real: bool = False) -> str:
     """`root/rel` for a path taken from data (an annotation, a listing, manifest.json), refusing one
     that leads outside `root`: the one rule every reader and writer applies.
@@ -149,14 +141,15 @@ def inside(root: str | os.PathLike, rel: str, real: bool = False) -> str:
 
 # --- temporary names ---------------------------------------------------------------------------
 
-_TMP = re.compile(r"^\..+\.(?P<role>tmp|export|old)-(?:(?P<host>.+)-)?(?P<pid>\d+)(?:\.tmp)?$")
+_TMP = re.compile(r"^\..+\.(?P<role>tmp|export|old)-(?:(?P<host>.+)-)?(?P<pid>\d+)(?:\.tmp|\.[a-z0-9]{1,5})?$")
 
 
-def tmp_name(name: str, role: str = "tmp") -> str:
+def tmp_name(name: str, role: str = "tmp", suffix: str = "") -> str:
     """The temporary sibling name of `name` while this process writes it: `.NAME.ROLE-HOST-PID`.
     `role`: "tmp" (a file being written), "export" / "old" (an export folder being written / set
-    aside). Host and pid say whose it is (see `tmp_owner`, lock.remove_leftovers)."""
-    return f".{name}.{role}-{HOST}-{os.getpid()}"
+    aside). Host and pid say whose it is (see `tmp_owner`, lock.remove_leftovers). `suffix` (".mp4")
+    ends the name, for writers that choose the format by it (a video encoder)."""
+    return f".{name}.{role}-{HOST}-{os.getpid()}{suffix}"
 
 
 def tmp_owner(name: str) -> tuple[str | None, int] | None:
@@ -177,8 +170,6 @@ def _client(protocol: str):
     # one instance per protocol; fsspec reads the standard environment for credentials. Every
     # request has a bound (SCR_FT_REMOTE_TIMEOUT_S to connect and between bytes, 4 x that in all),
     # and the backends' own retries are off: _retry is the one retry loop, so its count holds
-    from .settings import remote_timeout_s
-
     t = remote_timeout_s()
     options: dict[str, Any] = {}
     if protocol in ("http", "https"):
@@ -259,8 +250,6 @@ def _retry(call: Callable[[], Any], url: str, where: str = "", tries: int | None
     """`call()`, tried again (with backoff) on any error but a missing or forbidden file. A 5xx,
     429 / SlowDown, timeout or dropped connection is transient: after the last try it is a
     RemoteReadError (`remote_read`, which --resume retries); only a definite 404 is missing."""
-    from .settings import remote_retries
-
     tries = max(1, int(tries or remote_retries()))
     problem = ""
     for attempt in range(tries):
@@ -451,7 +440,7 @@ def read_many(paths: list[str], workers: int | None = None) -> Iterator[bytes]:
     about one round trip per `workers` files, not one each. A path's error (FileNotFoundError,
     RemoteReadError...) is raised when the iteration reaches it, as reading one by one would;
     leaving early cancels the fetches not yet started."""
-    workers = int(workers or os.environ.get(FETCHES_ENV) or DEFAULT_FETCHES)
+    workers = int(workers or remote_fetches())
     if len(paths) < 2 or workers < 2 or not any(is_remote(p) for p in paths):
         yield from (read_bytes(p) for p in paths)
         return
@@ -474,8 +463,6 @@ class RangeFile(io.RawIOBase):
     """
 
     def __init__(self, url: str, size: int, retries: int | None = None, etag: str | None = None):
-        from .settings import remote_retries
-
         self.url, self.size, self.pos = url, int(size), 0
         self.retries = max(1, int(retries or remote_retries()))
         self.fs, self._path = filesystem(url)
@@ -556,9 +543,7 @@ class MediaCache:
     """
 
     def __init__(self, root: Path | None = None, max_bytes: int | None = None):
-        from .settings import cache_gb
-
-        self.root = Path(root or cache_root()) / "media"
+        self.root = Path(root or cache_dir()) / "media"
         gb = cache_gb()
         self.max_bytes = int(max_bytes if max_bytes is not None else gb * 1e9)
         self.seen: set[str] = set()
@@ -643,7 +628,7 @@ _CACHE: MediaCache | None = None
 
 def media_cache() -> MediaCache:
     global _CACHE
-    if _CACHE is None or _CACHE.root != cache_root() / "media":  # the env may change (tests)
+    if _CACHE is None or _CACHE.root != cache_dir() / "media":  # the env may change (tests)
         _CACHE = MediaCache()
     return _CACHE
 

@@ -135,11 +135,6 @@ class FolderLock:
         self.release()
 
 
-def leftover_owner(name: str) -> tuple[str | None, int] | None:
-    """(host or None, pid) of a temporary file name scr-ft writes (fs.tmp_name), else None."""
-    return tmp_owner(name)
-
-
 def remove_leftovers(folder: str | os.PathLike, all_dead: bool = False, prefix: str = "") -> list[Path]:
     """Delete temporary files/folders in `folder` whose writer is dead; returns what was removed.
 
@@ -153,7 +148,7 @@ def remove_leftovers(folder: str | os.PathLike, all_dead: bool = False, prefix: 
     for p in folder.iterdir():
         if prefix and not p.name.startswith(prefix):
             continue
-        owner = leftover_owner(p.name)
+        owner = tmp_owner(p.name)  # a name fs.tmp_name made, else None
         if owner is None:
             continue
         host, pid = owner

@@ -4,6 +4,7 @@
                            be a folder this process can write, or one it can create
     SCR_FT_CACHE_GB        GB of media the cache keeps (default 50; a finite number >= 0)
     SCR_FT_REMOTE_RETRIES  tries per remote read (default 4; an integer >= 1)
+    SCR_FT_REMOTE_FETCHES  remote files one clip fetches at once (default 8; an integer >= 1)
     SCR_FT_REMOTE_TIMEOUT_S  seconds a remote request may wait for its connection or its next
                            bytes (default 30; a finite number > 0)
 
@@ -23,9 +24,11 @@ from pathlib import Path
 CACHE_DIR_ENV = "SCR_FT_CACHE_DIR"
 CACHE_GB_ENV = "SCR_FT_CACHE_GB"
 RETRIES_ENV = "SCR_FT_REMOTE_RETRIES"
+FETCHES_ENV = "SCR_FT_REMOTE_FETCHES"
 TIMEOUT_ENV = "SCR_FT_REMOTE_TIMEOUT_S"
 DEFAULT_CACHE_GB = 50.0
 DEFAULT_RETRIES = 4
+DEFAULT_FETCHES = 8
 DEFAULT_TIMEOUT_S = 30.0
 
 
@@ -61,17 +64,25 @@ def remote_timeout_s() -> float:
     return _number(TIMEOUT_ENV, DEFAULT_TIMEOUT_S, positive=True)
 
 
-def remote_retries() -> int:
-    raw = _raw(RETRIES_ENV)
+def _count(name: str, default: int, what: str) -> int:
+    raw = _raw(name)
     if raw is None:
-        return DEFAULT_RETRIES
+        return default
     try:
         value = int(raw)
     except ValueError:
         value = 0
     if value < 1:
-        raise SettingsError(f"{RETRIES_ENV}={raw!r}: expected an integer >= 1 (tries per remote read)")
+        raise SettingsError(f"{name}={raw!r}: expected an integer >= 1 ({what})")
     return value
+
+
+def remote_retries() -> int:
+    return _count(RETRIES_ENV, DEFAULT_RETRIES, "tries per remote read")
+
+
+def remote_fetches() -> int:
+    return _count(FETCHES_ENV, DEFAULT_FETCHES, "remote files fetched at once")
 
 
 def cache_dir() -> Path:
@@ -101,6 +112,7 @@ def check_environment() -> None:
     one is made on first use."""
     cache_gb()
     remote_retries()
+    remote_fetches()
     remote_timeout_s()
     if _raw(CACHE_DIR_ENV):
         check_cache_dir()

@@ -29,7 +29,7 @@ from pathlib import Path
 # the package imports it (they run inside it already). `scr_ft.cli` is the entry point of `scr-ft`
 # and `python -m scr_ft.cli`.
 LAYERS: list[tuple[str, list[str]]] = [
-    ("foundation", ["scr_ft.fs", "scr_ft.io", "scr_ft.licenses", "scr_ft.remote", "scr_ft.errors", "scr_ft.types",
+    ("foundation", ["scr_ft.fs", "scr_ft.licenses", "scr_ft.errors", "scr_ft.types",
                     "scr_ft.lock", "scr_ft.checksums", "scr_ft.killpoints", "scr_ft.settings", "scr_ft.config.parse",
                     "scr_ft.config.typed", "scr_ft.plots"]),
     ("formats", ["scr_ft.media", "scr_ft.manifest", "scr_ft.models", "scr_ft.demo_format"]),

@@ -332,7 +332,7 @@ def _resolve_path(value: str, key: str, base_dir: Path, problems: list[str]) -> 
     if not isinstance(value, str):
         return value
     expanded = _expand(value, key, problems)
-    if fs.is_remote(expanded):  # s3://, gs://, http(s)://: read where it is (scr_ft.remote)
+    if fs.is_remote(expanded):  # s3://, gs://, http(s)://: read where it is (scr_ft.fs)
         return expanded.rstrip("/")
     expanded = fs.local_path(expanded)
     return str((base_dir / expanded).resolve()) if not os.path.isabs(expanded) else expanded

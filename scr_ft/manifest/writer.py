@@ -1,6 +1,6 @@
 """Write manifest shards and the summary. Each shard is complete once its stats file exists.
 
-`location` is a local path or a filesystem URI (see `scr_ft.io.Folder`).
+`location` is a local path or a filesystem URI (see `scr_ft.fs.Folder`).
 """
 
 from __future__ import annotations

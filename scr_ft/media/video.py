@@ -95,7 +95,7 @@ def check_video_pixels(path: str) -> None:
 
 def open_container(path: str, count: bool = True):
     """PyAV's container for a local path, or for a remote file through a ranged file object
-    (scr_ft.remote): only the parts the demuxer seeks to are fetched."""
+    (scr_ft.fs): only the parts the demuxer seeks to are fetched."""
     if not fs.is_remote(path):
         return av.open(fs.local_path(path))
     return av.open(fs.open_input(path, count))

@@ -25,7 +25,7 @@ from ..config.recipe import DataRecipe, parse_recipe
 from ..errors import ManifestError
 from ..executors import Executor, LocalExecutor
 from ..fs import Folder, RemoteReadError, pinning
-from ..lock import LOCK_FILE, FolderLock, leftover_owner, remove_leftovers
+from ..lock import LOCK_FILE, FolderLock, remove_leftovers
 from ..manifest import schema
 from ..manifest.writer import BUILD_FILE, PENDING_FILE, PostPass, finalize, read_shard_stats
 from ..sources import build_source
@@ -55,7 +55,7 @@ def _slice_lock_name(job_index: int, num_jobs: int) -> str:
 def _is_bookkeeping(name: str) -> bool:
     """Lock files and temporary files of (dead) writers: not content of the folder."""
     return name == LOCK_FILE or (name.startswith(".scr-ft.") and name.endswith(".lock")) \
-        or leftover_owner(name) is not None
+        or fs.tmp_owner(name) is not None
 
 
 def _lock_build(out: Folder, executor: Executor | None, what: str) -> list:

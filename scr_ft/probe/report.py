@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ..fs import write_bytes_atomic, write_json_atomic
+from ..fs import tmp_name, write_bytes_atomic, write_json_atomic
 
 
 @dataclass
@@ -184,9 +184,12 @@ def write_mp4(path: Path, frames: list[np.ndarray], fps: float = 12.5) -> None:
 
     h, w = frames[0].shape[:2]
     h, w = h - h % 2, w - w % 2
-    tmp = path.with_name(f".{path.name}.tmp.mp4")
-    encode_video(tmp, (f[:h, :w] for f in frames), fps, w, h, "libx264", {"preset": "ultrafast", "crf": "23"})
-    tmp.replace(path)
+    tmp = path.with_name(tmp_name(path.name, suffix=".mp4"))
+    try:
+        encode_video(tmp, (f[:h, :w] for f in frames), fps, w, h, "libx264", {"preset": "ultrafast", "crf": "23"})
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def write_outputs(result: ProbeResult, out: Path) -> dict[str, str]:

@@ -39,9 +39,10 @@ def read_json(path: str, when_missing: str) -> Any:
         raise SourceError(f"{path}: byte {e.start}: not UTF-8 text ({e.reason})") from e
 
 
-def inside(root: str, rel: str, where: str = "") -> str:
+def clip_path(root: str, rel: str, where: str = "") -> str:
     """`root/rel` for a path a source took from its data (an annotation, a label file, metadata, a
-    folder listing that may hold symlinks), checked before anything is opened there.
+    folder listing that may hold symlinks), checked before anything is opened there: `fs.inside`
+    (the one rule), its refusal turned into the clip's failure.
 
     Raises ClipError("path_escape") when `rel` is absolute or, once `..` and every symlink are
     resolved, lands outside `root` (itself resolved, so a root reached through a link is fine):

@@ -17,7 +17,7 @@ from ..config.recipe import BridgeConfig
 from ..errors import ClipError
 from ..media import read_image_files
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError, inside, walk_inside
+from .base import ChoosePositions, Source, SourceError, clip_path, walk_inside
 
 BRIDGE_FPS = 5.0  # the raw release is recorded at 5 Hz
 _IMAGE = re.compile(r"im_(\d+)\.(?:jpg|jpeg|png)$", re.IGNORECASE)
@@ -58,7 +58,7 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
     def _clip(self, traj_dir: str, rel: str) -> Clip:
         clip = Clip(self.kind, rel, f"{rel}/{self.cfg.camera}", "", {})
         try:  # lang.txt may be a symlink: its target must stay in the root like the images'
-            lang = inside(self.cfg.media, f"{rel}/lang.txt", rel)
+            lang = clip_path(self.cfg.media, f"{rel}/lang.txt", rel)
         except ClipError as e:
             clip.reject = ("failed", e.reason, e.detail)
             return clip
@@ -76,7 +76,7 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
         return clip
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
-        folder = inside(self.cfg.media, clip.media_path, clip.clip_id)  # the camera folder may be a symlink
+        folder = clip_path(self.cfg.media, clip.media_path, clip.clip_id)  # the camera folder may be a symlink
         try:
             names = fs.listdir(folder)
         except OSError as e:
@@ -86,7 +86,7 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
             raise ClipError("missing_media", f"{folder}: no im_<k>.jpg images")
         clip.meta["num_frames"] = len(numbered)
         positions = choose(len(numbered))
-        paths = [inside(self.cfg.media, f"{clip.media_path}/{numbered[p][1]}", clip.clip_id) for p in positions]
+        paths = [clip_path(self.cfg.media, f"{clip.media_path}/{numbered[p][1]}", clip.clip_id) for p in positions]
         # fetched together (remote: concurrently), decoded in order, each error raised where it belongs
         return [Frame(position=p, frame_index=p, timestamp_s=p / BRIDGE_FPS, media_frame=numbered[p][0], image_bgr=img)
                 for p, img in zip(positions, read_image_files(paths))]

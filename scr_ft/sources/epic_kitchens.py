@@ -25,7 +25,7 @@ from ..config.recipe import EpicKitchensConfig
 from ..errors import ClipError
 from ..media import VideoReader, decode_image, read_image_files, square_bgr, to_bgr
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError, inside
+from .base import ChoosePositions, Source, SourceError, clip_path
 
 COLUMNS = [
     "narration_id", "participant_id", "video_id", "narration_timestamp", "start_timestamp", "stop_timestamp",
@@ -217,9 +217,9 @@ class EpicKitchensSource(Source, config=EpicKitchensConfig, dataset="EPIC-KITCHE
         pid, vid = clip.meta["participant_id"], clip.meta["video_id"]
         root = self.cfg.media
         # participant_id and video_id come from the CSV: every place they name must stay in the root
-        mp4, tar, folder = (inside(root, f"{pid}/{rel}", clip.meta["row"])
+        mp4, tar, folder = (clip_path(root, f"{pid}/{rel}", clip.meta["row"])
                             for rel in (f"videos/{vid}.MP4", f"rgb_frames/{vid}.tar", f"rgb_frames/{vid}"))
-        video = next((p for p in (mp4, inside(root, f"{pid}/videos/{vid}.mp4", clip.meta["row"]))
+        video = next((p for p in (mp4, clip_path(root, f"{pid}/videos/{vid}.mp4", clip.meta["row"]))
                       if fs.is_file(p)), None)
         mode = self.cfg.frames_from
         if mode in ("auto", "video") and video:
@@ -254,7 +254,7 @@ class EpicKitchensSource(Source, config=EpicKitchensConfig, dataset="EPIC-KITCHE
                     self._tar = _TarFrames(path)
                 images = {n: self._tar.read(name) for n, name in zip(numbers, names)}
             else:  # a frame file may be a symlink; remote frames are fetched together
-                paths = [inside(self.cfg.media, os.path.join(clip.media_path, name), clip.meta["row"]) for name in names]
+                paths = [clip_path(self.cfg.media, os.path.join(clip.media_path, name), clip.meta["row"]) for name in names]
                 images = dict(zip(numbers, read_image_files(paths)))
             media_frames = numbers
         return [

@@ -33,7 +33,7 @@ from .. import fs
 from ..config.recipe import LeRobotConfig
 from ..errors import ClipError
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError, inside, read_json
+from .base import ChoosePositions, Source, SourceError, clip_path, read_json
 
 EXTRA = "pip install 'scr-ft[lerobot]'"
 TOLERANCE_S = 1e-4  # lerobot's own default: a frame must sit this close to its row's timestamp
@@ -202,7 +202,7 @@ class LeRobotSource(Source, config=LeRobotConfig, dataset="LeRobot"):
 
     def _fill(self, key: str, **fields) -> str:
         """meta/info.json's `key` template (data_path, video_path) filled in; where the result
-        points is checked when it is read (see `inside`)."""
+        points is checked when it is read (see `clip_path`)."""
         template = self.info.get(key)
         if not isinstance(template, str) or not template:
             raise SourceError(f"{self.root}/meta/info.json: no {key} template")
@@ -232,7 +232,7 @@ class LeRobotSource(Source, config=LeRobotConfig, dataset="LeRobot"):
         import pyarrow.parquet as pq
 
         # data_path and video_path come from meta/info.json's templates: they must stay in the root
-        path = inside(self.root, clip.meta["data_path"], clip.clip_id)
+        path = clip_path(self.root, clip.meta["data_path"], clip.clip_id)
         if self._rows_cache is None or self._rows_cache[0] != path:
             try:
                 table = pq.read_table(fs.open_input(path) if fs.is_remote(path) else path,
@@ -256,7 +256,7 @@ class LeRobotSource(Source, config=LeRobotConfig, dataset="LeRobot"):
                                                f"{clip.meta['data_path']} holds {len(frame_numbers)}")
         clip.meta["num_frames"] = len(frame_numbers)
         positions = choose(len(frame_numbers))
-        video = inside(self.root, clip.media_path, clip.clip_id)
+        video = clip_path(self.root, clip.media_path, clip.clip_id)
         if not fs.is_file(video):
             raise ClipError("missing_media", f"{video}: no such file")
         offset = clip.meta["from_timestamp"]

@@ -19,7 +19,7 @@ from ..demo_format import DEMO_FPS, EPISODE_PREFIX, EPISODE_SUFFIX, INSTRUCTIONS
 from ..errors import ClipError
 from ..media.image import decode_image
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError, inside, read_json
+from .base import ChoosePositions, Source, SourceError, clip_path, read_json
 
 
 class ProbeDemosSource(Source, config=ProbeDemosConfig, dataset="scr-ft probe demos"):
@@ -49,7 +49,7 @@ class ProbeDemosSource(Source, config=ProbeDemosConfig, dataset="scr-ft probe de
                                {"camera": cam, "task": task})
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
-        path = inside(self.cfg.media, clip.media_path, clip.clip_id)  # a task folder or episode may be a symlink
+        path = clip_path(self.cfg.media, clip.media_path, clip.clip_id)  # a task folder or episode may be a symlink
         column = image_column(clip.meta["camera"])
         try:
             table = pq.read_table(fs.open_input(path) if fs.is_remote(path) else path,

@@ -15,7 +15,7 @@ from ..config.recipe import SSv2Config
 from ..errors import ClipError
 from ..media import VideoReader, to_bgr
 from ..types import Clip, Frame
-from .base import ChoosePositions, Source, SourceError, inside, read_json
+from .base import ChoosePositions, Source, SourceError, clip_path, read_json
 
 # Decoded frames may fall short of duration * fps by rounding; more than this is truncation.
 _TRUNCATION_SLACK = 2
@@ -53,7 +53,7 @@ class SSv2Source(Source, config=SSv2Config, dataset="Something-Something-v2",
         return clip
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
-        path = inside(self.cfg.media, clip.media_path, clip.meta.get("row", ""))  # the id names the file
+        path = clip_path(self.cfg.media, clip.media_path, clip.meta.get("row", ""))  # the id names the file
         with VideoReader(path) as video:
             frames = video.decode_all()
             fps, expected = video.fps, video.reported_frames

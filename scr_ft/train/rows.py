@@ -37,14 +37,14 @@ def local_manifest(data: str | Path) -> Path:
     import hashlib
     import json
 
-    from .. import fs
+    from .. import fs, settings
     from ..fs import sha256_file, write_bytes_atomic
     from ..manifest import schema
 
     if not fs.is_remote(data):
         return Path(fs.local_path(str(data)))
     url = str(data).rstrip("/")
-    local = fs.cache_root() / "manifests" / hashlib.sha256(url.encode()).hexdigest()[:32]
+    local = settings.cache_dir() / "manifests" / hashlib.sha256(url.encode()).hexdigest()[:32]
     try:
         summary_bytes = fs.read_bytes(f"{url}/{schema.SUMMARY_FILE}")
         summary = json.loads(summary_bytes)

@@ -14,6 +14,8 @@ from tests.conftest import cli, demo_recipe_dict, write_recipe
     ("SCR_FT_CACHE_GB", "-1", "expected a finite number >= 0"),
     ("SCR_FT_REMOTE_RETRIES", "abc", "expected an integer >= 1"),
     ("SCR_FT_REMOTE_RETRIES", "0", "expected an integer >= 1"),
+    ("SCR_FT_REMOTE_FETCHES", "eight", "expected an integer >= 1"),
+    ("SCR_FT_REMOTE_FETCHES", "0", "expected an integer >= 1"),
     ("SCR_FT_REMOTE_TIMEOUT_S", "inf", "expected a finite number > 0"),
     ("SCR_FT_CACHE_DIR", "{file}", "not a folder"),
     ("SCR_FT_CACHE_DIR", "{file}/below", "cannot write there"),
@@ -32,9 +34,12 @@ def test_a_bad_setting_is_one_error_naming_it_before_anything_is_written(sample_
 def test_good_settings_are_read(tmp_path, monkeypatch):
     monkeypatch.setenv("SCR_FT_CACHE_GB", " 0.5 ")
     monkeypatch.setenv("SCR_FT_REMOTE_RETRIES", "2")
+    monkeypatch.setenv("SCR_FT_REMOTE_FETCHES", " 3")
     monkeypatch.setenv("SCR_FT_CACHE_DIR", str(tmp_path / "new" / "cache"))
     settings.check_environment()
-    assert settings.cache_gb() == 0.5 and settings.remote_retries() == 2
+    assert settings.cache_gb() == 0.5 and settings.remote_retries() == 2 and settings.remote_fetches() == 3
     assert (tmp_path / "new" / "cache").is_dir()  # created, and shown writable
     monkeypatch.delenv("SCR_FT_CACHE_GB")
     assert settings.cache_gb() == settings.DEFAULT_CACHE_GB
+    monkeypatch.delenv("SCR_FT_REMOTE_FETCHES")
+    assert settings.remote_fetches() == settings.DEFAULT_FETCHES

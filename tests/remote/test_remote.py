@@ -14,9 +14,9 @@ import pytest
 pytest.importorskip("s3fs")
 pytest.importorskip("moto")
 
-from scr_ft import fs
+from scr_ft import fs, settings
 from scr_ft.errors import ClipError, ManifestError
-from scr_ft.sources.base import SourceError, inside, read_json
+from scr_ft.sources.base import SourceError, clip_path, read_json
 from tests.conftest import cli, demo_recipe_dict, write_recipe
 from tests.remote_servers import DroppingProxy, http_folder, s3_server, upload
 
@@ -30,7 +30,7 @@ def s3(tmp_path_factory, sample_root):
         mp.setenv("AWS_SECRET_ACCESS_KEY", "testing")
         mp.setenv("AWS_DEFAULT_REGION", "us-east-1")
         mp.setenv("AWS_ENDPOINT_URL", endpoint)
-        mp.setenv(fs.CACHE_ENV, str(tmp_path_factory.mktemp("cache")))
+        mp.setenv(settings.CACHE_DIR_ENV, str(tmp_path_factory.mktemp("cache")))
         fs.forget_filesystems()
         upload(sample_root, "lab", "sample")
         yield endpoint
@@ -75,7 +75,7 @@ def test_dropped_connections_are_retried_then_recorded(s3, sample_root, monkeypa
     proxy = DroppingProxy((host, int(port)), after=4096)
     try:
         monkeypatch.setenv("AWS_ENDPOINT_URL", proxy.url)
-        monkeypatch.setenv(fs.CACHE_ENV, str(tmp_path / "cache"))
+        monkeypatch.setenv(settings.CACHE_DIR_ENV, str(tmp_path / "cache"))
         fs.forget_filesystems()
         video = "s3://lab/sample/EPIC-KITCHENS/P01/videos/P01_01.MP4"
         expected = (sample_root / "EPIC-KITCHENS/P01/videos/P01_01.MP4").read_bytes()
@@ -84,7 +84,7 @@ def test_dropped_connections_are_retried_then_recorded(s3, sample_root, monkeypa
             assert f.read() == expected
         assert proxy.dropped == 2
         proxy.drops = 10**6  # every response cut: an error naming the file, never a short read
-        monkeypatch.setenv(fs.RETRIES_ENV, "2")
+        monkeypatch.setenv(settings.RETRIES_ENV, "2")
         with pytest.raises(fs.RemoteReadError, match=r"P01_01\.MP4: bytes 0-"):
             fs.RangeFile(video, len(expected)).readall()
         # a file the build plans from (annotations, metadata): a clean exit 2 naming it
@@ -115,11 +115,11 @@ def test_a_read_that_keeps_failing_becomes_an_errors_row(s3, sample_root, tmp_pa
 
 def test_path_escape_is_refused_for_remote_roots():
     root = "s3://lab/sample/EPIC-KITCHENS"
-    assert inside(root, "P01/videos/P01_01.MP4") == f"{root}/P01/videos/P01_01.MP4"
-    assert inside(root, "P01/../P02/x.MP4") == f"{root}/P02/x.MP4"
+    assert clip_path(root, "P01/videos/P01_01.MP4") == f"{root}/P01/videos/P01_01.MP4"
+    assert clip_path(root, "P01/../P02/x.MP4") == f"{root}/P02/x.MP4"
     for bad in ("../other/x.MP4", "P01/../../x", "/etc/passwd", "s3://other/x"):
         with pytest.raises(ClipError) as e:
-            inside(root, bad)
+            clip_path(root, bad)
         assert e.value.reason == "path_escape"
 
 
@@ -174,7 +174,7 @@ def test_train_from_s3_gives_the_same_weights_and_resumes(s3, tmp_path, tiny_mod
     assert resumed.keys() == local.keys()
     assert all((resumed[k] == local[k]).all() for k in local)
     # a shard changed in the bucket after it was cached: refused by its sha256, not trained on
-    cache = next((Path(os.environ[fs.CACHE_ENV]) / "manifests").iterdir())
+    cache = next((Path(os.environ[settings.CACHE_DIR_ENV]) / "manifests").iterdir())
     shutil.copy(cache / "shards" / "shard-00001.parquet", tmp_path / "x.parquet")
     (tmp_path / "x.parquet").write_bytes(b"PAR1" + (tmp_path / "x.parquet").read_bytes()[4:-8] + b"\0" * 4 + b"PAR1")
     import boto3

@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("aiohttp")
 
-from scr_ft import remote
+from scr_ft import fs, settings
 from tests.conftest import cli, demo_recipe_dict, load_script, write_recipe
 
 faults_bench = load_script("bench/remote_faults.py")
@@ -24,12 +24,12 @@ def faulty(sample_root, monkeypatch, tmp_path):
     """(base URL of the sample data over http, its fault rules); a fresh media cache."""
     rules = faults_bench.Faults()
     server, url = faults_bench.serve(faults_bench.FileHandler, faults=rules, versions={}, root=str(sample_root))
-    monkeypatch.setenv(remote.CACHE_ENV, str(tmp_path / "cache"))
+    monkeypatch.setenv(settings.CACHE_DIR_ENV, str(tmp_path / "cache"))
     monkeypatch.setenv("SCR_FT_REMOTE_RETRIES", "1")
-    remote.forget_filesystems()
+    fs.forget_filesystems()
     yield url, rules
     server.shutdown()
-    remote.forget_filesystems()
+    fs.forget_filesystems()
 
 
 def _recipe(root: Path, url: str, kinds: tuple[str, ...]) -> dict:
@@ -89,7 +89,7 @@ def test_out_s3_with_rejected_credentials_is_one_error(sample_root, tmp_path, mo
         assert err.startswith("error: --out s3://lab/out/m: cannot be used as the output folder"), err
     finally:
         server.shutdown()
-        remote.forget_filesystems()
+        fs.forget_filesystems()
 
 
 def _epic_only(root: Path, url: str) -> dict:
@@ -116,7 +116,7 @@ def test_a_percent_encoded_escape_reads_nothing_outside_the_root(sample_copy, tm
     csv.write_text(csv.read_text().replace(",P01,P01_01,", ",%2e%2e/outside/P01,P01_01,"))
     rules = faults_bench.Faults()
     server, url = faults_bench.serve(faults_bench.FileHandler, faults=rules, versions={}, root=str(sample_copy))
-    monkeypatch.setenv(remote.CACHE_ENV, str(tmp_path / "cache"))
+    monkeypatch.setenv(settings.CACHE_DIR_ENV, str(tmp_path / "cache"))
     try:
         out = tmp_path / "m"
         recipe = write_recipe(tmp_path / "r.yaml", _epic_only(sample_copy, url))

@@ -10,7 +10,7 @@ from ... import fs
 from ...config.recipe import McapConfig
 from ...errors import ClipError, ClipSkipped
 from ...types import Clip
-from ..base import inside
+from ..base import clip_path
 from .pixels import msg_field
 from .recording import Recording
 from .schemas import Decoders
@@ -102,7 +102,7 @@ def language_clips(cfg, rec: Recording, rel: str) -> Iterator[Clip]:
 def sidecar_clips(cfg, path: str, rel: str, root: str) -> Iterator[Clip]:
     stem = os.path.splitext(os.path.basename(rel))[0]
     side_rel = os.path.join(os.path.dirname(rel), cfg.sidecar.format(stem=stem))
-    side = inside(root, side_rel, rel)  # the sidecar may be a symlink
+    side = clip_path(root, side_rel, rel)  # the sidecar may be a symlink
     try:
         entries = json.loads(fs.read_bytes(side).decode("utf-8"))
     except FileNotFoundError as e:

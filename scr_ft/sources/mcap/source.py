@@ -13,7 +13,7 @@ from ... import fs
 from ...config.recipe import McapConfig
 from ...errors import ClipError, ClipSkipped
 from ...types import Clip, Frame
-from ..base import ChoosePositions, Source, inside, walk_inside
+from ..base import ChoosePositions, Source, clip_path, walk_inside
 from .clips import clips_of
 from .decode import TopicIndex, decode_ranks, topic_index
 from .schemas import require_mcap
@@ -55,7 +55,7 @@ class McapSource(Source, config=McapConfig, dataset="MCAP recordings"):
     def _path(self, rel: str, where: str) -> str:
         if fs.is_file(self.cfg.media):  # the recipe names the recording itself
             return self.cfg.media
-        return inside(self.cfg.media, rel, where)  # a listed recording may be a symlink
+        return clip_path(self.cfg.media, rel, where)  # a listed recording may be a symlink
 
     def list_clips(self) -> Iterator[Clip]:
         for path, ok in self._files():
