@@ -843,29 +843,51 @@ def listing(folder: str | os.PathLike, skip: Iterable[str] = ()) -> dict[str, di
             if p.is_file() and (rel := p.relative_to(root).as_posix()) not in skip}
 
 
+def seal(folder: str | os.PathLike, listed_in: str, wrap: Callable[[dict], Any] = lambda files: {"files": files}
+         ) -> dict[str, dict[str, Any]]:
+    """Write `folder`'s listing (sizes and sha256 of every other file) to `folder/listed_in`, last
+    and atomically: the folder counts as complete from then on. `wrap` shapes the JSON document.
+    Returns the listing."""
+    files = listing(folder, skip=[listed_in])
+    write_json_atomic(Path(folder) / listed_in, wrap(files))
+    return files
+
+
+def _size(path: str) -> int | None:
+    """Bytes of the file at `path` (local or remote), None when no file is there."""
+    if not is_remote(path):
+        return os.path.getsize(path) if os.path.isfile(path) else None
+    found = info(path)
+    return int(found["size"]) if found is not None and found.get("type") == "file" else None
+
+
 def sealed_problems(folder: str | os.PathLike, expected: dict[str, dict[str, Any]], listed_in: str,
                     hashes: bool = True, only: tuple[str, ...] | None = None,
-                    extra: Iterable[str] | None = None) -> list[str]:
-    """Why `folder` does not hold what its listing `expected` ({rel: {"size"?, "sha256"?}}) says,
-    one line per file, naming it and `listed_in` (the listing's file name); [] when it does.
+                    extra: Iterable[str] | None = None, name: Callable[[str], str] = str,
+                    missing: str = "{name}: missing") -> list[str]:
+    """Why `folder` (local or remote) does not hold what its listing `expected` ({rel: {"size"?,
+    "sha256"?}}) says, one line per file, naming it (`name(rel)`: the relative path, or a caller's
+    form of it such as a URL) and `listed_in` (the listing's file name); [] when it does.
 
     Every listed path must stay inside the folder (a listing is data). Sizes are checked where
     listed; sha256 with `hashes` (only for paths starting with one of `only`, when given). `extra`:
     the files actually there, each one not listed is a problem too (an export is closed: nothing
-    may be added to it)."""
+    may be added to it). `missing`: the line for a missing file (its callers' wording, kept)."""
     problems = []
+    root = str(folder)
     for rel, entry in expected.items():
         try:
-            path = Path(inside(folder, rel, real=True))
+            path = inside(root, rel, real=not is_remote(root))
         except PathEscape as e:
             problems.append(f"{listed_in}: {e}")
             continue
-        if not path.is_file():
-            problems.append(f"{rel}: missing")
-        elif "size" in entry and path.stat().st_size != entry["size"]:
-            problems.append(f"{rel} has {path.stat().st_size} bytes, {listed_in} says {entry['size']}")
+        size = _size(path)
+        if size is None:
+            problems.append(missing.format(name=name(rel)))
+        elif "size" in entry and size != entry["size"]:
+            problems.append(f"{name(rel)} has {size} bytes, {listed_in} says {entry['size']}")
         elif hashes and (only is None or rel.startswith(only)) and sha256_file(path) != entry.get("sha256"):
-            problems.append(f"{rel}: sha256 differs from {listed_in}")
-    problems += [f"{rel}: not listed in {listed_in} (file added after it was written)"
+            problems.append(f"{name(rel)}: sha256 differs from {listed_in}")
+    problems += [f"{name(rel)}: not listed in {listed_in} (file added after it was written)"
                  for rel in (extra or ()) if rel not in expected]
     return problems

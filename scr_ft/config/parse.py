@@ -35,6 +35,7 @@ from typing import Any, Literal, get_args, get_origin
 import yaml
 
 from ..errors import ConfigError, quote_value
+from ..fs import write_json_atomic
 
 _YAML11_FLOAT = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")
 _OVERRIDE = re.compile(r"^[A-Za-z_][\w.]*=")  # a.b=value, sources.0.max_clips=5
@@ -272,7 +273,7 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
 def save_config(cfg: Any, path: str | Path) -> Path:
     """Write `cfg` as indented JSON (what `load_config_file` + `parse_config` read back)."""
     path = Path(path)
-    path.write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
+    write_json_atomic(path, config_to_dict(cfg))
     return path
 
 

@@ -7,7 +7,6 @@ SD-1.5 at 256 px `down_1` is 8x8x640 and `down_2`, `down_3`, `mid` are 4x4x1280)
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -16,6 +15,7 @@ from ..config.parse import config_field as _f
 from ..config.parse import from_dict, load_config_file
 from ..config.typed import TypedConfig
 from ..errors import ConfigError
+from ..fs import write_json_atomic
 from ..types import PAPER_IMAGE_SIZE
 
 CONFIG_FILE = "scr_encoder.json"
@@ -119,7 +119,7 @@ def write_encoder_file(out_dir: str | Path, default_preset: str = DEFAULT_PRESET
                                "timestep": config.timestep, "prompt": config.prompt,
                                "base_model": trained.get("base_model")}
     path = Path(out_dir) / CONFIG_FILE
-    path.write_text(json.dumps(doc, indent=2) + "\n")
+    write_json_atomic(path, doc)
     return path
 
 

@@ -11,7 +11,7 @@ from typing import Any
 import pyarrow as pa
 
 from ..errors import ManifestError
-from ..fs import Folder, PathEscape, inside
+from ..fs import Folder, PathEscape, inside, sealed_problems
 from ..licenses import UNSTATED
 from . import schema
 
@@ -123,11 +123,9 @@ class Manifest:
         """Check every shard's sha256 and row count against the summary; returns the problems."""
         problems = []
         for entry, rel in zip(self.summary["shards"], self._shards):
-            uri = self.folder.uri(rel)
-            if not self.folder.is_file(rel):
-                problems.append(f"{uri}: missing")
-            elif self.folder.sha256(rel) != entry["sha256"]:
-                problems.append(f"{uri}: sha256 differs from {schema.SUMMARY_FILE}")
-            elif self.folder.parquet_rows(rel) != entry["rows"]:
-                problems.append(f"{uri}: row count differs from {schema.SUMMARY_FILE}")
+            found = sealed_problems(self.folder.root, {rel: {"sha256": entry["sha256"]}}, schema.SUMMARY_FILE,
+                                    name=self.folder.uri)
+            if not found and self.folder.parquet_rows(rel) != entry["rows"]:
+                found = [f"{self.folder.uri(rel)}: row count differs from {schema.SUMMARY_FILE}"]
+            problems += found
         return problems

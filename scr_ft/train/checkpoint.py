@@ -39,7 +39,7 @@ from typing import Any, TypeVar
 
 import torch
 
-from ..fs import PathEscape, inside, sha256_file, write_json_atomic
+from ..fs import seal, sealed_problems, write_json_atomic
 from .errors import CheckpointError, ReplicaMismatch
 from .run_layout import (
     CKPT_PREFIX,
@@ -66,38 +66,22 @@ _T = TypeVar("_T")
 
 def write_complete_marker(ckpt: Path) -> None:
     """List every file of the checkpoint with size and sha256; written last, atomically."""
-    files = {}
-    for p in sorted(ckpt.rglob("*")):
-        if p.is_file() and p.name != COMPLETE_FILE:
-            files[p.relative_to(ckpt).as_posix()] = {"size": p.stat().st_size, "sha256": sha256_file(p)}
-    write_json_atomic(ckpt / COMPLETE_FILE, {"files": files})
+    seal(ckpt, COMPLETE_FILE)
 
 
 def checkpoint_problems(ckpt: str | Path, hashes: bool = False, only: tuple[str, ...] | None = None) -> list[str]:
     """Why `ckpt` is not a complete checkpoint (empty list: it is). Sizes always; sha256 with `hashes`
     (of the files whose relative path starts with one of `only`, when given)."""
-    ckpt = Path(ckpt)
-    marker = ckpt / COMPLETE_FILE
+    marker = Path(ckpt) / COMPLETE_FILE
     if not marker.is_file():
         return [f"no {COMPLETE_FILE} (the save or a prune was interrupted)"]
     try:
         files = json.loads(marker.read_text())["files"]
-    except (ValueError, KeyError, TypeError) as e:
+        if not all(isinstance(e, dict) and "size" in e for e in files.values()):
+            raise TypeError("every file needs its size")
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
         return [f"{COMPLETE_FILE} is unreadable ({e})"]
-    problems = []
-    for rel, entry in files.items():
-        try:
-            p = Path(inside(ckpt, rel, real=True))  # a listing is data: it never names a file outside the checkpoint
-        except PathEscape as e:
-            problems.append(f"{COMPLETE_FILE}: {e}")
-            continue
-        if not p.is_file():
-            problems.append(f"{rel} is missing")
-        elif p.stat().st_size != entry["size"]:
-            problems.append(f"{rel} has {p.stat().st_size} bytes, {COMPLETE_FILE} says {entry['size']}")
-        elif hashes and (only is None or rel.startswith(only)) and sha256_file(p) != entry["sha256"]:
-            problems.append(f"{rel}: sha256 differs from {COMPLETE_FILE}")
-    return problems
+    return sealed_problems(ckpt, files, COMPLETE_FILE, hashes=hashes, only=only, missing="{name} is missing")
 
 
 def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:

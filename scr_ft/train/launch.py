@@ -17,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from ..fs import write_bytes_atomic, write_json_atomic
 from .components import check_pretrained
 from .config import TrainConfig, resolve_pretrained
 from .distributed import launched_externally
@@ -93,8 +94,7 @@ def run_worker(cfg: TrainConfig, on_checkpoint: list[CheckpointHook] | None = No
         # torchrun reports any failed rank as exit 1: rank 0 leaves the reason for our launcher (_start)
         if launched_externally() and int(os.environ.get("RANK", "0")) == 0:
             marker = Path(cfg.output_dir) / DIVERGED_FILE
-            marker.parent.mkdir(parents=True, exist_ok=True)
-            marker.write_text(json.dumps({"message": str(e)}))
+            write_json_atomic(marker, {"message": str(e)})
         raise
     finally:
         trainer.cleanup()
@@ -164,8 +164,7 @@ def _start(cfg: TrainConfig, on_checkpoint: list[CheckpointHook] | None) -> int:
         run_worker(cfg, on_checkpoint)
         return 0
     path = Path(cfg.output_dir) / LAUNCH_CONFIG
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(cfg.to_json())
+    write_bytes_atomic(path, cfg.to_json().encode())
     cmd = [
         sys.executable, "-c", _TORCHRUN, "--standalone", f"--nproc_per_node={cfg.gpus}",
         "-m", "scr_ft.cli", "train", "--from-config", str(path),
