@@ -5,10 +5,13 @@
 1. `lerobot-train --policy.type=scr --policy.encoder=EXPORT` for 3 steps on CPU, offline: the
    checkpoint it saves, its config (encoder, fingerprint) and its weights (heads + MLP, no SD part).
 2. The checkpoint loaded twice, as `SCRPolicy.from_pretrained` and as `--policy.path` loads it
-   (PreTrainedConfig.from_pretrained -> make_policy): both equal the saved tensors, same actions.
+   (PreTrainedConfig.from_pretrained -> make_policy): both equal the saved tensors, same actions;
+   then `lerobot-train --policy.path=CKPT --policy.optimizer_lr=0` for a step: its checkpoint holds
+   the same tensors and gives the same actions.
 3. A policy trained here by hand for 2 steps (the original), saved and reloaded: the same actions;
    its feature cache encodes the batch's frames at the first step and serves them at the second.
-4. Errors: another export's fingerprint, a batch without the policy's camera.
+4. Errors: another export's fingerprint, an export folder that does not exist, a batch without the
+   policy's camera.
 Writes OUT/facts.json for the calling test.
 """
 
@@ -43,8 +46,11 @@ def main(out: str, export: str, root: str, repo_id: str) -> None:
     facts: dict = {}
     bin_dir = Path(sys.executable).parent
     train_out = out_dir / "train"
+    # --dataset.video_backend=pyav: lerobot's default decoder, torchcodec, needs the system's FFmpeg libraries
+    # (libavutil.so.56-60); PyAV's wheel brings its own
     cmd = [str(bin_dir / "lerobot-train"), "--policy.type=scr", f"--policy.encoder={export}", "--policy.device=cpu",
-           "--policy.push_to_hub=false", f"--dataset.root={root}", f"--dataset.repo_id={repo_id}", "--steps=3",
+           "--policy.push_to_hub=false", f"--dataset.root={root}", f"--dataset.repo_id={repo_id}",
+           "--dataset.video_backend=pyav", "--steps=3",
            "--batch_size=2", "--num_workers=0", "--save_freq=3", "--log_freq=1", "--eval_freq=0",
            "--wandb.enable=false", f"--output_dir={train_out}"]
     t0 = time.perf_counter()
@@ -63,7 +69,7 @@ def main(out: str, export: str, root: str, repo_id: str) -> None:
     saved = load_file(str(ckpt / "model.safetensors"))
     facts["saved_keys"] = sorted(saved)
 
-    dataset = LeRobotDataset(repo_id, root=root)
+    dataset = LeRobotDataset(repo_id, root=root, video_backend="pyav")  # as the lerobot-train above
     # as SCRPolicy.from_pretrained
     direct = SCRPolicy.from_pretrained(str(ckpt))
     # as `--policy.path=CKPT` does: the saved config, then make_policy with pretrained_path set
@@ -77,6 +83,26 @@ def main(out: str, export: str, root: str, repo_id: str) -> None:
     facts["reload_weights_equal_saved"] = all(torch.equal(direct.state_dict()[k], v) for k, v in saved.items()) \
         and all(torch.equal(via_path.state_dict()[k], v) for k, v in saved.items())
     facts["action_shape"] = list(a1.shape)
+
+    # `lerobot-train --policy.path=CKPT` itself: one more step at learning rate 0 (a --policy.* override of the
+    # saved config), so the checkpoint it saves must hold the same weights and give the same actions
+    again_out = out_dir / "train_again"
+    proc = subprocess.run([str(bin_dir / "lerobot-train"), f"--policy.path={ckpt}", "--policy.optimizer_lr=0",
+                           *[a for a in cmd[1:] if not a.startswith(("--policy.", "--output_dir", "--steps",
+                                                                      "--save_freq"))],
+                           "--policy.push_to_hub=false", "--steps=1", "--save_freq=1", f"--output_dir={again_out}"],
+                          capture_output=True, text=True, check=False)
+    facts["path_train_rc"] = proc.returncode
+    if proc.returncode != 0:
+        facts["path_train_tail"] = (proc.stdout + proc.stderr)[-4000:]
+    else:
+        again = again_out / "checkpoints" / "last" / "pretrained_model"
+        resaved = load_file(str(again / "model.safetensors"))
+        facts["path_train_same_weights"] = sorted(resaved) == sorted(saved) and \
+            all(torch.equal(resaved[k], v) for k, v in saved.items())
+        facts["path_train_config"] = json.loads((again / "config.json").read_text())
+        facts["path_train_same_actions"] = bool(torch.equal(post(SCRPolicy.from_pretrained(str(again))
+                                                                 .predict_action_chunk(batch)), a1))
 
     # the original: trained here, saved, reloaded
     cfg = SCRConfig(encoder=export, device="cpu", feature_cache=str(out_dir / "feature_cache"))
@@ -119,6 +145,11 @@ def main(out: str, export: str, root: str, repo_id: str) -> None:
         facts["wrong_export_error"] = None
     except ValueError as e:
         facts["wrong_export_error"] = str(e)
+    try:
+        make_policy(SCRConfig(encoder=str(out_dir / "no_such_export"), device="cpu"), ds_meta=dataset.meta)
+        facts["bad_export_error"] = None
+    except ValueError as e:
+        facts["bad_export_error"] = str(e)
     try:
         reloaded.predict_action_chunk({k: v for k, v in batch.items() if not k.startswith("observation.images")})
         facts["missing_camera_error"] = None

@@ -2,8 +2,9 @@
 
 The probe's scripted demos become a LeRobot v3.0 dataset (`scr-ft probe-demos --format lerobot`),
 `lerobot-train --policy.type=scr --policy.encoder=<tiny export>` trains 3 steps on CPU offline and saves, the
-checkpoint reloads (`SCRPolicy.from_pretrained`, and as `--policy.path` loads it) with the same
-actions, and `scr-ft probe --policy CHECKPOINT` evaluates it in the kitchen on the probe's
+checkpoint reloads (`SCRPolicy.from_pretrained`, as `--policy.path` loads it, and `lerobot-train
+--policy.path=CKPT` itself for a step at learning rate 0) with the same actions, errors name the
+wrong export or camera, and `scr-ft probe --policy CHECKPOINT` evaluates it in the kitchen on the probe's
 episodes, beside `scr-ft probe EXPORT` on the same demos (`scr-ft compare`). These are the
 commands of docs/integrations.md's LeRobot section. Skipped without the lerobot env
 (SCR_FT_LEROBOT_PYTHON, as tests/sources/test_lerobot_source.py), or without the probe's simulator.
@@ -76,11 +77,17 @@ def test_lerobot_trains_saves_reloads_and_evaluates_the_scr_policy(exported, tmp
     assert not any(part in k for k in facts["saved_keys"] for part in ("unet", "vae", "text_encoder"))
     assert facts["reload_weights_equal_saved"] and facts["reload_same_actions"]
     assert facts["action_shape"] == [4, 1, 9]
+    assert facts["path_train_rc"] == 0, facts.get("path_train_tail")  # lerobot-train --policy.path=CKPT
+    assert facts["path_train_same_weights"] and facts["path_train_same_actions"]
+    again = facts["path_train_config"]
+    assert again["type"] == "scr" and again["encoder"] == str(exported)
+    assert again["encoder_fingerprint"] == cfg["encoder_fingerprint"] and again["optimizer_lr"] == 0
     assert facts["frozen_unchanged"] and facts["trainable_params"] > 0
     assert facts["cache_misses_hits"] == [8, 8] and facts["cache_max_rel_err"] < 1e-2  # float16 maps
     assert facts["trained_vs_initial_max_diff"] > 0 and facts["original_vs_reloaded_max_diff"] == 0.0
     assert str(exported) in facts["wrong_export_error"] and "fingerprint" in facts["wrong_export_error"]
     assert "observation.images.left" in facts["missing_camera_error"]
+    assert f"policy.encoder={tmp_path / 'roundtrip' / 'no_such_export'}" in facts["bad_export_error"]
 
     # closed loop: the LeRobot policy on the probe's episodes, then the probe's own BC on the same export and demos
     policy_out, probe_out = tmp_path / "probe_policy", tmp_path / "probe_bc"

@@ -12,7 +12,8 @@ from scr_ft.commands.main import build_parser
 ROOT = Path(__file__).resolve().parents[2]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 GLOBAL_FLAGS = {"--help", "--version", "--verbose"}
-COMMAND = re.compile(r"(?:^|[\s(\"'])(?:\.venv/bin/)?scr-ft\s+(?:--verbose\s+)?([a-z][a-z0-9-]*)")
+# scr-ft as the docs run it: on the PATH, from .venv, or from the lerobot env (.venv-lerobot)
+COMMAND = re.compile(r"(?:^|[\s(\"'])(?:\.venv(?:-lerobot)?/bin/)?scr-ft\s+(?:--verbose\s+)?([a-z][a-z0-9-]*)")
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9_-]*")
 SEPARATOR = re.compile(r"&&|;|(?<!\\)\||\s#\s|^#\s")
 
