@@ -82,7 +82,8 @@ def tiny_export(work: Path) -> Path:
     from tests.synthetic import write_synthetic_manifest
 
     shutil.rmtree(work / "export", ignore_errors=True)
-    pipe = build_tiny_pipeline(work / "export" / "pipe", seed=0)
+    pipe = work / "export" / "pipe"
+    build_tiny_pipeline(pipe, seed=0)
     manifest = write_synthetic_manifest(work / "export" / "manifest", [8, 8])
     cfg = TrainConfig(data=str(manifest), pretrained=str(pipe), output_dir=str(work / "export" / "run"), cpu=True,
                       gpus=1, batch_size=4, resolution=64, num_workers=0, checkpoint_every=1, log_every=1,
