@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from scr_ft.probe import ProbeConfig
 from scr_ft.probe.envs.demos import EVAL_SEED_BASE
@@ -75,3 +76,13 @@ def test_evaluate_actor_writes_the_probe_outputs(tmp_path):
     md = (tmp_path / "out" / "results.md").read_text()
     assert "| still | 0.0 ± 0.0 | **0.0 ± 0.0** |" in md and "trained policy nowhere" in md
     assert result.rows[0].camera == "left"
+
+
+def test_a_policy_camera_the_suite_lacks_is_an_error_naming_it(tmp_path):
+    class Front(Still):
+        camera = "front"  # e.g. a policy trained on a LeRobot dataset of another robot's cameras
+
+    cfg = ProbeConfig.quick(out=str(tmp_path / "out"), eval_episodes=1, horizon=1, image_size=64, env_workers=0)
+    with pytest.raises(ValueError, match=r"policy camera 'front' is not a franka-kitchen camera; the suite has .*left"):
+        evaluate_actor(Front(), cfg, "front", {}, progress=False)
+    assert not (tmp_path / "out").exists()  # refused before any env was made or output written
