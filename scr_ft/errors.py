@@ -100,3 +100,10 @@ class ManifestError(ValueError):
     """A manifest folder is missing, incomplete, corrupt or unsafe."""
 
     exit_code = EXIT_BAD_INPUT
+
+
+class ExportError(RuntimeError):
+    """The export could not be written or failed its reload check; nothing the user had was touched.
+    Here, not in export/, because the card (export/card.py) raises it too: export.py imports the card."""
+
+    exit_code = EXIT_BAD_INPUT

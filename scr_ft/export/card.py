@@ -94,7 +94,7 @@ def data_section(manifest_dir: str | None) -> dict[str, Any]:
                                 "at export time. Some of the data may be under non-commercial terms.")
         return out
     if mismatch:
-        from .export import ExportError
+        from ..errors import ExportError
 
         raise ExportError("the training manifest's licence counts disagree with its shards, so the card would "
                           f"state wrong terms: {'; '.join(mismatch[:3])}")

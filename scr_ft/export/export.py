@@ -29,6 +29,7 @@ from typing import Any
 import torch
 
 from ..checksums import write_checksums
+from ..errors import ExportError
 from ..fs import tmp_name
 from ..train.run_layout import COMPLETE_FILE, LOSS_PNG, METRICS_FILE, RUN_FILE, STATE_FILE, unet_dir
 
@@ -42,12 +43,6 @@ _PICKLE_SUFFIXES = (".bin", ".ckpt", ".pt", ".pth", ".pkl", ".msgpack", ".h5")
 HUB_PATTERNS = ["model_index.json", "*/config.json", "*/*_config.json", "*/*.txt", "*/vocab.json",
                 "*/special_tokens_map.json", "*/tokenizer.json", "*/diffusion_pytorch_model.safetensors",
                 "*/model.safetensors", "*/*.safetensors.index.json", "*/*-of-*.safetensors"]
-
-
-class ExportError(RuntimeError):
-    """The export could not be written or failed its reload check; nothing the user had was touched."""
-
-    exit_code = 2  # bad input (scr_ft.errors.EXIT_BAD_INPUT)
 
 
 @dataclass
