@@ -148,7 +148,9 @@ def test_a_unit_takes_one_gpu_and_renders_on_it(monkeypatch):
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
     monkeypatch.setattr(torch.cuda, "set_device", chosen.append)
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,5")
-    monkeypatch.delenv("MUJOCO_EGL_DEVICE_ID", raising=False)
+    for name in ("MUJOCO_GL", "MUJOCO_EGL_DEVICE_ID"):  # place_on_gpu sets both: set first, so teardown undoes them
+        monkeypatch.setenv(name, "")  # (a delenv of an unset variable records nothing to restore)
+        monkeypatch.delenv(name)
     assert place_on_gpu(3) == 1 and chosen == [1]
     import os
 
