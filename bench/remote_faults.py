@@ -308,6 +308,9 @@ class Outcome:
         return "Traceback (most recent call last)" in self.err or "Traceback (most recent call last)" in self.out
 
 
+RUNS: list[Outcome] = []  # the runs of the current case (-v prints them)
+
+
 def scr_ft(env: Env, args: list[str], extra_env: dict | None = None, cwd: Path | None = None,
            bound: float = BOUND_S) -> Outcome:
     e = {k: v for k, v in os.environ.items() if not k.startswith("SCR_FT_")}
@@ -318,7 +321,10 @@ def scr_ft(env: Env, args: list[str], extra_env: dict | None = None, cwd: Path |
     for k, v in (extra_env or {}).items():
         if v is None:
             e.pop(k, None)
-    cmd = [sys.executable, "-c", "import sys; from scr_ft.cli import main; sys.exit(main())", *map(str, args)]
+    # every thread's stack on stderr shortly before the bound: a hang says where it waits
+    code = (f"import faulthandler, sys; faulthandler.dump_traceback_later({max(1.0, bound - 2)}); "
+            "from scr_ft.cli import main; sys.exit(main())")
+    cmd = [sys.executable, "-c", code, *map(str, args)]
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, env=e, cwd=cwd or env.work, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             start_new_session=True, text=True)
@@ -330,7 +336,8 @@ def scr_ft(env: Env, args: list[str], extra_env: dict | None = None, cwd: Path |
             os.killpg(proc.pid, signal.SIGKILL)
         out, err = proc.communicate()
         rc = None
-    return Outcome(rc, out, err, time.monotonic() - t0)
+    RUNS.append(res := Outcome(rc, out, err, time.monotonic() - t0))
+    return res
 
 
 def write_recipe(env: Env, name: str, data: dict) -> Path:
@@ -390,7 +397,7 @@ def tail(res: Outcome, out: Path | None = None) -> str:
     if rows:
         return f"unexpected_error: {rows[0]['detail'][:140]}"
     if res.hung:
-        return f"still running after {res.seconds:.0f} s"
+        return f"still running after {res.seconds:.0f} s: {(res.err.strip().splitlines() or [''])[-1][:120]}"
     return (res.err.strip().splitlines() or [f"exit {res.rc}"])[-1][:160]
 
 
@@ -555,6 +562,9 @@ def _rewrite_case(match: str, after: int, sources: tuple[str, ...], s3: bool = F
         reasons = sorted({e["reason"] for e in errors(out)})
         if "remote_changed" in reasons or (res.rc == 2 and "changed" in res.err):
             return "clean", "the change was noticed: " + ", ".join(reasons)
+        if res.rc == 0 and shards(out) == reference(env, sources)["shards"]:
+            # the build had every byte it needed before the rewrite (one GET held the whole object)
+            return "clean", "rows of one version: equal to the local build (read whole before the change)"
         return "silent", f"exit {res.rc}, object rewritten mid-build, reasons {reasons}"
 
     return run
@@ -1010,6 +1020,7 @@ def main() -> int:
     ap.add_argument("-k", default="", help="only cases whose name contains this")
     ap.add_argument("--code", help="a checkout whose scr_ft the cases run (default: this one)")
     ap.add_argument("--json", help="write the verdicts here")
+    ap.add_argument("-v", action="store_true", help="print the stderr of every case not clean or recovered")
     args = ap.parse_args()
     from scr_ft.sample_data import make_sample_data
     from tests.remote_servers import s3_server
@@ -1047,6 +1058,7 @@ def main() -> int:
             if args.k not in c.name:
                 continue
             t0 = time.monotonic()
+            RUNS.clear()
             try:
                 verdict, why = c.run(env)
             except Exception as e:  # noqa: BLE001 - a bench bug, not scr-ft's: shown as such
@@ -1056,6 +1068,9 @@ def main() -> int:
             verdicts.append({"case": c.name, "class": c.klass, "verdict": verdict, "why": why,
                              "seconds": round(time.monotonic() - t0, 1)})
             print(f"{verdict:10s} {c.name:55s} {time.monotonic() - t0:5.1f} s  {why}", flush=True)
+            if args.v and verdict not in ("clean", "recovered"):
+                for run in RUNS:
+                    print(f"    --- exit {run.rc}, stderr:\n" + "\n".join("    " + x for x in run.err[-6000:].splitlines()))
         hserver.shutdown()
         pserver.shutdown()
     totals: dict[str, int] = {}

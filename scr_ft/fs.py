@@ -60,6 +60,9 @@ FETCHES_ENV = "SCR_FT_REMOTE_FETCHES"  # remote files fetched at once by read_ma
 DEFAULT_CACHE_GB = 50.0
 DEFAULT_FETCHES = 8
 RANGE_BYTES = 4 << 20  # one ranged GET per 4 MiB buffer fill
+# read_bytes(check=...): the bytes a header check sees first. Frames are mostly smaller (one GET);
+# a JPEG's size sits after its APPn segments, each up to 64 KiB
+HEAD_BYTES = 256 << 10
 
 
 class RemoteReadError(Exception):
@@ -370,9 +373,27 @@ def info(path: str) -> dict | None:
     return found
 
 
+_SEEN: list[dict[str, tuple]] = []  # url -> version of each remote file looked up, inside `recording`
+
+
+@contextlib.contextmanager
+def recording() -> Iterator[dict[str, tuple]]:
+    """Inside, the version (see version_of) of every remote file whose info is asked: what a shard
+    was built from, recorded in its stats so that --resume can tell when the data moved."""
+    _SEEN.append({})
+    try:
+        yield _SEEN[-1]
+    finally:
+        _SEEN.pop()
+
+
 def _pin(path: str, found: dict) -> None:
-    if found.get("type") == "file" and _PINS:
-        version = version_of(found)
+    if found.get("type") != "file":
+        return
+    version = version_of(found)
+    for seen in _SEEN:
+        seen.setdefault(path, version)
+    if _PINS:
         first = _PINS[-1].setdefault(path, version)
         if first != version:
             raise RemoteChanged(f"{path}: changed while this build read it (was {first}, now {version})")
@@ -434,29 +455,57 @@ def walk(root: str) -> Iterator[tuple[str, list[str], list[str]]]:
         yield from walk(join(root, name))
 
 
-def read_bytes(path: str) -> bytes:
+def read_bytes(path: str, check: Callable[[bytes], None] | None = None) -> bytes:
     """A whole file. Remote: one GET (no size lookup first: annotations and JPEG frames are small
     and read once), retried like a ranged read; the HTTP client refuses a body shorter than its
-    Content-Length, so a cut connection is an error here too, never a short file."""
+    Content-Length, so a cut connection is an error here too, never a short file.
+
+    `check(head)` (a size bound: a JPEG header claiming 30000 x 30000) sees the first HEAD_BYTES
+    before the rest is fetched, and raises to refuse the file. Remote: the first GET asks for
+    those bytes only; a file longer than that is then fetched whole in a second GET (one version
+    of it, never a head of one and a tail of another)."""
     if not is_remote(path):
         with open(local_path(path), "rb") as f:
-            return f.read()
+            if check is None:
+                return f.read()
+            check(head := f.read(HEAD_BYTES))
+            return head + f.read()
     fs, p = filesystem(path)
+    if check is None:
+        return _retry(lambda: fs.cat_file(p), path)
+
+    def first() -> bytes:
+        try:
+            return fs.cat_file(p, start=0, end=HEAD_BYTES)
+        except Exception as e:
+            if status_of(e) == 416:  # an empty object has no first byte to ask for
+                return b""
+            raise
+
+    head = _retry(first, path, ": first bytes")
+    check(head)
+    if len(head) != HEAD_BYTES:  # shorter: the whole file; longer: a server that ignores Range sent it all
+        return head
     return _retry(lambda: fs.cat_file(p), path)
 
 
-def read_many(paths: list[str], workers: int | None = None) -> Iterator[bytes]:
+def read_many(paths: list[str], workers: int | None = None,
+              check: Callable[[str, bytes], None] | None = None) -> Iterator[bytes]:
     """`read_bytes` of every path, yielded in order. Remote paths are fetched concurrently, at most
     `workers` (SCR_FT_REMOTE_FETCHES, default 8) at a time, so a clip of many small files costs
     about one round trip per `workers` files, not one each. A path's error (FileNotFoundError,
     RemoteReadError...) is raised when the iteration reaches it, as reading one by one would;
-    leaving early cancels the fetches not yet started."""
+    leaving early cancels the fetches not yet started. `check(path, head)`: see read_bytes."""
     workers = int(workers or os.environ.get(FETCHES_ENV) or DEFAULT_FETCHES)
+
+    def one(p: str) -> bytes:
+        return read_bytes(p, None if check is None else lambda head: check(p, head))
+
     if len(paths) < 2 or workers < 2 or not any(is_remote(p) for p in paths):
-        yield from (read_bytes(p) for p in paths)
+        yield from (one(p) for p in paths)
         return
     with ThreadPoolExecutor(min(workers, len(paths)), thread_name_prefix="scr-ft-fetch") as pool:
-        futures = [pool.submit(read_bytes, p) for p in paths]
+        futures = [pool.submit(one, p) for p in paths]
         try:
             for f in futures:
                 yield f.result()
@@ -480,9 +529,11 @@ class RangeFile(io.RawIOBase):
         self.retries = max(1, int(retries or remote_retries()))
         self.fs, self._path = filesystem(url)
         self.requests = 0  # ranged GETs made (for tests and benches)
-        # every range of one open must come from one version: over http the server refuses (412)
-        # a range of another; object stores are checked again when the file is closed
-        self._match = {"headers": {"If-Match": etag}} if etag and url.split("://", 1)[0] in ("http", "https") else {}
+        # every range of one open must come from one version: http servers and S3 refuse (412) a
+        # range of another (If-Match); other stores are asked again when the file is closed
+        protocol = url.split("://", 1)[0]
+        self.etag = etag if protocol in ("http", "https", "s3", "s3a") else None
+        self._match = {"headers": {"If-Match": etag}} if etag and protocol in ("http", "https") else {}
 
     def readable(self) -> bool:
         return True
@@ -515,7 +566,12 @@ class RangeFile(io.RawIOBase):
     def _range(self, start: int, end: int) -> bytes:
         def get() -> bytes:
             self.requests += 1
-            data = self.fs.cat_file(self._path, start=start, end=end, **self._match)
+            if self.etag and not self._match:  # s3fs's cat_file passes no conditions: its own call, with one
+                from fsspec.asyn import sync
+
+                data = sync(self.fs.loop, self._s3_range, start, end)
+            else:
+                data = self.fs.cat_file(self._path, start=start, end=end, **self._match)
             if len(data) == end - start:
                 return data
             if len(data) == self.size > end - start:
@@ -524,18 +580,33 @@ class RangeFile(io.RawIOBase):
 
         return _retry(get, self.url, f": bytes {start}-{end}", self.retries)
 
+    async def _s3_range(self, start: int, end: int) -> bytes:
+        bucket, key, _ = self.fs.split_path(self._path)
+        resp = await self.fs._call_s3("get_object", Bucket=bucket, Key=key, Range=f"bytes={start}-{end - 1}",
+                                      IfMatch=self.etag)
+        try:
+            return await resp["Body"].read()
+        finally:
+            resp["Body"].close()
 
-def download(url: str, dest: Path, size: int | None = None) -> str:
-    """Copy a remote file to the local `dest` by ranges (each retried), written under its
-    temporary name and renamed; returns the sha256 of the bytes written."""
+
+def etag_of(found: dict) -> str | None:
+    """The ETag of an object's info (what If-Match takes), if the store gave one."""
+    return found.get("ETag") or found.get("etag")
+
+
+def download(url: str, dest: Path, size: int | None = None, etag: str | None = None) -> str:
+    """Copy a remote file to the local `dest` by ranges (each retried, each of the version
+    `etag` names when given), written under its temporary name and renamed; returns the sha256 of
+    the bytes written."""
     if size is None:
         found = info(url)
         if found is None:
             raise FileNotFoundError(f"{url}: no such file")
-        size = int(found["size"])
+        size, etag = int(found["size"]), etag_of(found)
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = dest.with_name(tmp_name(dest.name))
-    src, digest = RangeFile(url, size), hashlib.sha256()
+    src, digest = RangeFile(url, size, etag=etag), hashlib.sha256()
     try:
         with open(tmp, "wb") as out:
             while block := src.read(RANGE_BYTES):
@@ -588,7 +659,7 @@ class MediaCache:
         if self.intact(final, int(info["size"])):
             os.utime(final)  # recently used: evicted last
             return final
-        digest = download(url, final, int(info["size"]))
+        digest = download(url, final, int(info["size"]), etag_of(info))  # the version the entry is named for
         write_bytes_atomic(self.digest_path(final), (digest + "\n").encode())
         self.evict(keep=final)
         return final
@@ -617,21 +688,32 @@ class MediaCache:
             return open(self.fetch(url, found), "rb")
         if count:
             self.seen.add(url)
-        return _Pinned(RangeFile(url, found["size"], etag=version_of(found)[1]), url, version_of(found))
+        return _Pinned(RangeFile(url, found["size"], etag=etag_of(found)), url, version_of(found))
 
 
 class _Pinned(io.BufferedReader):
-    """A remote file read by ranges whose version is asked again when it is closed: ranges from
-    two versions (an object rewritten while it was read) raise RemoteChanged there."""
+    """A remote file read by ranges. Where the store gave no ETag to condition each range on
+    (RangeFile.etag), its version is asked again when it is closed: ranges from two versions (an
+    object rewritten while it was read) raise RemoteChanged there."""
 
     def __init__(self, raw: RangeFile, url: str, version: tuple):
         super().__init__(raw, buffer_size=RANGE_BYTES)
         self.url, self.version = url, version
+        self._check = raw.etag is None
+
+    def __del__(self) -> None:
+        # dropped unclosed (a tarfile leaves its file object open): nothing to report to, and at
+        # interpreter exit the client's event loop is gone (a request would wait forever)
+        self._check = False
+        super().__del__()
 
     def close(self) -> None:
         if not self.closed:
             super().close()
+            if not self._check:
+                return
             fs, p = filesystem(self.url)
+            fs.invalidate_cache(p)  # s3fs answers info from its listings cache otherwise
             now = version_of(_retry(lambda: fs.info(p), self.url, ": info"))
             if now != self.version:
                 raise RemoteChanged(f"{self.url}: changed while it was read (was {self.version}, now {now}): "

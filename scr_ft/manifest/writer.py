@@ -39,10 +39,12 @@ def write_shard(
     rejected: list[dict[str, Any]] | None = None,
     filter_counts: dict[str, dict[str, Any]] | None = None,
     attempt: int = 1,
+    versions: dict[str, tuple] | None = None,
 ) -> dict[str, Any]:
     """Write one shard's rows, its error rows, its rejected-frame thumbnails, then its stats file
     (the completion marker). `filter_counts`: per source, `rejected_frames` by filter and
-    `replacement_frames` (pipeline/filters.py)."""
+    `replacement_frames` (pipeline/filters.py). `versions`: url -> (size, ETag...) of each remote
+    file the shard was built from (fs.recording), kept in its stats."""
     folder = location if isinstance(location, Folder) else Folder(location)
     rel_shard = f"{schema.SHARD_DIR}/{schema.shard_name(index)}"
     rel_errors = f"{schema.ERROR_DIR}/{schema.shard_name(index)}"
@@ -66,6 +68,8 @@ def write_shard(
         "counts": counts,
         "attempt": attempt,
     }
+    if versions:
+        stats["versions"] = {url: list(v) for url, v in sorted(versions.items())}
     folder.write_json_atomic(f"{schema.STATS_DIR}/{schema.stats_name(index)}", stats)
     return stats
 
@@ -173,10 +177,12 @@ def finalize(location: str | Folder, num_shards: int | None = None, info: dict[s
         raise ManifestError(f"{folder.location}: " + "; ".join(bad))
     if post_pass is not None:
         all_stats = post_pass(folder, all_stats)
+    versions: dict[str, list] = {}
     for stats in all_stats:
         keys = ("index", "file", "errors_file", "rejected_file", "rows", "sha256", "failed")
         shards.append({k: stats[k] for k in keys if k in stats})
         merge_counts(per_source, stats["counts"])
+        versions.update(stats.get("versions", {}))
     for c in per_source.values():
         c["clips"] = c["clips_ok"] + sum(c["skipped"].values()) + sum(c["failed"].values())
     summary = {
@@ -191,6 +197,8 @@ def finalize(location: str | Folder, num_shards: int | None = None, info: dict[s
         "licenses": license_counts(per_source),
         "shards": shards,
     }
+    if versions:  # the remote files the rows came from, as (size, ETag / generation / modification time)
+        summary["source_versions"] = dict(sorted(versions.items()))
     folder.write_bytes_atomic(schema.CARD_FILE, schema.dataset_card(build.get("name", "manifest"),
                                                                    summary["total_rows"]).encode())
     folder.write_json_atomic(schema.SUMMARY_FILE, summary)

@@ -101,6 +101,14 @@ def _webp_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
+def check_header(what: str, head: bytes) -> None:
+    """The pixel limit applied to the first bytes of an image file (see fs.read_bytes' `check`),
+    so a huge one is refused before its body is fetched; a header not readable there is left to
+    decode_image, which sees the whole file."""
+    if size := image_size(head):
+        check_pixels(*size, what)
+
+
 def decode_image(data: bytes, what: str) -> np.ndarray:
     """Decode image bytes; a corrupt or truncated file raises ClipError('corrupt_image'), one whose
     header claims more pixels than the limit ClipError('image_too_large') before any decoding."""
@@ -123,8 +131,9 @@ def read_image_file(path: str) -> np.ndarray:
 
 
 def read_image_files(paths: list[str]) -> Iterator[np.ndarray]:
-    """Each image decoded, in order; remote files are fetched together (fs.read_many)."""
-    data = fs.read_many(paths)
+    """Each image decoded, in order; remote files are fetched together (fs.read_many), each header
+    checked against the pixel limit before its body is fetched."""
+    data = fs.read_many(paths, check=check_header)
     for path in paths:
         try:
             raw = next(data)

@@ -93,12 +93,45 @@ def check_video_pixels(path: str) -> None:
             check_pixels(ctx.width, ctx.height, path)
 
 
+class _RemoteInput:
+    """A remote file handed to PyAV. PyAV keeps the first exception a read raises for its caller
+    and prints every later one ("exception being dropped"), each of them a retried request: after
+    a failed read this answers end-of-file, and `failure` keeps the error, which the reader
+    raises in place of what the decoder made of the missing bytes."""
+
+    def __init__(self, f):
+        self.f, self.failure = f, None
+
+    def read(self, n: int = -1) -> bytes:
+        if self.failure is not None:
+            return b""
+        try:
+            return self.f.read(n)
+        except fs.RemoteReadError as e:
+            self.failure = e
+            raise
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self.f.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self.f.tell()
+
+    def seekable(self) -> bool:
+        return True
+
+
+def _open(path: str, count: bool = True) -> tuple[av.container.InputContainer, _RemoteInput | None]:
+    if not fs.is_remote(path):
+        return av.open(fs.local_path(path)), None
+    remote = _RemoteInput(fs.open_input(path, count))
+    return av.open(remote), remote
+
+
 def open_container(path: str, count: bool = True):
     """PyAV's container for a local path, or for a remote file through a ranged file object
     (scr_ft.remote): only the parts the demuxer seeks to are fetched."""
-    if not fs.is_remote(path):
-        return av.open(fs.local_path(path))
-    return av.open(fs.open_input(path, count))
+    return _open(path, count)[0]
 
 
 class VideoReader:
@@ -108,10 +141,12 @@ class VideoReader:
         self.path = path
         if not fs.is_file(path):
             raise ClipError("missing_media", f"{path}: no such file")
+        self._inputs: list[_RemoteInput] = []  # remote handles, whose read failures outrank the decoder's
         try:
-            self._container = open_container(path)
+            self._container = self._open(count=True)
             self._stream = self._container.streams.video[0]
         except (*_AV_ERRORS, IndexError) as e:
+            self._raise_remote_failure(e)
             raise ClipError("unreadable_video", f"{path}: cannot open (truncated or not a video): {e}") from e
         self._stream.codec_context.thread_count = threads
         self._skip_nonref = self._stream.codec_context.name in _SKIP_NONREF_CODECS
@@ -143,6 +178,22 @@ class VideoReader:
         self.decoded = 0  # frames decoded so far (for benches and tests)
         self.seeks = 0
 
+    def _open(self, count: bool):
+        container, remote = _open(self.path, count)
+        if remote is not None:
+            self._inputs.append(remote)
+        return container
+
+    @property
+    def failed(self) -> bool:
+        """A remote read failed: what this reader decodes from now on is not the file's."""
+        return any(r.failure is not None for r in self._inputs)
+
+    def _raise_remote_failure(self, cause: BaseException) -> None:
+        for r in self._inputs:
+            if r.failure is not None:
+                raise r.failure from cause
+
     def close(self) -> None:
         self._container.close()
         if self._probe is not None:
@@ -165,7 +216,7 @@ class VideoReader:
     def _keyframe_at_or_before(self, index: int) -> int:
         """Index of the latest keyframe presented at or before frame `index`."""
         if self._probe is None:
-            self._probe = open_container(self.path, count=False)
+            self._probe = self._open(count=False)
         stream = self._probe.streams.video[0]
         back = 0.0
         while True:
@@ -231,6 +282,9 @@ class VideoReader:
         try:
             for index in targets:
                 out[index] = self._read_one(index)
+        except (ClipError, *_AV_ERRORS) as e:  # the decoder's view of bytes a failed remote read never gave
+            self._raise_remote_failure(e)
+            raise
         finally:
             self._wanted = set()
         return out
@@ -271,8 +325,13 @@ class VideoReader:
             self._seek_to_keyframe(0)
         self._last = -1
         frames = []
-        while (frame := self._next_frame()) is not None:
-            frames.append(frame)
+        try:
+            while (frame := self._next_frame()) is not None:
+                frames.append(frame)
+        except (ClipError, *_AV_ERRORS) as e:
+            self._raise_remote_failure(e)
+            raise
+        self._raise_remote_failure(EOFError(f"{self.path}: ended after {len(frames)} frames"))  # not the file's end
         self._last = len(frames) - 1
         return frames
 

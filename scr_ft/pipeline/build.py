@@ -207,6 +207,30 @@ def build_dataset(
             lock.release()
 
 
+def _check_versions(out: Folder, kept: list[int]) -> None:
+    """A resumed build keeps shards built from remote files (their versions in the shard stats):
+    if one of those files changed since, the finished dataset would mix two versions of the data,
+    so it is refused (design: refuse, never rebuild silently) naming the file."""
+    recorded: dict[str, tuple] = {}
+    for i in kept:
+        for url, v in ((read_shard_stats(out, i) or {}).get("versions") or {}).items():
+            recorded.setdefault(url, tuple(v))
+    if not recorded:
+        return
+    with fs.remembering():
+        for url, was in recorded.items():
+            try:
+                found = fs.info(url)
+            except RemoteReadError as e:
+                raise BuildError(f"--resume: cannot check that {url} is the version the finished shards were "
+                                 f"built from ({e}); run again once the store answers") from e
+            now = fs.version_of(found) if found is not None else None
+            if now != was:
+                raise BuildError(f"--resume: {url} changed since the finished shards read it (was {list(was)}, now "
+                                 f"{list(now) if now else 'gone'}): resuming would mix two versions of the data; "
+                                 "rebuild with --overwrite")
+
+
 def _build_locked(recipe, out, executor: Executor, resume, overwrite, retry_failed, log, progress):
     sliced = executor.sliced
     # jobs of one array share the folder: each may find the others' build.json
@@ -235,6 +259,7 @@ def _build_locked(recipe, out, executor: Executor, resume, overwrite, retry_fail
         if stats is None or (retry_failed and stats["failed"] > 0) or \
                 (transient_failures(stats) and attempt <= MAX_SHARD_ATTEMPTS):
             pending.append(ShardTask(i, plan[i * per : (i + 1) * per], attempt=attempt))
+    _check_versions(out, [i for i in mine if i not in {t.index for t in pending}])
     scope = f"job {executor.job_index} of {executor.num_jobs}: " if sliced else ""
     log(f"{len(plan)} clips in {num_shards} shards of {per}; {scope}{len(mine) - len(pending)} already complete, "
         f"{len(pending)} to build ({executor.describe()})")

@@ -144,12 +144,12 @@ def run_shard(
     sources: dict[int, Source] | None = None,
 ) -> dict[str, Any]:
     """Process every clip of a shard and write it; `on_clip(position)` is called before each clip."""
-    with max_image_pixels(recipe.max_image_pixels), fs.remembering():  # one lookup per remote file
-        return _run_shard(recipe, out_dir, task, on_clip, sources if sources is not None else {})
+    with max_image_pixels(recipe.max_image_pixels), fs.remembering(), fs.recording() as versions:  # one lookup per remote file
+        return _run_shard(recipe, out_dir, task, on_clip, sources if sources is not None else {}, versions)
 
 
 def _run_shard(recipe: DataRecipe, out_dir: str, task: ShardTask, on_clip: Callable[[int], None] | None,
-               sources: dict[int, Source]) -> dict[str, Any]:
+               sources: dict[int, Source], versions: dict[str, tuple]) -> dict[str, Any]:
     rows, errors, rejected = [], [], RejectLog()
     planned: dict[int, list] = {}
     for pos, (src_index, clip) in enumerate(task.clips):
@@ -186,7 +186,7 @@ def _run_shard(recipe: DataRecipe, out_dir: str, task: ShardTask, on_clip: Calla
         except Exception as e:  # noqa: BLE001 - one odd file must not end the build; counted, with its type
             errors.append(error_row(clip, "failed", "unexpected_error", f"{clip.media_path}: {type(e).__name__}: {e}"))
     return write_shard(out_dir, task.index, rows, errors, rejected=rejected.thumbs, filter_counts=rejected.counts,
-                       attempt=task.attempt)
+                       attempt=task.attempt, versions=versions)
 
 
 class ShardWork:

@@ -23,7 +23,7 @@ from collections.abc import Iterator
 from .. import fs
 from ..config.recipe import EpicKitchensConfig
 from ..errors import ClipError
-from ..media import VideoReader, decode_image, read_image_files, square_bgr, to_bgr
+from ..media import VideoReader, check_header, decode_image, read_image_files, square_bgr, to_bgr
 from ..types import Clip, Frame
 from .base import ChoosePositions, Source, SourceError, inside
 
@@ -78,7 +78,9 @@ class _TarFrames:
         if member is None:
             raise ClipError("frame_out_of_range", f"{self.path}: no member {name}")
         try:
-            data = self.tar.extractfile(member).read()
+            f = self.tar.extractfile(member)  # a remote tar: its header checked before the member's body is fetched
+            check_header(f"{self.path}:{name}", head := f.read(fs.HEAD_BYTES))
+            data = head + f.read()
         except (tarfile.TarError, OSError) as e:
             raise ClipError("unreadable_frames", f"{self.path}:{name}: {e}") from e
         return decode_image(data, f"{self.path}:{name}")
@@ -150,7 +152,7 @@ class EpicKitchensSource(Source, config=EpicKitchensConfig, dataset="EPIC-KITCHE
             self._video = None
 
     def _shared_video(self, path: str, video_id: str) -> _SharedVideo:
-        if self._video is None or self._video.reader.path != path:
+        if self._video is None or self._video.reader.path != path or self._video.reader.failed:
             if self._video is not None:
                 self._video.close()
                 self._video = None

@@ -185,3 +185,25 @@ def test_train_from_s3_gives_the_same_weights_and_resumes(s3, tmp_path, tiny_mod
 
     with pytest.raises(ManifestError, match="shard-00001.parquet: sha256 differs"):
         local_manifest(url)
+
+
+def test_every_range_of_an_s3_object_is_of_the_version_first_seen(s3, sample_root):
+    """S3 ranges carry If-Match with the ETag first seen: an object rewritten between two ranged
+    reads of one open is refused (RemoteChanged), never read on as another version."""
+    import boto3
+
+    url = "s3://lab/sample/EPIC-KITCHENS/P01/videos/P01_01.MP4"
+    fs.forget_filesystems()
+    found = fs.info(url)
+    f = fs.RangeFile(url, found["size"], etag=fs.etag_of(found))
+    first = f.read(1000)
+    assert first == (sample_root / "EPIC-KITCHENS/P01/videos/P01_01.MP4").read_bytes()[:1000]
+    client = boto3.client("s3", endpoint_url=s3)
+    body = client.get_object(Bucket="lab", Key="sample/EPIC-KITCHENS/P01/videos/P01_01.MP4")["Body"].read()
+    try:
+        client.put_object(Bucket="lab", Key="sample/EPIC-KITCHENS/P01/videos/P01_01.MP4", Body=body[::-1])
+        with pytest.raises(fs.RemoteChanged, match="changed since it was first read"):
+            f.read(1000)
+    finally:
+        client.put_object(Bucket="lab", Key="sample/EPIC-KITCHENS/P01/videos/P01_01.MP4", Body=body)
+        fs.forget_filesystems()

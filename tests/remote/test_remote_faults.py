@@ -129,13 +129,16 @@ def test_a_percent_encoded_escape_reads_nothing_outside_the_root(sample_copy, tm
     assert sent == [], sent  # not one byte of the planted file was served
 
 
-def test_an_object_rewritten_while_the_build_reads_it_fails_as_remote_changed(sample_root, faulty, tmp_path):
+def test_an_object_rewritten_while_the_build_reads_it_fails_as_remote_changed(sample_root, faulty, tmp_path,
+                                                                             capfd):
     url, rules = faulty
     # the video changes (same size, new ETag) after its first GET: its later reads are another version
     rules.rules = [faults_bench.Rule("P01_01.MP4", "rewrite", method="GET", after=1, times=1)]
     out = tmp_path / "m"
     recipe = write_recipe(tmp_path / "r.yaml", _epic_only(sample_root, url))
     assert cli(["build-dataset", recipe, "--out", out, "--workers", "0", "--quiet"]) == 0
+    err = capfd.readouterr().err
+    assert "Traceback" not in err and "exception being dropped" not in err, err[-3000:]  # one row, no noise
     changed = [e for e in _errors(out) if e["reason"] == "remote_changed"]
     assert changed and all("P01_01.MP4" in e["detail"] for e in changed)
     from scr_ft.manifest import Manifest
@@ -198,3 +201,75 @@ def test_a_stalled_server_cannot_hold_an_inline_build(sample_root, faulty, tmp_p
     assert proc.returncode == 0, proc.stderr[-2000:]
     failed = [e for e in _errors(out) if e["clip_id"] == "1001"]
     assert [e["reason"] for e in failed] == ["remote_read"]
+
+
+def test_a_jpeg_claiming_a_huge_size_is_refused_from_its_first_bytes(sample_copy, tmp_path, monkeypatch):
+    """A frame whose header claims 30000 x 30000 (each file padded to 4 MiB) is refused as
+    image_too_large after its first bytes, not after its whole body was fetched."""
+    traj = sample_copy / "bridge/raw/toykitchen1/2023-05-01_10-00-00/raw/traj_group0/traj0/images0"
+    for k in range(8, 16):  # the frames the sampler reads
+        faults_bench._claim(traj / f"im_{k}.jpg")
+    rules = faults_bench.Faults()
+    server, url = faults_bench.serve(faults_bench.FileHandler, faults=rules, versions={}, root=str(sample_copy))
+    monkeypatch.setenv(remote.CACHE_ENV, str(tmp_path / "cache"))
+    remote.forget_filesystems()
+    try:
+        out = tmp_path / "m"
+        recipe = write_recipe(tmp_path / "r.yaml", _recipe(sample_copy, url, ("bridge_v2",)))
+        assert cli(["build-dataset", recipe, "--out", out, "--workers", "0", "--quiet"]) == 0
+    finally:
+        server.shutdown()
+        remote.forget_filesystems()
+    refused = [e for e in _errors(out) if e["reason"] == "image_too_large"]
+    assert refused and all("30000x30000" in e["detail"] for e in refused), _errors(out)
+    sent = sum(n for p, n in rules.sent.items() if "traj0/images0/im_" in p)
+    assert 0 < sent < (4 << 20), sent  # less than one padded file's body
+
+
+def test_a_frame_tar_rewritten_after_its_first_read_gives_rows_of_one_version_and_the_build_exits(
+        sample_root, faulty, tmp_path):
+    """The tar changes after its first GET: the rows are those of the version read (every range
+    of it carries If-Match, so a later range of the other version would be refused), and the
+    process ends: the tar's unclosed file object asks nothing of the store at exit (it waited
+    forever on a client whose event loop was gone). In a child process, so a regression is a
+    failed test, not a hung suite."""
+    import os
+    import subprocess
+    import sys
+
+    url, rules = faulty
+    recipe = write_recipe(tmp_path / "r.yaml", _epic_only(sample_root, url))
+    assert cli(["build-dataset", recipe, "--out", tmp_path / "plain", "--workers", "0", "--quiet"]) == 0
+    rules.rules = [faults_bench.Rule("P02_101.tar", "rewrite", method="GET", after=1, times=1)]
+    out = tmp_path / "m"
+    proc = subprocess.run([sys.executable, "-m", "scr_ft.cli", "build-dataset", str(recipe), "--out", str(out),
+                           "--workers", "0", "--quiet"], env=dict(os.environ), capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    assert any("P02_101.tar" in p for p in rules.sent)
+    changed = [e for e in _errors(out) if e["reason"] == "remote_changed"]
+    if changed:  # a range came after the rewrite: refused, and only the tar's clips lost
+        assert all("P02_101.tar" in e["detail"] for e in changed), changed
+    else:  # every byte came before it: the same rows as without it
+        for shard in sorted((tmp_path / "plain" / "shards").iterdir()):
+            assert (out / "shards" / shard.name).read_bytes() == shard.read_bytes(), shard.name
+
+
+def test_resume_refuses_to_mix_versions_of_a_remote_file(sample_root, faulty, tmp_path, capsys):
+    """Shards record the versions of the remote files they were built from (and manifest.json
+    lists them); a --resume after one of those files changed is refused, naming it."""
+    url, rules = faulty
+    rules.rules = [faults_bench.Rule("P03_03", "status", code=503)]  # P03's frames fail: a shard to resume
+    out = tmp_path / "m"
+    data = _epic_only(sample_root, url)
+    data["clips_per_shard"] = 4
+    recipe = write_recipe(tmp_path / "r.yaml", data)
+    assert cli(["build-dataset", recipe, "--out", out, "--workers", "0", "--quiet"]) == 0
+    video = f"{url}/EPIC-KITCHENS/P01/videos/P01_01.MP4"
+    recorded = json.loads((out / "manifest.json").read_text())["source_versions"]
+    assert video in recorded and recorded[video][0] == (sample_root / "EPIC-KITCHENS/P01/videos/P01_01.MP4").stat().st_size
+    rules.rules = [faults_bench.Rule("P01_01.MP4", "rewrite", method="*", times=1)]  # another version from now on
+    capsys.readouterr()
+    assert cli(["build-dataset", recipe, "--out", out, "--workers", "0", "--quiet", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "P01_01.MP4 changed since the finished shards read it" in err, err
