@@ -24,14 +24,19 @@ def _commands() -> dict[str, set[str]]:
 
 
 def _code(text: str) -> list[str]:
-    """Shell-like pieces of a page: every line of a fenced block, every inline code span."""
-    pieces, fenced = [], False
+    """Shell-like pieces of a page: every command of a fenced block (lines ending in a backslash
+    joined to the next, as the shell reads them), every inline code span."""
+    pieces, fenced, held = [], False, ""
     for line in text.splitlines():
         if line.startswith("```"):
-            fenced = not fenced
+            fenced, held = not fenced, ""
             continue
         if fenced:
-            pieces.append(line)
+            if line.endswith("\\"):
+                held += line[:-1].rstrip() + " "
+                continue
+            pieces.append(held + line.strip() if held else line)
+            held = ""
         else:
             pieces += re.findall(r"`([^`]+)`", line)
     return pieces
@@ -152,6 +157,17 @@ RUN_ELSEWHERE: dict[str, tuple[str, str]] = {
     "scr-ft probe exports/scr-ft-v1 --suite metaworld --encoder scr,sd-vae,random --cameras top_cap2,corner":
         ("tests/probe/test_metaworld.py", "cameras"),
     "scr-ft train ... --probe-every N": ("tests/probe/test_train_hook.py", "probe_every"),
+    # probe units over checkpoints: toy demos and encoders, the same executors and flags
+    "scr-ft probe BASE --unet runs/x/checkpoint-500/unet_ema runs/x/checkpoint-1000/unet_ema --encoder "
+    "scr,random,pixels,state --protocol small --out probes/ckpts --executor local --workers 2":
+        ("tests/probe/test_probe_units.py", "checkpoint-1000/unet_ema"),
+    "scr-ft probe BASE --unet runs/x/checkpoint-*/unet_ema --encoder scr,pixels --protocol small --out "
+    "/shared/probes/ckpts --executor ray --ray-address auto --resume":
+        ("tests/probe/test_probe_units.py", "test_ray_units_merge_to_the_local_rows"),
+    "scr-ft probe BASE --unet runs/x/checkpoint-*/unet_ema --encoder scr,random,pixels --protocol small --out "
+    "/shared/probes/ckpts --plan": ("tests/probe/test_probe_units.py", '"--plan"'),
+    "scr-ft probe BASE --unet runs/x/checkpoint-*/unet_ema --encoder scr,random,pixels --protocol small --out "
+    "/shared/probes/ckpts --merge": ("tests/probe/test_probe_units.py", '"--merge"'),
 }
 
 
