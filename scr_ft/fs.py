@@ -235,6 +235,14 @@ def deadline(seconds: float | None) -> Iterator[None]:
         _DEADLINE.pop()
 
 
+def _left(fs) -> dict[str, float]:
+    """`timeout=` for one call of an async fsspec client (fsspec's sync wrapper takes it, cancelling
+    the request): what is left of the clip's deadline, so one stalled request cannot outlast it."""
+    if not _DEADLINE or _DEADLINE[-1] == float("inf") or not getattr(fs, "async_impl", False):
+        return {}
+    return {"timeout": max(1.0, _DEADLINE[-1] - time.monotonic())}
+
+
 def status_of(e: BaseException) -> int | None:
     """The HTTP status behind a backend's exception (aiohttp's, botocore's), if it says one."""
     seen = 0
@@ -265,6 +273,19 @@ def _retry(call: Callable[[], Any], url: str, where: str = "", tries: int | None
     from .settings import remote_retries
 
     tries = max(1, int(tries or remote_retries()))
+    if _FAILED is not None and url in _FAILED:  # the store already failed this file in this shard
+        raise RemoteReadError(f"{url}{where}: not asked again in this shard, it failed before ({_FAILED[url]})")
+    try:
+        return _tries(call, url, where, tries)
+    except RemoteChanged:
+        raise
+    except RemoteReadError as e:
+        if _FAILED is not None:
+            _FAILED[url] = str(e)[:300]
+        raise
+
+
+def _tries(call: Callable[[], Any], url: str, where: str, tries: int):
     problem = ""
     for attempt in range(tries):
         if attempt:
@@ -293,6 +314,7 @@ def _retry(call: Callable[[], Any], url: str, where: str = "", tries: int | None
 # --- reading -----------------------------------------------------------------------------------
 
 _REMEMBERED: dict[str, dict | None] | None = None  # info per remote path, inside `remembering()`
+_FAILED: dict[str, str] | None = None  # url -> why the store failed it, inside `remembering()`
 
 
 @contextlib.contextmanager
@@ -301,16 +323,18 @@ def remembering() -> Iterator[None]:
     and a folder listing answers for the files it lists: a shard's clips look up one video or
     trajectory several times (is it there, how big, open it, probe it), each lookup a round trip.
     For the span of one shard or one plan, whose inputs do not change under it; nested uses share
-    the outer one."""
-    global _REMEMBERED
+    the outer one. A file the store failed to serve (after its retries, or past a clip's deadline)
+    is not asked for again inside: the shard's other clips of a stalled video fail at once as
+    remote_read (which --resume retries) instead of each waiting out its own deadline."""
+    global _REMEMBERED, _FAILED
     if _REMEMBERED is not None:
         yield
         return
-    _REMEMBERED = {}
+    _REMEMBERED, _FAILED = {}, {}
     try:
         yield
     finally:
-        _REMEMBERED = None
+        _REMEMBERED, _FAILED = None, None
 
 
 _PINS: list[dict[str, tuple]] = []  # url -> the version first seen, while `pinning` is on (a build)
@@ -356,7 +380,7 @@ def info(path: str) -> dict | None:
 
     def ask() -> dict:
         try:
-            return fs.info(p)
+            return fs.info(p, **_left(fs))
         except OSError as e:
             if isinstance(e, FileNotFoundError) or status_of(e) is None:
                 raise
@@ -411,7 +435,7 @@ def is_dir(path: str) -> bool:
         return os.path.isdir(local_path(path))
     fs, p = filesystem(path)
     try:
-        return bool(_retry(lambda: fs.isdir(p), path, ": is it a folder"))
+        return bool(_retry(lambda: fs.isdir(p, **_left(fs)), path, ": is it a folder"))
     except FileNotFoundError:
         return False
 
@@ -426,7 +450,7 @@ def _entries(path: str) -> list[tuple[str, bool]]:
     """(name, is_dir) of what is directly under the remote folder `path`, sorted by name."""
     fs, p = filesystem(path)
     try:  # a listing that fails is an error (RemoteReadError), never a smaller dataset
-        infos = _retry(lambda: fs.ls(p, detail=True), path, ": listing")
+        infos = _retry(lambda: fs.ls(p, detail=True, **_left(fs)), path, ": listing")
     except FileNotFoundError:
         return []
     out, memo = {}, _REMEMBERED
@@ -472,11 +496,11 @@ def read_bytes(path: str, check: Callable[[bytes], None] | None = None) -> bytes
             return head + f.read()
     fs, p = filesystem(path)
     if check is None:
-        return _retry(lambda: fs.cat_file(p), path)
+        return _retry(lambda: fs.cat_file(p, **_left(fs)), path)
 
     def first() -> bytes:
         try:
-            return fs.cat_file(p, start=0, end=HEAD_BYTES)
+            return fs.cat_file(p, start=0, end=HEAD_BYTES, **_left(fs))
         except Exception as e:
             if status_of(e) == 416:  # an empty object has no first byte to ask for
                 return b""
@@ -486,7 +510,7 @@ def read_bytes(path: str, check: Callable[[bytes], None] | None = None) -> bytes
     check(head)
     if len(head) != HEAD_BYTES:  # shorter: the whole file; longer: a server that ignores Range sent it all
         return head
-    return _retry(lambda: fs.cat_file(p), path)
+    return _retry(lambda: fs.cat_file(p, **_left(fs)), path)
 
 
 def read_many(paths: list[str], workers: int | None = None,
@@ -569,9 +593,9 @@ class RangeFile(io.RawIOBase):
             if self.etag and not self._match:  # s3fs's cat_file passes no conditions: its own call, with one
                 from fsspec.asyn import sync
 
-                data = sync(self.fs.loop, self._s3_range, start, end)
+                data = sync(self.fs.loop, self._s3_range, start, end, **_left(self.fs))
             else:
-                data = self.fs.cat_file(self._path, start=start, end=end, **self._match)
+                data = self.fs.cat_file(self._path, start=start, end=end, **self._match, **_left(self.fs))
             if len(data) == end - start:
                 return data
             if len(data) == self.size > end - start:
@@ -714,7 +738,7 @@ class _Pinned(io.BufferedReader):
                 return
             fs, p = filesystem(self.url)
             fs.invalidate_cache(p)  # s3fs answers info from its listings cache otherwise
-            now = version_of(_retry(lambda: fs.info(p), self.url, ": info"))
+            now = version_of(_retry(lambda: fs.info(p, **_left(fs)), self.url, ": info"))
             if now != self.version:
                 raise RemoteChanged(f"{self.url}: changed while it was read (was {self.version}, now {now}): "
                                     "its ranges may come from two versions")

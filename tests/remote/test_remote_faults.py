@@ -273,3 +273,27 @@ def test_resume_refuses_to_mix_versions_of_a_remote_file(sample_root, faulty, tm
     assert cli(["build-dataset", recipe, "--out", out, "--workers", "0", "--quiet", "--resume"]) == 2
     err = capsys.readouterr().err
     assert "P01_01.MP4 changed since the finished shards read it" in err, err
+
+
+def test_a_video_the_store_stalls_on_fails_its_clips_without_each_waiting_its_deadline(sample_root, faulty, tmp_path):
+    """Headers trickled for every GET of a video shared by 4 clips, inline: a request never
+    outlasts the clip's deadline, and once the store failed the file, the shard's other clips of
+    it fail at once as remote_read (which --resume retries) instead of each waiting it out."""
+    import os
+    import subprocess
+    import sys
+
+    url, rules = faulty
+    rules.rules = [faults_bench.Rule("P01_01.MP4", "trickle", method="GET")]
+    out = tmp_path / "m"
+    data = _epic_only(sample_root, url)
+    data["clip_timeout_s"], data["clips_per_shard"] = 6, 8  # the 4 clips in one shard
+    recipe = write_recipe(tmp_path / "r.yaml", data)
+    env = {**os.environ, "SCR_FT_REMOTE_TIMEOUT_S": "30", "SCR_FT_REMOTE_RETRIES": "2"}
+    proc = subprocess.run([sys.executable, "-m", "scr_ft.cli", "build-dataset", str(recipe), "--out", str(out),
+                           "--workers", "0", "--quiet"], env=env, capture_output=True, text=True, timeout=120,
+                          check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    p01 = sorted((e for e in _errors(out) if e["clip_id"].startswith("P01_01")), key=lambda e: e["clip_id"])
+    assert len(p01) == 4 and {e["reason"] for e in p01} == {"remote_read"}, p01
+    assert sum("not asked again in this shard" in e["detail"] for e in p01) == 3, [e["detail"] for e in p01]
