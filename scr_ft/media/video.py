@@ -130,7 +130,7 @@ def _open(path: str, count: bool = True) -> tuple[av.container.InputContainer, _
 
 def open_container(path: str, count: bool = True):
     """PyAV's container for a local path, or for a remote file through a ranged file object
-    (scr_ft.remote): only the parts the demuxer seeks to are fetched."""
+    (scr_ft.fs): only the parts the demuxer seeks to are fetched."""
     return _open(path, count)[0]
 
 
