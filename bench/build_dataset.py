@@ -2,6 +2,7 @@
 
     python bench/build_dataset.py --workdir /tmp/scr_ft_bench      # 2 min 1080p video, written once
     python bench/build_dataset.py --rounds 1 --minutes 0.5          # quicker, noisier
+    python bench/build_dataset.py --width 1280 --height 720 --segments 23 --no-small   # held-out style: 720p, 1 target in 78 frames
 
 EPIC part: one 1920x1080 59.94 fps H.264 video, GOP 30 with 2 B-frames (what EPIC's GoPro files
 look like), `--segments` narrations of 2-8 s, 4 frames each from the middle third. Three
