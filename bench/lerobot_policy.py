@@ -45,7 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 LEROBOT_PYTHON = Path(os.environ.get("SCR_FT_LEROBOT_PYTHON", ROOT / ".venv-lerobot" / "bin" / "python"))
 TASK, CAMERA, DEMOS, IMAGE_SIZE = "light_on", "left", 4, 128  # the franka-kitchen --quick protocol's
 REPO_ID = "local/bench_light_on"
-STEP = re.compile(r"step:(\d+)\S* .*?updt_s:([\d.]+) data_s:([\d.]+)")
+STEP = re.compile(r"step:(\d+)\S* .*?loss:([\d.]+) .*?updt_s:([\d.]+) data_s:([\d.]+)")
 
 
 def _load() -> float:
@@ -107,7 +107,7 @@ def demos(work: Path, threads: int) -> tuple[Path, Path, int]:
 
 
 def train(export: Path, dataset: Path, out: Path, steps: int, batch: int, threads: int, extra: list[str]) -> dict:
-    """One lerobot-train run; its per-step (updt_s, data_s) from lerobot's log, wall seconds, loads."""
+    """One lerobot-train run; its per-step (updt_s, data_s) and losses from lerobot's log, wall seconds, loads."""
     shutil.rmtree(out, ignore_errors=True)
     cmd = [LEROBOT_PYTHON.parent / "lerobot-train", "--policy.type=scr", f"--policy.encoder={export}",
            "--policy.device=cpu", "--policy.push_to_hub=false", f"--dataset.root={dataset}",
@@ -117,10 +117,12 @@ def train(export: Path, dataset: Path, out: Path, steps: int, batch: int, thread
     load0, t0 = _load(), time.perf_counter()
     log = _run(cmd, threads, "lerobot-train")
     wall = time.perf_counter() - t0
-    steps_seen = {int(m[1]): (float(m[2]), float(m[3])) for m in STEP.finditer(log)}
+    steps_seen = {int(m[1]): (float(m[3]), float(m[4])) for m in STEP.finditer(log)}
+    losses = {int(m[1]): float(m[2]) for m in STEP.finditer(log)}
     if len(steps_seen) != steps:
         raise SystemExit(f"lerobot-train logged {len(steps_seen)} of {steps} steps:\n{log[-3000:]}")
-    return {"steps": [steps_seen[k] for k in sorted(steps_seen)], "wall_s": round(wall, 1),
+    return {"steps": [steps_seen[k] for k in sorted(steps_seen)], "loss": [losses[k] for k in sorted(losses)],
+            "wall_s": round(wall, 1),
             "load_before": load0, "load_after": _load()}
 
 
@@ -203,11 +205,14 @@ def success(args, export: Path, folder: Path, dataset: Path, frames: int) -> dic
            "probe": {r["encoder"]: r["best_success"] for r in docs["probe"]["runs"]},
            "lerobot_row": _row(policy_out / "results.md", "lerobot-scr"), "probe_md": (probe_out / "results.md")
            .read_text(), "seconds": {"lerobot_train_and_eval": round(t1 - t0, 1), "probe": round(t2 - t1, 1)},
-           "load": (load0, _load()), "train_loss_steps": len(trained["steps"])}
+           "load": (load0, _load()), "lerobot_loss_first_last": (trained["loss"][0], trained["loss"][-1]),
+           "probe_loss_last": [h["loss"] for r in docs["probe"]["runs"] for h in r["history"]][-1:]}
     print(f"\nsuccess on {TASK}/{CAMERA}, {episodes} episodes, horizon {quick.horizon} (load {out['load']}):")
-    print(f"  LeRobot scr policy ({steps} lerobot-train steps of batch {quick.batch_size}): {out['lerobot']}")
+    print(f"  LeRobot scr policy ({steps} lerobot-train steps of batch {quick.batch_size}, loss "
+          f"{out['lerobot_loss_first_last'][0]} -> {out['lerobot_loss_first_last'][1]}): {out['lerobot']}")
     print(f"    {out['lerobot_row']}")
-    print(f"  scr-ft probe (BC, {quick.epochs} epochs, seeds {list(quick.seeds)}): {out['probe']}")
+    print(f"  scr-ft probe (BC, {quick.epochs} epochs, seeds {list(quick.seeds)}, last loss {out['probe_loss_last']}): "
+          f"{out['probe']}")
     print("    " + "\n    ".join(line for line in out["probe_md"].splitlines() if line.startswith("|")), flush=True)
     return out
 
