@@ -53,8 +53,9 @@ def test_units_are_numbered_encoder_task_chunk(tmp_path):
 @pytest.mark.slow
 def test_ray_units_merge_to_the_local_rows(light_demos, tmp_path, local, capsys):
     pytest.importorskip("ray", reason="the Ray executor needs the ray extra: pip install 'scr-ft[ray]'")
-    words = ["probe", *WORDS, "--out", str(tmp_path), "--demos-dir", str(light_demos)]
-    assert cli([*words, "--executor", "ray", "--workers", "2"]) == 0  # a local Ray cluster, in-process
+    words = ["probe", *WORDS, "--out", str(tmp_path), "--demos-dir", str(light_demos), "--executor", "ray",
+             "--workers", "2"]
+    assert cli(words) == 0  # a local Ray cluster, in-process
     out = capsys.readouterr().out
     assert "probe units: 4 of 4 on ray, 2 worker(s)" in out and "resumed: 4 finished unit(s)" in out
     assert _runs(tmp_path) == local  # every row came from a unit file a Ray task wrote
@@ -78,21 +79,21 @@ def test_several_models_and_checkpoints_are_one_encoder_each():
 
 def test_slurm_array_one_unit_per_index_then_merge(light_demos, tmp_path, local, monkeypatch, capsys):
     out = tmp_path / "p"
-    words = ["probe", *WORDS, "--out", str(out), "--demos-dir", str(light_demos), "--workers", "0"]
-    assert cli([*words, "--plan"]) == 0
+    words = [*WORDS, "--demos-dir", str(light_demos), "--workers", "0"]
+    assert cli(["probe", *words, "--out", str(out), "--plan"]) == 0
     assert "units: 4 (SLURM: sbatch --array=0-3" in capsys.readouterr().out
     for index in (3, 0, 2):  # out of order; index 1 "failed"
         monkeypatch.setenv("SLURM_ARRAY_TASK_ID", str(index))
-        assert cli([*words, "--executor", "slurm", "--resume"]) == 0
+        assert cli(["probe", *words, "--out", str(out), "--executor", "slurm", "--resume"]) == 0
     assert len(list((out / UNITS_DIR).glob("*.json"))) == 3 and not (out / "results.json").exists()
     capsys.readouterr()
-    assert cli([*words, "--merge"]) == 2
+    assert cli(["probe", *words, "--out", str(out), "--merge"]) == 2
     assert "3 of 4 unit(s) not finished" not in (err := capsys.readouterr().err) and "1 of 4 unit(s)" in err
     assert "sbatch --array=1" in err and not (out / "results.json").exists()
     monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "1")  # the failed index, rerun alone
-    assert cli([*words, "--executor", "slurm", "--resume"]) == 0
+    assert cli(["probe", *words, "--out", str(out), "--executor", "slurm", "--resume"]) == 0
     assert "probe units: 1 of 4" in capsys.readouterr().out
-    assert cli([*words, "--merge"]) == 0
+    assert cli(["probe", *words, "--out", str(out), "--merge"]) == 0
     assert _runs(out) == local
     # scr-ft compare ranks the merged encoders
     capsys.readouterr()
@@ -155,3 +156,17 @@ def test_a_unit_takes_one_gpu_and_renders_on_it(monkeypatch):
     assert os.environ["MUJOCO_EGL_DEVICE_ID"] == "5"  # EGL numbers the machine's GPUs
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert place_on_gpu(3) is None and chosen == [1]
+
+
+def test_ray_reserves_one_gpu_per_unit_where_the_cluster_has_gpus():
+    from types import SimpleNamespace
+
+    from scr_ft.executors.ray import task_resources
+
+    work = ProbeUnits({}, _specs(), {}, resume=False)
+    with_gpus = SimpleNamespace(cluster_resources=lambda: {"CPU": 8.0, "GPU": 4.0})
+    cpu_only = SimpleNamespace(cluster_resources=lambda: {"CPU": 8.0})
+    assert task_resources(work, with_gpus) == {"num_cpus": 1, "num_gpus": 1}
+    assert task_resources(work, cpu_only) == {"num_cpus": 1, "num_gpus": 0}  # a GPU request would never schedule
+    # build shards ask for none, even on a GPU cluster
+    assert task_resources(SimpleNamespace(), with_gpus)["num_gpus"] == 0

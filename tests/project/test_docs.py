@@ -146,12 +146,17 @@ RUN_ELSEWHERE: dict[str, tuple[str, str]] = {
     "scr-ft build-dataset ... --retry-failed": ("tests/pipeline/test_reliability.py", "retry_failed"),
     "scr-ft compare RESULTS... [--baseline LABEL] [--out DIR]": ("tests/probe/test_compare.py", "baseline"),
     "scr-ft reproduce --mini OUT --resume": ("tests/probe/test_reproduce_mini.py", "resume=True"),
-    "scr-ft probe ... --resume": ("tests/probe/test_probe_resume.py", "test_probe_command_resumes_with_the_flag"),
     "scr-ft probe TINY --suite metaworld --quick --encoder scr,state --cpu-threads 1":
         ("tests/probe/test_metaworld.py", '"--cpu-threads", "1"'),
     "scr-ft probe exports/scr-ft-v1 --suite metaworld --encoder scr,sd-vae,random --cameras top_cap2,corner":
         ("tests/probe/test_metaworld.py", "cameras"),
     "scr-ft train ... --probe-every N": ("tests/probe/test_train_hook.py", "probe_every"),
+    # several MODELs / --unet checkpoints: the labels through encoder_specs, the units at toy size with state,pixels
+    "scr-ft probe BASE --unet runs/x/checkpoint-500/unet_ema runs/x/checkpoint-1000/unet_ema --encoder "
+    "scr,random,pixels,state --protocol small --out probes/ckpts --executor local --workers 2":
+        ("tests/probe/test_probe_units.py", "test_several_models_and_checkpoints_are_one_encoder_each"),
+    "scr-ft probe ... --out /shared/probes/ckpts --executor ray --ray-address auto --resume":
+        ("tests/probe/test_probe_units.py", "test_ray_units_merge_to_the_local_rows"),
 }
 
 
