@@ -59,7 +59,20 @@ def test_ray_units_merge_to_the_local_rows(light_demos, tmp_path, local, capsys)
     out = capsys.readouterr().out
     assert "probe units: 4 of 4 on ray, 2 worker(s)" in out and "resumed: 4 finished unit(s)" in out
     assert _runs(tmp_path) == local  # every row came from a unit file a Ray task wrote
-    assert len(list((tmp_path / UNITS_DIR).glob("*.json"))) == 4
+    units = {p: p.stat().st_mtime_ns for p in (tmp_path / UNITS_DIR).glob("*.json")}
+    assert len(units) == 4
+    # joining a running cluster with --resume: a cluster already up in this process stands for the one
+    # `--ray-address auto` finds (the executor joins it rather than starting its own); nothing is recomputed
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        assert cli(["probe", *WORDS, "--out", str(tmp_path), "--demos-dir", str(light_demos), "--executor", "ray",
+                    "--ray-address", "auto", "--resume"]) == 0
+    finally:
+        ray.shutdown()
+    assert "resumed: 4 finished unit(s)" in capsys.readouterr().out
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / UNITS_DIR).glob("*.json")} == units
+    assert _runs(tmp_path) == local
 
 
 def test_several_models_and_checkpoints_are_one_encoder_each():

@@ -155,8 +155,6 @@ RUN_ELSEWHERE: dict[str, tuple[str, str]] = {
     "scr-ft probe BASE --unet runs/x/checkpoint-500/unet_ema runs/x/checkpoint-1000/unet_ema --encoder "
     "scr,random,pixels,state --protocol small --out probes/ckpts --executor local --workers 2":
         ("tests/probe/test_probe_units.py", "test_several_models_and_checkpoints_are_one_encoder_each"),
-    "scr-ft probe ... --out /shared/probes/ckpts --executor ray --ray-address auto --resume":
-        ("tests/probe/test_probe_units.py", "test_ray_units_merge_to_the_local_rows"),
 }
 
 

@@ -177,6 +177,13 @@ class SimEnv:
         self.close()
 
 
+# One renderer per process, task and image size, shared by its kitchens (an EnvPool worker holds
+# several): making one (a GL context, the kitchen's meshes uploaded) costs ~30 frames on llvmpipe.
+# Each frame's scene comes from the env's own data (poses, the moved desk); the model only lends
+# meshes and materials, the same in every kitchen: the same pixels (tests/probe/test_frames.py).
+_SHARED_RENDERERS: dict[tuple[str, int], list] = {}  # key -> [renderer, envs using it]
+
+
 class KitchenEnv(SimEnv):
     """One task of Franka Kitchen, with randomised resets, proprio and scr-ft's cameras."""
 
@@ -246,7 +253,13 @@ class KitchenEnv(SimEnv):
 
     # ------------------------------------------------------------------------------------------
     def _setup_renderer(self):
-        super()._setup_renderer()
+        key = (self.task, self.image_size)
+        entry = _SHARED_RENDERERS.get(key)
+        if entry is None:
+            super()._setup_renderer()
+            entry = _SHARED_RENDERERS[key] = [self._renderer, 0]
+        self._renderer, self._shared_key = entry[0], key
+        entry[1] += 1
         mj = self._mj
         self._cams = {}
         for name, pose in CAMERAS.items():
@@ -261,6 +274,17 @@ class KitchenEnv(SimEnv):
         if self._renderer is None:
             self._setup_renderer()
         return self._render(self._cams[camera]).copy()
+
+    def close(self) -> None:
+        key = getattr(self, "_shared_key", None)
+        if key is not None and self._renderer is not None:
+            self._renderer = None
+            entry = _SHARED_RENDERERS[key]
+            entry[1] -= 1
+            if entry[1] == 0:  # the last kitchen of this process closes it, before interpreter exit
+                del _SHARED_RENDERERS[key]
+                entry[0].close()
+        super().close()
 
     def _close_sim(self) -> None:
         self.gym_env.close()
