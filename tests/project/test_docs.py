@@ -25,14 +25,19 @@ def _commands() -> dict[str, set[str]]:
 
 
 def _code(text: str) -> list[str]:
-    """Shell-like pieces of a page: every line of a fenced block, every inline code span."""
-    pieces, fenced = [], False
+    """Shell-like pieces of a page: every command of a fenced block (lines ending in a backslash
+    joined to the next, as the shell reads them), every inline code span."""
+    pieces, fenced, held = [], False, ""
     for line in text.splitlines():
         if line.startswith("```"):
-            fenced = not fenced
+            fenced, held = not fenced, ""
             continue
         if fenced:
-            pieces.append(line)
+            if line.endswith("\\"):
+                held += line[:-1].rstrip() + " "
+                continue
+            pieces.append(held + line.strip() if held else line)
+            held = ""
         else:
             pieces += re.findall(r"`([^`]+)`", line)
     return pieces
