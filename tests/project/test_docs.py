@@ -12,7 +12,8 @@ from scr_ft.commands.main import build_parser
 ROOT = Path(__file__).resolve().parents[2]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 GLOBAL_FLAGS = {"--help", "--version", "--verbose"}
-COMMAND = re.compile(r"(?:^|[\s(\"'])(?:\.venv/bin/)?scr-ft\s+(?:--verbose\s+)?([a-z][a-z0-9-]*)")
+# scr-ft as the docs run it: on the PATH, from .venv, or from the lerobot env (.venv-lerobot)
+COMMAND = re.compile(r"(?:^|[\s(\"'])(?:\.venv(?:-lerobot)?/bin/)?scr-ft\s+(?:--verbose\s+)?([a-z][a-z0-9-]*)")
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9_-]*")
 SEPARATOR = re.compile(r"&&|;|(?<!\\)\||\s#\s|^#\s")
 
@@ -24,14 +25,19 @@ def _commands() -> dict[str, set[str]]:
 
 
 def _code(text: str) -> list[str]:
-    """Shell-like pieces of a page: every line of a fenced block, every inline code span."""
-    pieces, fenced = [], False
+    """Shell-like pieces of a page: every command of a fenced block (lines ending in a backslash
+    joined to the next, as the shell reads them), every inline code span."""
+    pieces, fenced, held = [], False, ""
     for line in text.splitlines():
         if line.startswith("```"):
-            fenced = not fenced
+            fenced, held = not fenced, ""
             continue
         if fenced:
-            pieces.append(line)
+            if line.endswith("\\"):
+                held += line[:-1].rstrip() + " "
+                continue
+            pieces.append(held + line.strip() if held else line)
+            held = ""
         else:
             pieces += re.findall(r"`([^`]+)`", line)
     return pieces
@@ -146,12 +152,15 @@ RUN_ELSEWHERE: dict[str, tuple[str, str]] = {
     "scr-ft build-dataset ... --retry-failed": ("tests/pipeline/test_reliability.py", "retry_failed"),
     "scr-ft compare RESULTS... [--baseline LABEL] [--out DIR]": ("tests/probe/test_compare.py", "baseline"),
     "scr-ft reproduce --mini OUT --resume": ("tests/probe/test_reproduce_mini.py", "resume=True"),
-    "scr-ft probe ... --resume": ("tests/probe/test_probe_resume.py", "test_probe_command_resumes_with_the_flag"),
     "scr-ft probe TINY --suite metaworld --quick --encoder scr,state --cpu-threads 1":
         ("tests/probe/test_metaworld.py", '"--cpu-threads", "1"'),
     "scr-ft probe exports/scr-ft-v1 --suite metaworld --encoder scr,sd-vae,random --cameras top_cap2,corner":
         ("tests/probe/test_metaworld.py", "cameras"),
     "scr-ft train ... --probe-every N": ("tests/probe/test_train_hook.py", "probe_every"),
+    # several MODELs / --unet checkpoints: the labels through encoder_specs, the units at toy size with state,pixels
+    "scr-ft probe BASE --unet runs/x/checkpoint-500/unet_ema runs/x/checkpoint-1000/unet_ema --encoder "
+    "scr,random,pixels,state --protocol small --out probes/ckpts --executor local --workers 2":
+        ("tests/probe/test_probe_units.py", "test_several_models_and_checkpoints_are_one_encoder_each"),
 }
 
 
