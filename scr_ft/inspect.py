@@ -62,7 +62,9 @@ def inspect_manifest(root: str | Path, out_dir: str | Path | None = None, sample
     if failed.num_rows > 5:
         lines.append(f"  ... {failed.num_rows - 5} more failed clips in {Path(root) / 'errors'}")
 
-    problems = (manifest.verify() + license_count_problems(manifest)) if verify else []
+    problems = manifest.verify() if verify else []
+    if verify and not problems:  # the licence counts read the shards: only once their sha256 match
+        problems = license_count_problems(manifest)
     if problems:  # do not read shards that fail their checksum
         return InspectReport("\n".join(lines + [f"PROBLEM: {p}" for p in problems]), None, None, problems)
     meta = manifest.table(["source", "caption", "image_sha256"])
