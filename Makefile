@@ -8,9 +8,8 @@ VENV := .venv
 SETUP_DONE := $(VENV)/.scr-ft-setup-done
 PYTEST_ARGS ?= -q
 # pytest-xdist: most tests keep one core busy, so two workers fill a 2-core machine; --dist loadfile
-# keeps a file's tests (and its module fixtures) on one worker, in their order; --no-loadscope-reorder
-# keeps tests/conftest.py's file order (the files with the most slow tests first), not xdist's
-PYTEST_WORKERS ?= -n 2 --dist loadfile --no-loadscope-reorder
+# keeps a file's tests (and its module fixtures) on one worker, in their order
+PYTEST_WORKERS ?= -n 2 --dist loadfile
 
 .PHONY: demo test setup
 demo: $(SETUP_DONE)

@@ -27,20 +27,6 @@ def pytest_configure(config):
             sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
-def pytest_collection_modifyitems(config, items):
-    """The files with the most `slow` tests run first, each file's tests kept in their order.
-
-    `make test` hands a worker a file at a time (`--dist loadfile`). A long file that starts last runs
-    alone while the other worker idles: xdist's own order (most tests first, which `make test` turns
-    off with --no-loadscope-reorder) starts the files of one or two slow tests (the probes, the export
-    kills, DDP) last. Started first, the short files fill in around them."""
-    slow: dict[str, int] = {}
-    for item in items:
-        path = item.nodeid.split("::", 1)[0]
-        slow[path] = slow.get(path, 0) + (item.get_closest_marker("slow") is not None)
-    items.sort(key=lambda item: -slow[item.nodeid.split("::", 1)[0]])  # stable: collection order otherwise
-
-
 def built_once(tmp_path_factory, name: str, build) -> Path:
     """The folder `build(folder)` writes, made once per test run and then read by every test that asks.
 

@@ -11,9 +11,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="needs GNU make")
-# two pytest-xdist workers, a file per worker at a time, in tests/conftest.py's file order (it also splits
-# the cores between them)
-TEST_COMMAND = ".venv/bin/python -m pytest -n 2 --dist loadfile --no-loadscope-reorder -q"
+# two pytest-xdist workers, a file per worker at a time (tests/conftest.py splits the cores between them)
+TEST_COMMAND = ".venv/bin/python -m pytest -n 2 --dist loadfile -q"
 
 
 def _dry_run(folder: Path, target: str) -> list[str]:
