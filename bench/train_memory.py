@@ -83,7 +83,7 @@ def main() -> None:
 
 def run(args) -> None:
     latent = args.resolution // 8
-    print(f"load before: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
+    print(f"load before: {subprocess.run(['uptime'], capture_output=True, text=True, check=False).stdout.strip()}")
     t0 = time.perf_counter()
     unet = build_unet(args.tiny)
     params = sum(p.numel() for p in unet.parameters())
@@ -120,13 +120,13 @@ def run(args) -> None:
         cells = [str(memory_model(figures[p], c, params).largest_micro(gb * 10**9)) for p in figures
                  for c in (False, True)]
         print(f"| {gb} GB | " + " | ".join(cells) + " |")
-    for p in figures:
+    for p, figure in figures.items():
         for c in (False, True):
-            m = memory_model(figures[p], c, params)
+            m = memory_model(figure, c, params)
             print(f"{p} {'ckpt ' if c else 'plain'}: estimate {m.static_bytes / GIB:.2f} GiB static + "
                   f"{m.fixed_bytes / GIB:.2f} GiB fixed + {m.activations_per_image / 2**20:.1f} MiB x micro")
     print(f"peak RSS {rss_gb():.1f} GB, {time.perf_counter() - t0:.0f} s; "
-          f"load after: {subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
+          f"load after: {subprocess.run(['uptime'], capture_output=True, text=True, check=False).stdout.strip()}")
 
 
 if __name__ == "__main__":

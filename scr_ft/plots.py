@@ -48,7 +48,7 @@ def draw_loss_png(metrics: list[dict[str, Any]], out: str | Path, title: str = "
     if floors:
         _, fy = xy(s0, floors[-1])
         for x0 in range(ml, w - mr, 12):  # dashed
-            cv2.line(img, (x0, int(round(fy))), (min(x0 + 6, w - mr), int(round(fy))), (120, 120, 120), 1)
+            cv2.line(img, (x0, round(fy)), (min(x0 + 6, w - mr), round(fy)), (120, 120, 120), 1)
         legend.append((f"content-free floor {floors[-1]:.4g}", (120, 120, 120)))
     for key, colour, name in (("loss", (180, 90, 20), "train"), ("heldout_loss", (20, 110, 230), "held-out")):
         if not series[key]:

@@ -391,8 +391,8 @@ def _markdown(doc: dict[str, Any]) -> str:
         lines.append(f"| {k} | {100 * v['mean']:+.1f} | {100 * v['se']:.1f} | {z} | {'yes' if v['paired'] else 'no'} |")
     ft = doc["paired"]["fine-tuned-base"]
     lines += ["", f"pre-registered rule (|fine-tuned - base| > {DECISION_Z:g} paired s.e.): **{doc['verdict']}**",
-              f"smallest effect this run detects ({DECISION_Z:g} x paired s.e.): {100 * DECISION_Z * ft['se']:.1f} points "
-              "(the paper's SCR-FT - SCR on Franka-Kitchen: +4.9)", _gate_text(doc["gate"])]
+              (f"smallest effect this run detects ({DECISION_Z:g} x paired s.e.): {100 * DECISION_Z * ft['se']:.1f} points "
+               "(the paper's SCR-FT - SCR on Franka-Kitchen: +4.9)"), _gate_text(doc["gate"])]
     lines.append("fine-tuned - base after each seed chunk: " + ", ".join(
         f"{q['seeds']} seeds {100 * q['mean']:+.1f} ± {100 * q['se']:.1f}" for q in doc["sequence"]))
     if doc["resumed"]:

@@ -244,8 +244,8 @@ def plan_batch(cfg: TrainConfig, world_size: int, on_gpu: bool, fits: int | None
     else:
         if on_gpu and fits is not None and fits < 1:
             raise ConfigError("train config", [
-                "micro_batch_size: the memory model fits no image on this GPU beside the weights, gradients "
-                "and AdamW state (docs/training.md, 'Memory'); free the card or set micro_batch_size to try anyway"])
+                ("micro_batch_size: the memory model fits no image on this GPU beside the weights, gradients "
+                 "and AdamW state (docs/training.md, 'Memory'); free the card or set micro_batch_size to try anyway")])
         cap, reason = (per_rank if fits is None else fits, "model") if on_gpu else (CPU_MICRO_CAP, "cpu cap")
         micro = max(d for d in range(1, min(cap, per_rank) + 1) if per_rank % d == 0)
     return BatchPlan(world_size=world_size, micro_batch=micro, grad_accum=per_rank // micro, reason=reason)

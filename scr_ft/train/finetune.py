@@ -32,8 +32,8 @@ from .distributed import check_process_group, resolve_precision
 from .ema import EMA
 from .errors import TrainingDiverged, TrainingOutOfMemory
 from .heldout import HeldOutLoss, split_validation
-from .memory import GIB, sd15_memory_model
 from .hooks import CheckpointHook
+from .memory import GIB, sd15_memory_model
 from .metrics import MetricsLog, plot_loss
 from .objective import denoising_loss, lr_lambda, step_generator
 from .rows import (

@@ -55,7 +55,7 @@ def test_paired_se_is_the_sd_of_the_per_seed_differences(tmp_path):
 
 def test_compare_command_writes_table_and_chart(tmp_path, capsys):
     a = _results(tmp_path / "a", {"base": {0: (0.2, 0.2), 1: (0.5, 0.5)}})
-    b = _results(tmp_path / "b", {"base": {0: (0.4, 0.2), 1: (0.5, 0.7)}})
+    _results(tmp_path / "b", {"base": {0: (0.4, 0.2), 1: (0.5, 0.7)}})  # given as its folder
     assert cli(["compare", str(a), str(tmp_path / "b"), "--out", str(tmp_path / "c")]) == 0
     out = capsys.readouterr().out
     assert "| a/base |" in out and "| b/base |" in out and "+10.0" in out
