@@ -27,6 +27,18 @@ def pytest_configure(config):
             sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
+def one_torch_thread():
+    """A fixture body for folders whose tests run the tiny model (tests/probe, tests/policy opt in with
+    `pytest.fixture(autouse=True)(one_torch_thread)`): its small ops run ~15x faster on one thread
+    when the cores are shared."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def built_once(tmp_path_factory, name: str, build) -> Path:
     """The folder `build(folder)` writes, made once per test run and then read by every test that asks.
 

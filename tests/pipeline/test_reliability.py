@@ -362,7 +362,8 @@ def _mcap_build(tmp: Path, sources: list[dict]):
 
 def test_an_mcap_shorter_than_half_a_window_gets_an_errors_row(tmp_path):
     pytest.importorskip("mcap", reason="MCAP recordings need the mcap extra")
-    from tests.sources import test_mcap_source as mcap_tests  # its recording writer (a moved file fails here, not skips)
+    # its recording writer, imported (not importorskip-ed): a moved file fails here instead of skipping
+    from tests.sources import test_mcap_source as mcap_tests
     mcap_tests.write_ros2(tmp_path / "short.mcap", 3)  # 0.2 s of a 10 Hz camera
     mcap_tests.write_ros2(tmp_path / "long.mcap", 40)
     common = {"kind": "mcap", "image_topic": mcap_tests.TOPIC, "clips": "windows", "window_s": 2.0, "text": "wipe"}
@@ -375,9 +376,11 @@ def test_an_mcap_shorter_than_half_a_window_gets_an_errors_row(tmp_path):
 
 def test_ros2_compressed_image_with_an_empty_schema_definition_is_decoded(tmp_path):
     pytest.importorskip("mcap", reason="MCAP recordings need the mcap extra")
-    from tests.sources import test_mcap_source as mcap_tests  # its recording writer (a moved file fails here, not skips)
     from mcap.reader import make_reader
     from mcap.writer import Writer
+
+    # its recording writer, imported (not importorskip-ed): a moved file fails here instead of skipping
+    from tests.sources import test_mcap_source as mcap_tests
 
     (tmp_path / "full").mkdir()
     (tmp_path / "bare").mkdir()

@@ -5,16 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.conftest import one_torch_thread as _one_torch_thread
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """The tiny model's small ops run faster on one thread when the cores are shared."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+one_torch_thread = pytest.fixture(autouse=True)(_one_torch_thread)
 
 
 @pytest.fixture(scope="session")

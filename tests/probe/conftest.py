@@ -6,6 +6,7 @@ import pytest
 
 from scr_ft.probe.envs.kitchen import sim_available
 from tests.conftest import built_once
+from tests.conftest import one_torch_thread as _one_torch_thread
 
 _missing = sim_available()
 if _missing is not None:
@@ -13,15 +14,7 @@ if _missing is not None:
                 allow_module_level=True)
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """The tiny model's small ops run ~15x faster on one thread when the cores are shared."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+one_torch_thread = pytest.fixture(autouse=True)(_one_torch_thread)
 
 
 @pytest.fixture(scope="session")
