@@ -359,13 +359,20 @@ def info(path: str) -> dict | None:
     RemoteReadError, never a missing file. Inside `pinning`, the first version seen of each file
     is kept: a later answer with another version raises RemoteChanged (the plan was made from the
     first)."""
-    fs, p = filesystem(path)
     memo = _REMEMBERED
     if memo is not None and path in memo:
         found = memo[path]
-        if found is not None:
-            _pin(path, found)
-        return found
+    else:
+        found = _ask_info(path)
+        if memo is not None:
+            memo[path] = found
+    if found is not None:  # a remembered answer is pinned and recorded like a fresh one
+        _pin(path, found)
+    return found
+
+
+def _ask_info(path: str) -> dict | None:
+    fs, p = filesystem(path)
 
     def ask() -> dict:
         try:
@@ -376,14 +383,9 @@ def info(path: str) -> dict | None:
             raise RemoteReadError(f"{type(e).__name__}: {e}") from e
 
     try:
-        found = _retry(ask, path, ": info")
+        return _retry(ask, path, ": info")
     except FileNotFoundError:
-        found = None
-    if memo is not None:
-        memo[path] = found
-    if found is not None:
-        _pin(path, found)
-    return found
+        return None
 
 
 _SEEN: list[dict[str, tuple]] = []  # url -> version of each remote file looked up, inside `recording`
