@@ -201,6 +201,20 @@ def filesystem(url: str):
     return fs, (url if protocol in ("http", "https") else fs._strip_protocol(url))
 
 
+def connect(url: str) -> None:
+    """Make `url`'s client and its session now (s3: the import and the service model, ~0.7 s of
+    CPU), so that a worker started while the build plans has it ready for its first clip. Only a
+    head start: a failure here is met again, and reported, by the first read."""
+    if not is_remote(url):
+        return
+    with contextlib.suppress(Exception):
+        client, _ = filesystem(url)
+        if getattr(client, "async_impl", False) and hasattr(client, "set_session"):
+            from fsspec.asyn import sync
+
+            sync(client.loop, client.set_session)
+
+
 def forget_filesystems() -> None:
     """Drop the filesystem instances made so far, so the next call sees a changed environment
     (another AWS_ENDPOINT_URL or credentials)."""
@@ -304,6 +318,7 @@ def _tries(call: Callable[[], Any], url: str, where: str, tries: int):
 
 _REMEMBERED: dict[str, dict | None] | None = None  # info per remote path, inside `remembering()`
 _FAILED: dict[str, str] | None = None  # url -> why the store failed it, inside `remembering()`
+_LISTED: set[str] | None = None  # remote folders whose listing answers for every name under them
 
 
 @contextlib.contextmanager
@@ -315,15 +330,15 @@ def remembering() -> Iterator[None]:
     the outer one. A file the store failed to serve (after its retries, or past a clip's deadline)
     is not asked for again inside: the shard's other clips of a stalled video fail at once as
     remote_read (which --resume retries) instead of each waiting out its own deadline."""
-    global _REMEMBERED, _FAILED
+    global _REMEMBERED, _FAILED, _LISTED
     if _REMEMBERED is not None:
         yield
         return
-    _REMEMBERED, _FAILED = {}, {}
+    _REMEMBERED, _FAILED, _LISTED = {}, {}, set()
     try:
         yield
     finally:
-        _REMEMBERED, _FAILED = None, None
+        _REMEMBERED, _FAILED, _LISTED = None, None, None
 
 
 _PINS: list[dict[str, tuple]] = []  # url -> the version first seen, while `pinning` is on (a build)
@@ -362,6 +377,8 @@ def info(path: str) -> dict | None:
     memo = _REMEMBERED
     if memo is not None and path in memo:
         found = memo[path]
+    elif _LISTED and posixpath.dirname(path) in _LISTED:  # listed with its folder, and not there
+        found = None
     else:
         found = _ask_info(path)
         if memo is not None:
@@ -424,6 +441,8 @@ def is_file(path: str) -> bool:
 def is_dir(path: str) -> bool:
     if not is_remote(path):
         return os.path.isdir(local_path(path))
+    if _LISTED and posixpath.dirname(path) in _LISTED:
+        return (_REMEMBERED.get(path) or {}).get("type") == "directory"
     fs, p = filesystem(path)
     try:
         return bool(_retry(lambda: fs.isdir(p, **_left(fs)), path, ": is it a folder"))
@@ -449,9 +468,22 @@ def _entries(path: str) -> list[tuple[str, bool]]:
         name = entry["name"].rstrip("/").rsplit("/", 1)[-1]
         if name and entry["name"].rstrip("/") != p.rstrip("/"):
             out[name] = entry.get("type") == "directory"
-            if memo is not None and not out[name] and "size" in entry:
+            if memo is not None and (out[name] or "size" in entry):
                 memo.setdefault(join(path, name), entry)  # a listed file: its info came with the listing
     return sorted(out.items())
+
+
+def listed(folder: str) -> None:
+    """Inside `remembering`, list the remote `folder` once, so that its listing answers every later
+    lookup of a name directly under it, there or not (`info`, `is_file`, `is_dir`): one LIST for
+    a folder of candidates instead of a HEAD each (and, on s3, a second LIST for each one missing).
+    Local folders, http(s) (whose index pages need not list everything) and calls outside
+    `remembering` do nothing."""
+    if _LISTED is None or not is_remote(folder) or folder.split("://", 1)[0] in ("http", "https") \
+            or folder.rstrip("/") in _LISTED:
+        return
+    _entries(folder)
+    _LISTED.add(folder.rstrip("/"))
 
 
 def listdir(path: str) -> list[str]:
@@ -461,13 +493,24 @@ def listdir(path: str) -> list[str]:
 
 
 def walk(root: str) -> Iterator[tuple[str, list[str], list[str]]]:
-    """os.walk for a remote folder: top-down, sorted; the caller may prune `dirnames` in place."""
-    entries = _entries(root)
+    """os.walk for a remote folder: top-down, sorted; the caller may prune `dirnames` in place.
+    The folders the caller keeps of one listing are then listed together (at most
+    SCR_FT_REMOTE_FETCHES at a time): one round trip per level of siblings, not one per folder."""
+    with ThreadPoolExecutor(remote_fetches(), thread_name_prefix="scr-ft-list") as pool:
+        yield from _walk(root, _entries(root), pool)
+
+
+def _walk(path: str, entries: list[tuple[str, bool]], pool: ThreadPoolExecutor):
     dirnames = [n for n, d in entries if d]
     filenames = [n for n, d in entries if not d]
-    yield root, dirnames, filenames
-    for name in dirnames:
-        yield from walk(join(root, name))
+    yield path, dirnames, filenames
+    listings = [pool.submit(_entries, join(path, name)) for name in dirnames]  # as pruned by the caller
+    try:
+        for name, listing in zip(dirnames, listings):
+            yield from _walk(join(path, name), listing.result(), pool)
+    finally:
+        for listing in listings:
+            listing.cancel()
 
 
 def read_bytes(path: str, check: Callable[[bytes], None] | None = None) -> bytes:
@@ -506,15 +549,29 @@ def read_bytes(path: str, check: Callable[[bytes], None] | None = None) -> bytes
 
 def read_many(paths: list[str], workers: int | None = None,
               check: Callable[[str, bytes], None] | None = None) -> Iterator[bytes]:
-    """`read_bytes` of every path, yielded in order. Remote paths are fetched concurrently, at most
-    `workers` (SCR_FT_REMOTE_FETCHES, default 8) at a time, so a clip of many small files costs
-    about one round trip per `workers` files, not one each. A path's error (FileNotFoundError,
-    RemoteReadError...) is raised when the iteration reaches it, as reading one by one would;
-    leaving early cancels the fetches not yet started. `check(path, head)`: see read_bytes."""
+    """`read_bytes` of every path, yielded in order (fetched as `read_each` does). A path's error
+    (FileNotFoundError, RemoteReadError...) is raised when the iteration reaches it, as reading one
+    by one would; leaving early cancels the fetches not yet started."""
+    with contextlib.closing(read_each(paths, workers, check)) as each:
+        for got in each:
+            if isinstance(got, Exception):
+                raise got
+            yield got
+
+
+def read_each(paths: list[str], workers: int | None = None,
+              check: Callable[[str, bytes], None] | None = None) -> Iterator[bytes | Exception]:
+    """`read_bytes` of every path in order, each its bytes or the exception reading it raised (so
+    one missing file does not end the others). Remote paths are fetched concurrently, at most
+    `workers` (SCR_FT_REMOTE_FETCHES, default 8) at a time, so many small files cost about one
+    round trip per `workers` files, not one each. `check(path, head)`: see read_bytes."""
     workers = int(workers or remote_fetches())
 
-    def one(p: str) -> bytes:
-        return read_bytes(p, None if check is None else lambda head: check(p, head))
+    def one(p: str) -> bytes | Exception:
+        try:
+            return read_bytes(p, None if check is None else lambda head: check(p, head))
+        except Exception as e:  # noqa: BLE001 - handed to the caller in the path's place
+            return e
 
     if len(paths) < 2 or workers < 2 or not any(is_remote(p) for p in paths):
         yield from (one(p) for p in paths)
@@ -542,6 +599,7 @@ class RangeFile(io.RawIOBase):
         self.retries = max(1, int(retries or remote_retries()))
         self.fs, self._path = filesystem(url)
         self.requests = 0  # ranged GETs made (for tests and benches)
+        self._last: tuple[int, bytes] = (0, b"")  # (offset, bytes) of the last ranged GET
         # every range of one open must come from one version: http servers and S3 refuse (412) a
         # range of another (If-Match); other stores are asked again when the file is closed
         protocol = url.split("://", 1)[0]
@@ -566,15 +624,28 @@ class RangeFile(io.RawIOBase):
         want = min(len(buffer), self.size - self.pos)
         if want <= 0:
             return 0
-        data = self._range(self.pos, self.pos + want)
-        buffer[:want] = data
-        self.pos += want
-        return want
+        if not self._holds(self.pos):
+            self._last = (self.pos, self._range(self.pos, self.pos + want))
+        start, data = self._last
+        got = data[self.pos - start : self.pos - start + want]  # short when the block ends first
+        buffer[: len(got)] = got
+        self.pos += len(got)
+        return len(got)
 
     def readall(self) -> bytes:  # one request for the rest of the file, not one per 8 KiB
-        data = self._range(self.pos, self.size) if self.pos < self.size else b""
+        if self.pos >= self.size:
+            return b""
+        start, data = self._last
+        data = data[self.pos - start :] if self._holds(self.pos) and start + len(data) == self.size \
+            else self._range(self.pos, self.size)
         self.pos += len(data)
         return data
+
+    def _holds(self, pos: int) -> bool:
+        """The last block fetched covers `pos`: a demuxer seeking back into bytes it was just sent
+        (an MP4's moov at the end, then its mdat) is served from them, not by another request."""
+        start, data = self._last
+        return start <= pos < start + len(data)
 
     def _range(self, start: int, end: int) -> bytes:
         def get() -> bytes:

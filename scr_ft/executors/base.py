@@ -7,6 +7,7 @@ tasks failed. So the pipeline imports executors, never the other way round.
 
 from __future__ import annotations
 
+import contextlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sized
 from dataclasses import dataclass
@@ -91,6 +92,12 @@ class Executor(ABC):
 
     def timeout_for(self, work: ShardWork) -> float:
         return self.clip_timeout_s or work.clip_timeout_s
+
+    def starting(self, work: ShardWork) -> contextlib.AbstractContextManager:
+        """Inside, `run(work, ...)` may find its workers started: a caller enters it before it
+        plans, so workers import and `prepare` meanwhile. Executors without workers of their own
+        to start ignore it."""
+        return contextlib.nullcontext()
 
     def run(
         self,

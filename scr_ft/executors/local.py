@@ -9,11 +9,13 @@ loses nothing. `workers=0` runs inline in this process (no timeout; for debuggin
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import pickle
 import time
 import traceback
+from collections.abc import Iterator
 from multiprocessing.connection import Connection, wait
 
 from ..lock import die_with_parent
@@ -41,10 +43,33 @@ def _worker(work: ShardWork, tasks: mp.Queue, events: Connection, wid: int, pare
 class LocalExecutor(Executor):
     name = "local"
 
+    _started: _Pool | None = None
+
+    @contextlib.contextmanager
+    def starting(self, work: ShardWork) -> Iterator[None]:
+        """Workers start (import, parse the recipe, connect to the store) while the caller plans."""
+        if self.workers == 0 or self._started is not None:
+            yield
+            return
+        self._started = _Pool(self, work)
+        try:
+            self._started.start(self.workers)
+            yield
+        finally:
+            pool, self._started = self._started, None
+            pool.close()
+
     def _run(self, work: ShardWork, tasks: list[Task], on_clip_done, on_shard_done) -> list[ShardFailure]:
         if self.workers == 0:
             return self._run_inline(work, tasks, on_clip_done, on_shard_done)
-        return _Pool(self, work, on_clip_done, on_shard_done).run(tasks)
+        if self._started is not None and self._started.work is work:
+            return self._started.run(tasks, on_clip_done, on_shard_done)
+        pool = _Pool(self, work)
+        try:
+            pool.start(min(self.workers, len(tasks)))
+            return pool.run(tasks, on_clip_done, on_shard_done)
+        finally:
+            pool.close()
 
     def _run_inline(self, work, tasks, on_clip_done, on_shard_done) -> list[ShardFailure]:
         failures = []
@@ -62,12 +87,12 @@ class LocalExecutor(Executor):
 class _Pool:
     """Book-keeping of the parent: which worker holds which shard, and when it last spoke."""
 
-    def __init__(self, ex: LocalExecutor, work: ShardWork, on_clip_done, on_shard_done):
+    def __init__(self, ex: LocalExecutor, work: ShardWork):
         self.ctx = mp.get_context("spawn")  # no fork: decoders' threads and locks do not survive it
         self.timeout = ex.timeout_for(work)
         self.work = work
         self.n = ex.workers
-        self.on_clip_done, self.on_shard_done = on_clip_done, on_shard_done
+        self.on_clip_done = self.on_shard_done = lambda _: None
         self.events: dict[int, Connection] = {}  # wid -> the parent's end of that worker's pipe
         self.procs: dict[int, tuple[mp.Process, mp.Queue]] = {}
         self.busy: dict[int, tuple[Task, int, float]] = {}  # wid -> (task, clip pos, last heard)
@@ -108,33 +133,40 @@ class _Pool:
             self.on_clip_done(done_upto - seen)
             self.progress[index] = done_upto
 
-    def run(self, tasks: list[Task]) -> list[ShardFailure]:
+    def start(self, count: int) -> None:
+        for _ in range(count):
+            self._spawn()
+
+    def run(self, tasks: list[Task], on_clip_done, on_shard_done) -> list[ShardFailure]:
+        self.on_clip_done, self.on_shard_done = on_clip_done, on_shard_done
         self.pending = pending = list(tasks)
         self.retries = retries = {}
         self.failures = failures = []
-        for _ in range(min(self.n, len(tasks))):
-            self._spawn()
-        try:
-            while pending or self.busy:
-                for wid in [w for w in self.procs if w not in self.busy and w in self.ready]:
-                    if not pending:
-                        break
-                    task = pending.pop(0)
-                    self.procs[wid][1].put(task)
-                    self.busy[wid] = (task, 0, time.monotonic())
-                for conn in wait(list(self.events.values()), timeout=_POLL_S):
-                    wid = next(w for w, c in self.events.items() if c is conn)
-                    self._drain(wid)
-                self._watch(pending, retries, failures)
-        finally:
-            for proc, q in self.procs.values():
-                if proc.is_alive():
-                    q.put(None)
-            for proc, _ in self.procs.values():
-                proc.join(5)
-                if proc.is_alive():
-                    proc.kill()
+        while pending or self.busy:
+            for wid in [w for w in self.procs if w not in self.busy and w in self.ready]:
+                if not pending:
+                    break
+                task = pending.pop(0)
+                self.procs[wid][1].put(task)
+                self.busy[wid] = (task, 0, time.monotonic())
+            for conn in wait(list(self.events.values()), timeout=_POLL_S):
+                wid = next(w for w, c in self.events.items() if c is conn)
+                self._drain(wid)
+            self._watch(pending, retries, failures)
         return failures
+
+    def close(self) -> None:
+        for wid in self.procs:
+            self._drain(wid)  # a worker that finished starting says so: it is stopped, not killed
+        for wid, (proc, q) in self.procs.items():
+            if proc.is_alive() and wid in self.ready:
+                q.put(None)
+        for wid, (proc, _) in self.procs.items():
+            if wid in self.ready:
+                proc.join(5)
+            if proc.is_alive():  # still starting (it holds no shard) or stuck
+                proc.kill()
+                proc.join(5)
 
     def _drain(self, wid: int) -> None:
         """Handle every message waiting in worker `wid`'s pipe (none once it is closed or broken)."""

@@ -237,7 +237,32 @@ def _build_locked(recipe, out, executor: Executor, resume, overwrite, retry_fail
     _prepare_folder(out, overwrite and not sliced, resume or retry_failed or sliced)
 
     log(f"planning clips of {len(recipe.sources)} source(s) ...")
-    plan = plan_clips(recipe)
+    work = ShardWork(recipe, out.location)
+    with executor.starting(work):  # workers start up (and connect to the store) while the plan is made
+        plan = plan_clips(recipe)
+        pending = _pending_shards(recipe, out, executor, plan, retry_failed, log)
+        # the work carries the recipe's clip_timeout_s: the executor's default limit
+        bar = tqdm(total=sum(len(t.clips) for t in pending), unit="clip", disable=not progress, desc=recipe.name)
+        failures = executor.run(work, pending, on_clip_done=bar.update)
+        bar.close()
+    if failures:
+        details = "\n".join(f"  shard {f.index}: {f.error.strip().splitlines()[-1]}" for f in failures)
+        raise BuildError(f"{len(failures)} shard(s) failed after retries; rerun with --resume to retry them:\n{details}")
+    if sliced:
+        log(f"job {executor.job_index} of {executor.num_jobs}: done; when every job is done: scr-ft merge-manifests "
+            f"{out.location}")
+        return None
+    try:
+        summary = finalize(out, post_pass=_post_pass(recipe, log))
+    except ManifestError as e:
+        raise BuildError(str(e)) from e
+    check_usable(summary, out.location)
+    return summary
+
+
+def _pending_shards(recipe, out, executor: Executor, plan: list[tuple[int, Clip]], retry_failed, log) -> list[ShardTask]:
+    """Write (or check) build.json for `plan`; the shards of this job still to build."""
+    sliced = executor.sliced
     per = recipe.clips_per_shard
     num_shards = (len(plan) + per - 1) // per
     build_info = {
@@ -265,22 +290,7 @@ def _build_locked(recipe, out, executor: Executor, resume, overwrite, retry_fail
         f"{len(pending)} to build ({executor.describe()})")
     if pending:
         out.delete(schema.SUMMARY_FILE)  # no longer describes the folder
-    bar = tqdm(total=sum(len(t.clips) for t in pending), unit="clip", disable=not progress, desc=recipe.name)
-    # the work carries the recipe's clip_timeout_s: the executor's default limit
-    failures = executor.run(ShardWork(recipe, out.location), pending, on_clip_done=bar.update)
-    bar.close()
-    if failures:
-        details = "\n".join(f"  shard {f.index}: {f.error.strip().splitlines()[-1]}" for f in failures)
-        raise BuildError(f"{len(failures)} shard(s) failed after retries; rerun with --resume to retry them:\n{details}")
-    if sliced:
-        log(f"{scope}done; when every job is done: scr-ft merge-manifests {out.location}")
-        return None
-    try:
-        summary = finalize(out, post_pass=_post_pass(recipe, log))
-    except ManifestError as e:
-        raise BuildError(str(e)) from e
-    check_usable(summary, out.location)
-    return summary
+    return pending
 
 
 def check_usable(summary: dict[str, Any], location: str) -> None:

@@ -212,6 +212,8 @@ class ShardWork:
     def prepare(self) -> None:
         if self._recipe is None:
             self._recipe = parse_recipe(self.recipe_data, "<worker>", base_dir=None, check_paths=False)
+            for cfg in self._recipe.sources:
+                fs.connect(cfg.media)
 
     def __call__(self, task: ShardTask, on_clip: Callable[[int], None] | None = None) -> dict[str, Any]:
         self.prepare()

@@ -27,6 +27,14 @@ _CAMERA = re.compile(r"^images?_?\d+$")  # images0..images4 (raw release), image
 class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license="CC-BY-4.0"):
 
     def list_clips(self) -> Iterator[Clip]:
+        clips = list(self._walk())
+        # every trajectory's caption, fetched together (remote: concurrently)
+        captioned = [c for c in clips if c.reject is None]
+        for clip, data in zip(captioned, fs.read_each([c.meta.pop("lang") for c in captioned])):
+            self._caption(clip, data)
+        return iter(clips)
+
+    def _walk(self) -> Iterator[Clip]:
         root, camera = self.cfg.media, self.cfg.camera
         found, other_cameras = 0, set()
         for dirpath, dirnames, filenames in walk_inside(root):
@@ -56,24 +64,28 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
                               "set the source's camera:")
 
     def _clip(self, traj_dir: str, rel: str) -> Clip:
+        """The trajectory's clip, its caption still to read from `meta["lang"]` (or rejected)."""
         clip = Clip(self.kind, rel, f"{rel}/{self.cfg.camera}", "", {})
         try:  # lang.txt may be a symlink: its target must stay in the root like the images'
-            lang = clip_path(self.cfg.media, f"{rel}/lang.txt", rel)
+            clip.meta["lang"] = clip_path(self.cfg.media, f"{rel}/lang.txt", rel)
         except ClipError as e:
             clip.reject = ("failed", e.reason, e.detail)
-            return clip
-        try:  # its first line, as text mode reads it (any newline convention); one GET, no lookup first
-            data = fs.read_bytes(lang)
-        except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
-            data = b""
-        except fs.RemoteReadError as e:  # the store failed, not the data: a later --resume reads it again
-            clip.reject = ("failed", "remote_read", str(e))
-            return clip
-        text = io.StringIO(data.decode("utf-8", errors="replace"), newline=None).readline().strip()
-        clip.text = text
-        if not text:
-            clip.reject = ("skipped", "no_language", f"{rel}: no lang.txt or an empty first line")
         return clip
+
+    @staticmethod
+    def _caption(clip: Clip, data: bytes | Exception) -> None:
+        """The first line of lang.txt (one GET, no lookup first), as text mode reads it (any newline
+        convention)."""
+        if isinstance(data, (FileNotFoundError, IsADirectoryError, NotADirectoryError)):
+            data = b""
+        elif isinstance(data, fs.RemoteReadError):  # the store failed, not the data: a later --resume reads it again
+            clip.reject = ("failed", "remote_read", str(data))
+            return
+        elif isinstance(data, Exception):
+            raise data
+        clip.text = io.StringIO(data.decode("utf-8", errors="replace"), newline=None).readline().strip()
+        if not clip.text:
+            clip.reject = ("skipped", "no_language", f"{clip.clip_id}: no lang.txt or an empty first line")
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
         folder = clip_path(self.cfg.media, clip.media_path, clip.clip_id)  # the camera folder may be a symlink

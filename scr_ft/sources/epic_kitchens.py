@@ -16,6 +16,7 @@ import codecs
 import csv
 import io
 import os
+import posixpath
 import tarfile
 from collections import Counter
 from collections.abc import Iterator
@@ -221,12 +222,15 @@ class EpicKitchensSource(Source, config=EpicKitchensConfig, dataset="EPIC-KITCHE
         # participant_id and video_id come from the CSV: every place they name must stay in the root
         mp4, tar, folder = (clip_path(root, f"{pid}/{rel}", clip.meta["row"])
                             for rel in (f"videos/{vid}.MP4", f"rgb_frames/{vid}.tar", f"rgb_frames/{vid}"))
+        mode = self.cfg.frames_from
+        if mode in ("auto", "video"):
+            fs.listed(posixpath.dirname(mp4))  # remote: one listing answers for the shard's videos
         video = next((p for p in (mp4, clip_path(root, f"{pid}/videos/{vid}.mp4", clip.meta["row"]))
                       if fs.is_file(p)), None)
-        mode = self.cfg.frames_from
         if mode in ("auto", "video") and video:
             return "video", video
         if mode in ("auto", "rgb_frames"):
+            fs.listed(posixpath.dirname(tar))
             if fs.is_file(tar):
                 return "tar", tar
             if fs.is_dir(folder):

@@ -1,6 +1,9 @@
 """Same pipeline, interchangeable executors: local, Ray, SLURM-array slices; any filesystem."""
 
 import json
+import multiprocessing as mp
+import os
+import time
 
 import pytest
 
@@ -150,6 +153,54 @@ def test_local_executor_runs_any_shard_work():
     assert make_executor("ray", clip_timeout_s=2.0).timeout_for(work) == 2.0
     with pytest.raises(ValueError, match="workers must be >= 0"):
         LocalExecutor(workers=-1)
+
+
+class _MarkingWork:
+    """Work whose workers say, by a file each, that they finished starting (and which process they are)."""
+
+    clip_timeout_s = 30.0
+
+    def __init__(self, folder):
+        self.folder = folder
+
+    def prepare(self):
+        (self.folder / f"ready-{os.getpid()}").write_text("")
+
+    def __call__(self, task, on_clip=None):
+        return {"shard": task.index, "pid": os.getpid()}
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def test_workers_started_while_the_caller_plans_take_the_tasks_then_stop(tmp_path):
+    from scr_ft.executors import LocalExecutor
+    from scr_ft.pipeline.shard import ShardTask as Task  # tasks cross to the workers pickled
+
+    ex, work, shards = LocalExecutor(workers=2), _MarkingWork(tmp_path), []
+    with ex.starting(work):
+        deadline = time.monotonic() + 120
+        while len(list(tmp_path.glob("ready-*"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)  # "planning": both workers start before any task exists
+        ready = {int(p.name.split("-")[1]) for p in tmp_path.glob("ready-*")}
+        assert len(ready) == 2
+        failures = ex.run(work, [Task(i, ["a"]) for i in range(4)], on_shard_done=shards.append)
+    assert failures == [] and sorted(s["shard"] for s in shards) == [0, 1, 2, 3]
+    assert {s["pid"] for s in shards} <= ready  # the started workers did the work; no other was spawned
+    assert len(list(tmp_path.glob("ready-*"))) == 2 and all(_gone(pid) for pid in ready)
+    # a plan that fails (the caller raises inside) leaves no worker behind, started or still starting
+    for p in tmp_path.glob("ready-*"):
+        p.unlink()
+    with pytest.raises(RuntimeError, match="planning failed"), ex.starting(work):
+        time.sleep(0.2)
+        raise RuntimeError("planning failed")
+    assert all(_gone(pid) for pid in {int(p.name.split("-")[1]) for p in tmp_path.glob("ready-*")})
+    assert not [p for p in mp.active_children() if p.name.startswith("Process")]
 
 
 def test_shard_work_crosses_processes_as_plain_data(sample_root, tmp_path):

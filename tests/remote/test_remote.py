@@ -145,6 +145,92 @@ def test_media_read_twice_is_cached_and_the_cache_is_bounded(s3, sample_root, tm
         f".{names[0]}.sha256"]  # the evicted entry's digest went with it
 
 
+@pytest.fixture
+def s3_calls(s3, monkeypatch):
+    """Every S3 API call made from now on, as (operation, key or prefix)."""
+    client, _ = fs.filesystem("s3://lab")
+    calls, original = [], type(client)._call_s3
+
+    async def counted(self, method, *args, **kwargs):
+        calls.append((getattr(method, "__name__", str(method)), kwargs.get("Key") or kwargs.get("Prefix")))
+        return await original(self, method, *args, **kwargs)
+
+    monkeypatch.setattr(type(client), "_call_s3", counted)
+    return calls
+
+
+def test_a_listed_folder_answers_every_lookup_under_it_there_or_not(s3_calls):
+    root = "s3://lab/sample/EPIC-KITCHENS"
+    with fs.remembering():
+        fs.listed(f"{root}/P01/videos")
+        fs.listed(f"{root}/P03/rgb_frames")
+        asked = len(s3_calls)
+        assert fs.is_file(f"{root}/P01/videos/P01_01.MP4") and fs.info(f"{root}/P01/videos/P01_01.MP4")["size"] > 0
+        assert not fs.is_file(f"{root}/P01/videos/P01_99.MP4") and fs.info(f"{root}/P01/videos/P01_99.MP4") is None
+        assert fs.is_dir(f"{root}/P03/rgb_frames/P03_03") and not fs.is_file(f"{root}/P03/rgb_frames/P03_03")
+        assert not fs.is_dir(f"{root}/P03/rgb_frames/P03_99") and not fs.is_file(f"{root}/P03/rgb_frames/P03_03.tar")
+        fs.listed(f"{root}/P01/videos")  # once per span
+        assert s3_calls[asked:] == []
+        assert fs.is_file(f"{root}/P02/rgb_frames/P02_101.tar") and len(s3_calls) > asked  # not listed: asked
+    fs.filesystem(root)[0].invalidate_cache()  # s3fs's own listings cache would answer otherwise
+    asked = len(s3_calls)
+    assert not fs.is_file(f"{root}/P01/videos/P01_99.MP4") and len(s3_calls) > asked  # outside the span: asked
+    fs.listed(f"{root}/P01/videos")  # outside a span it lists nothing
+    assert fs.is_file(f"{root}/P01/videos/P01_01.MP4")
+
+
+def test_a_seek_back_into_the_last_block_is_served_without_a_request(s3, sample_root):
+    import io
+
+    url = "s3://lab/sample/EPIC-KITCHENS/P01/videos/P01_01.MP4"
+    expected = (sample_root / "EPIC-KITCHENS/P01/videos/P01_01.MP4").read_bytes()
+    raw = fs.RangeFile(url, len(expected))
+    with io.BufferedReader(raw, buffer_size=len(expected)) as f:  # one block holds the whole file
+        head = f.read(64)
+        f.seek(len(expected) - 100)
+        tail = f.read()
+        f.seek(48)  # a demuxer's jump from the moov at the end back to the mdat
+        middle = f.read(1000)
+    assert (head, tail, middle) == (expected[:64], expected[-100:], expected[48:1048]) and raw.requests == 1
+    raw = fs.RangeFile(url, len(expected))
+    with io.BufferedReader(raw, buffer_size=4096) as f:  # blocks of 4 KiB: a jump outside the last one asks
+        assert f.read(10) == expected[:10]
+        f.seek(len(expected) - 10)
+        assert f.read() == expected[-10:]
+        f.seek(100)
+        assert f.read(4000) == expected[100:4100]
+        assert f.read(200) == expected[4100:4300]
+    assert raw.requests == 4
+    assert fs.RangeFile(url, len(expected)).readall() == expected
+
+
+def test_a_remote_walk_keeps_the_callers_pruning_and_order(s3, sample_root):
+    from scr_ft.sources.base import walk_inside
+
+    def tree(root: str) -> list[tuple[str, list[str], list[str]]]:
+        out = []
+        for dirpath, dirnames, filenames in walk_inside(root):
+            dirnames[:] = [d for d in dirnames if not d.startswith("images")]  # pruned: never listed
+            out.append((os.path.relpath(dirpath, root), list(dirnames), sorted(filenames)))
+        return out
+
+    local = tree(str(sample_root / "bridge"))
+    assert len(local) > 5 and local == tree("s3://lab/sample/bridge")
+    assert not any(os.path.basename(d).startswith("images") for d, _, _ in local)
+
+
+def test_read_each_hands_every_error_in_its_place(s3, sample_root):
+    base = "s3://lab/sample/bridge/raw"
+    lang = sorted(p.relative_to(sample_root / "bridge/raw").as_posix() for p in (sample_root / "bridge/raw").rglob("lang.txt"))
+    paths = [f"{base}/{lang[0]}", f"{base}/nothing/lang.txt", f"{base}/{lang[1]}"]
+    got = list(fs.read_each(paths))
+    assert got[0] == (sample_root / "bridge/raw" / lang[0]).read_bytes()
+    assert isinstance(got[1], FileNotFoundError)
+    assert got[2] == (sample_root / "bridge/raw" / lang[1]).read_bytes()
+    with pytest.raises(FileNotFoundError):
+        list(fs.read_many(paths))
+
+
 @pytest.mark.slow  # three tiny trainings: ~25 s on an idle 2-core machine
 def test_train_from_s3_gives_the_same_weights_and_resumes(s3, tmp_path, tiny_model, monkeypatch):
     from safetensors.torch import load_file
