@@ -44,7 +44,7 @@ import re
 import socket
 import time
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -492,25 +492,35 @@ def listdir(path: str) -> list[str]:
     return [name for name, _ in _entries(path)]
 
 
-def walk(root: str) -> Iterator[tuple[str, list[str], list[str]]]:
-    """os.walk for a remote folder: top-down, sorted; the caller may prune `dirnames` in place.
-    The folders the caller keeps of one listing are then listed together (at most
-    SCR_FT_REMOTE_FETCHES at a time): one round trip per level of siblings, not one per folder."""
-    with ThreadPoolExecutor(remote_fetches(), thread_name_prefix="scr-ft-list") as pool:
-        yield from _walk(root, _entries(root), pool)
+Keep = Callable[[str, list[str], list[str]], list[str]]  # (folder, dirnames, filenames) -> the dirnames to enter
 
 
-def _walk(path: str, entries: list[tuple[str, bool]], pool: ThreadPoolExecutor):
-    dirnames = [n for n, d in entries if d]
-    filenames = [n for n, d in entries if not d]
-    yield path, dirnames, filenames
-    listings = [pool.submit(_entries, join(path, name)) for name in dirnames]  # as pruned by the caller
+def walk(root: str, keep: Keep | None = None) -> Iterator[tuple[str, list[str], list[str]]]:
+    """os.walk for a remote folder: top-down, sorted. The folders are listed concurrently (at most
+    SCR_FT_REMOTE_FETCHES at a time), each as soon as its parent's listing is in: one round trip per
+    level of the tree, not one per folder. `keep(folder, dirnames, filenames)` names the folders to
+    enter, so that the others are never listed; a caller may still prune `dirnames` in place (what
+    it drops is not yielded, though it may have been listed)."""
+    pool = ThreadPoolExecutor(remote_fetches(), thread_name_prefix="scr-ft-list")
+
+    def crawl(path: str) -> tuple[str, list[str], list[str], dict[str, Future]]:
+        entries = _entries(path)
+        dirnames = [n for n, d in entries if d]
+        filenames = [n for n, d in entries if not d]
+        enter = dirnames if keep is None else keep(path, list(dirnames), list(filenames))
+        return path, dirnames, filenames, {name: pool.submit(crawl, join(path, name)) for name in enter}
+
+    def emit(listing: Future) -> Iterator[tuple[str, list[str], list[str]]]:
+        path, dirnames, filenames, below = listing.result()  # a failed listing raises here, in walk order
+        yield path, dirnames, filenames
+        for name in dirnames:
+            if name in below:
+                yield from emit(below[name])
+
     try:
-        for name, listing in zip(dirnames, listings):
-            yield from _walk(join(path, name), listing.result(), pool)
+        yield from emit(pool.submit(crawl, root))
     finally:
-        for listing in listings:
-            listing.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def read_bytes(path: str, check: Callable[[bytes], None] | None = None) -> bytes:

@@ -73,16 +73,18 @@ def _is_dir(entry: os.DirEntry) -> bool:
         return False
 
 
-def walk_inside(root: str) -> Iterator[tuple[str, list[str] | None, list[str]]]:
+def walk_inside(root: str, keep: fs.Keep | None = None) -> Iterator[tuple[str, list[str] | None, list[str]]]:
     """`os.walk(root)` top-down in sorted order that also enters linked folders, as long as their
-    target stays inside `root`; the caller may prune `dirnames` in place as with os.walk.
+    target stays inside `root`; the caller may prune `dirnames` in place as with os.walk, or name
+    the folders to enter with `keep(folder, dirnames, filenames)` (see fs.walk: a remote walk then
+    lists only those, and lists them concurrently).
 
     A linked folder that leads outside is yielded as `(its path, None, [])` and not entered (the
     caller reports it, e.g. as a `path_escape` clip); a link back to a folder being walked (a
     loop) is not entered again. `dirnames` includes linked folders, `filenames` linked files.
     """
     if fs.is_remote(root):  # no links there to follow or refuse
-        yield from fs.walk(root)
+        yield from fs.walk(root, keep)
         return
     root = fs.local_path(root)
     real_root = os.path.realpath(root)
@@ -97,8 +99,9 @@ def walk_inside(root: str) -> Iterator[tuple[str, list[str] | None, list[str]]]:
         dirnames = [name for name, is_dir in kinds.items() if is_dir]
         filenames = [name for name, is_dir in kinds.items() if not is_dir]
         links = {e.name for e in entries if e.is_symlink()}
+        enter = dirnames if keep is None else keep(path, list(dirnames), list(filenames))
         yield path, dirnames, filenames
-        for name in dirnames:
+        for name in (dirnames if keep is None else [d for d in dirnames if d in enter]):
             sub = os.path.join(path, name)
             # a plain folder inside the root stays inside: only links need the rule (fs.inside)
             if name in links:

@@ -37,22 +37,19 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
     def _walk(self) -> Iterator[Clip]:
         root, camera = self.cfg.media, self.cfg.camera
         found, other_cameras = 0, set()
-        for dirpath, dirnames, filenames in walk_inside(root):
+        for dirpath, dirnames, filenames in walk_inside(root, self._enter):
             rel = os.path.relpath(dirpath, root)
             if dirnames is None:  # a linked folder that leads out of the root
                 detail = f"{rel}: a link to {os.path.realpath(dirpath)}, outside the source root {os.path.realpath(root)}"
                 yield Clip(self.kind, rel, rel, "", {}, reject=("failed", "path_escape", f"{detail}; not read"))
                 continue
-            dirnames[:] = [d for d in dirnames if "lmdb" not in d]
-            if not os.path.basename(dirpath).startswith("traj"):
-                continue
-            cameras = [d for d in dirnames if _CAMERA.match(d)]
-            if camera in dirnames:
-                dirnames.clear()  # a trajectory: do not descend into its image folders
+            dirnames = [d for d in dirnames if "lmdb" not in d]
+            trajectory = self._trajectory(dirpath, dirnames, filenames)
+            if trajectory:
                 found += 1
                 yield self._clip(dirpath, rel)
-            elif cameras or "lang.txt" in filenames:  # a trajectory without this camera: say so
-                dirnames.clear()
+            elif trajectory is not None:  # a trajectory without this camera: say so
+                cameras = [d for d in dirnames if _CAMERA.match(d)]
                 other_cameras.update(cameras)
                 clip = Clip(self.kind, rel, f"{rel}/{camera}", "", {})
                 clip.reject = ("skipped", "missing_camera",
@@ -62,6 +59,20 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
             have = ", ".join(sorted(other_cameras)) or "none"
             raise SourceError(f"{root}: no trajectory has camera {camera!r} (camera folders found: {have}); "
                               "set the source's camera:")
+
+    def _trajectory(self, dirpath: str, dirnames: list[str], filenames: list[str]) -> bool | None:
+        """True: a trajectory folder with the recipe's camera; False: a trajectory without it (other
+        cameras, or only lang.txt); None: not a trajectory, walked on."""
+        if not os.path.basename(dirpath).startswith("traj"):
+            return None
+        if self.cfg.camera in dirnames:
+            return True
+        return False if any(_CAMERA.match(d) for d in dirnames) or "lang.txt" in filenames else None
+
+    def _enter(self, dirpath: str, dirnames: list[str], filenames: list[str]) -> list[str]:
+        """The folders the walk enters: none below a trajectory (its image folders), no lmdb folder."""
+        dirnames = [d for d in dirnames if "lmdb" not in d]
+        return [] if self._trajectory(dirpath, dirnames, filenames) is not None else dirnames
 
     def _clip(self, traj_dir: str, rel: str) -> Clip:
         """The trajectory's clip, its caption still to read from `meta["lang"]` (or rejected)."""

@@ -161,6 +161,7 @@ def s3_calls(s3, monkeypatch):
 
 def test_a_listed_folder_answers_every_lookup_under_it_there_or_not(s3_calls):
     root = "s3://lab/sample/EPIC-KITCHENS"
+    fs.filesystem(root)[0].invalidate_cache()  # s3fs's own listings cache (earlier tests') would answer
     with fs.remembering():
         fs.listed(f"{root}/P01/videos")
         fs.listed(f"{root}/P03/rgb_frames")
@@ -172,7 +173,7 @@ def test_a_listed_folder_answers_every_lookup_under_it_there_or_not(s3_calls):
         fs.listed(f"{root}/P01/videos")  # once per span
         assert s3_calls[asked:] == []
         assert fs.is_file(f"{root}/P02/rgb_frames/P02_101.tar") and len(s3_calls) > asked  # not listed: asked
-    fs.filesystem(root)[0].invalidate_cache()  # s3fs's own listings cache would answer otherwise
+    fs.filesystem(root)[0].invalidate_cache()
     asked = len(s3_calls)
     assert not fs.is_file(f"{root}/P01/videos/P01_99.MP4") and len(s3_calls) > asked  # outside the span: asked
     fs.listed(f"{root}/P01/videos")  # outside a span it lists nothing
