@@ -473,17 +473,35 @@ def _entries(path: str) -> list[tuple[str, bool]]:
     return sorted(out.items())
 
 
-def listed(folder: str) -> None:
-    """Inside `remembering`, list the remote `folder` once, so that its listing answers every later
-    lookup of a name directly under it, there or not (`info`, `is_file`, `is_dir`): one LIST for
-    a folder of candidates instead of a HEAD each (and, on s3, a second LIST for each one missing).
-    Local folders, http(s) (whose index pages need not list everything) and calls outside
-    `remembering` do nothing."""
-    if _LISTED is None or not is_remote(folder) or folder.split("://", 1)[0] in ("http", "https") \
-            or folder.rstrip("/") in _LISTED:
+def listed(*folders: str) -> None:
+    """Inside `remembering`, list each remote folder once (several together, at most
+    SCR_FT_REMOTE_FETCHES at a time), so that its listing answers every later lookup of a name
+    directly under it, there or not (`info`, `is_file`, `is_dir`): one LIST for a folder of
+    candidates instead of a HEAD each (and, on s3, a second LIST for each one missing). Local
+    folders, http(s) (whose index pages need not list everything) and calls outside `remembering`
+    do nothing."""
+    if _LISTED is None:
         return
-    _entries(folder)
-    _LISTED.add(folder.rstrip("/"))
+    todo = sorted({f.rstrip("/") for f in folders if lists_every_name(f)} - _LISTED)
+    if len(todo) > 1:
+        with ThreadPoolExecutor(min(len(todo), remote_fetches()), thread_name_prefix="scr-ft-list") as pool:
+            list(pool.map(_entries, todo))
+    elif todo:
+        _entries(todo[0])
+    _LISTED.update(todo)
+
+
+def lists_every_name(url: str) -> bool:
+    """A listing of this remote folder names everything in it (an object store's does; an http
+    index page need not, and a local folder is not listed this way)."""
+    return is_remote(url) and not url.startswith(("http://", "https://"))
+
+
+def remember(path: str, found: dict) -> None:
+    """Inside `remembering`, take `found` (the info of a listing made elsewhere: the build's plan)
+    as the store's answer for `path`: no lookup of its own, and that version pinned like any other."""
+    if _REMEMBERED is not None:
+        _REMEMBERED.setdefault(path, found)
 
 
 def listdir(path: str) -> list[str]:

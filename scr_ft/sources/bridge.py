@@ -36,8 +36,11 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
 
     def _walk(self) -> Iterator[Clip]:
         root, camera = self.cfg.media, self.cfg.camera
-        found, other_cameras = 0, set()
+        found, other_cameras, last = 0, set(), None
         for dirpath, dirnames, filenames in walk_inside(root, self._enter):
+            if last is not None and dirpath == fs.join(last[0], camera):  # remote: the listing a read would make
+                last[1].meta["images"] = filenames
+                continue
             rel = os.path.relpath(dirpath, root)
             if dirnames is None:  # a linked folder that leads out of the root
                 detail = f"{rel}: a link to {os.path.realpath(dirpath)}, outside the source root {os.path.realpath(root)}"
@@ -47,7 +50,9 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
             trajectory = self._trajectory(dirpath, dirnames, filenames)
             if trajectory:
                 found += 1
-                yield self._clip(dirpath, rel)
+                clip = self._clip(dirpath, rel)
+                last = (dirpath, clip)
+                yield clip
             elif trajectory is not None:  # a trajectory without this camera: say so
                 cameras = [d for d in dirnames if _CAMERA.match(d)]
                 other_cameras.update(cameras)
@@ -70,9 +75,14 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
         return False if any(_CAMERA.match(d) for d in dirnames) or "lang.txt" in filenames else None
 
     def _enter(self, dirpath: str, dirnames: list[str], filenames: list[str]) -> list[str]:
-        """The folders the walk enters: none below a trajectory (its image folders), no lmdb folder."""
+        """The folders the walk enters: no lmdb folder, and below a trajectory none but, in an object
+        store, the recipe's camera (listed with the rest of the tree, concurrently, instead of once per
+        clip by the shard that reads it)."""
         dirnames = [d for d in dirnames if "lmdb" not in d]
-        return [] if self._trajectory(dirpath, dirnames, filenames) is not None else dirnames
+        trajectory = self._trajectory(dirpath, dirnames, filenames)
+        if trajectory is None:
+            return dirnames
+        return [self.cfg.camera] if trajectory and fs.lists_every_name(dirpath) else []
 
     def _clip(self, traj_dir: str, rel: str) -> Clip:
         """The trajectory's clip, its caption still to read from `meta["lang"]` (or rejected)."""
@@ -101,7 +111,7 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
         folder = clip_path(self.cfg.media, clip.media_path, clip.clip_id)  # the camera folder may be a symlink
         try:
-            names = fs.listdir(folder)
+            names = clip.meta["images"] if "images" in clip.meta else fs.listdir(folder)  # listed by the plan
         except OSError as e:
             raise ClipError("missing_media", f"{folder}: {e.strerror}") from e
         numbered = sorted((int(m.group(1)), name) for name in names if (m := _IMAGE.match(name)))

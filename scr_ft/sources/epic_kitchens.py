@@ -13,6 +13,7 @@ planned clip of that video are decoded in ascending order in shared forward pass
 from __future__ import annotations
 
 import codecs
+import contextlib
 import csv
 import io
 import os
@@ -167,7 +168,30 @@ class EpicKitchensSource(Source, config=EpicKitchensConfig, dataset="EPIC-KITCHE
         for path in files:
             clips.extend(self._read_csv(path, keep))
         clips.sort(key=lambda c: (c.meta.get("video_id", ""), c.meta.get("start_frame", 0), c.clip_id))
+        if fs.lists_every_name(self.cfg.media):
+            self._find_media([c for c in clips if c.reject is None])
         return iter(clips)
+
+    def _find_media(self, clips: list[Clip]) -> None:
+        """Remote media: every participant's videos/ and rgb_frames/ listed once, together, and each
+        clip's media found in those listings now (`meta["media"]`: kind, path, info), so that no
+        shard looks it up again."""
+        folders = set()
+        for clip in clips:
+            for sub in ("videos", "rgb_frames"):
+                with contextlib.suppress(ClipError):  # a participant id leading out of the root: its read says so
+                    folders.add(clip_path(self.cfg.media, f"{clip.meta['participant_id']}/{sub}", clip.meta["row"]))
+        with fs.remembering():
+            try:
+                fs.listed(*folders)
+                for clip in clips:
+                    try:
+                        kind, path = self._media(clip)
+                    except ClipError:
+                        continue  # missing: the shard's read looks again, and says so
+                    clip.meta["media"] = (kind, path, None if kind == "folder" else fs.info(path))
+            except fs.RemoteReadError:
+                return  # the store failed a listing: each shard looks its clips up itself, and records what fails
 
     def _read_csv(self, path: str, keep: set[str] | None) -> list[Clip]:
         reader = csv.DictReader(io.StringIO(_csv_text(path), newline=""))
@@ -217,6 +241,11 @@ class EpicKitchensSource(Source, config=EpicKitchensConfig, dataset="EPIC-KITCHE
         return clip
 
     def _media(self, clip: Clip) -> tuple[str, str]:
+        if "media" in clip.meta:  # found while planning
+            kind, path, found = clip.meta["media"]
+            if found is not None:
+                fs.remember(path, found)
+            return kind, path
         pid, vid = clip.meta["participant_id"], clip.meta["video_id"]
         root = self.cfg.media
         # participant_id and video_id come from the CSV: every place they name must stay in the root

@@ -180,6 +180,34 @@ def test_a_listed_folder_answers_every_lookup_under_it_there_or_not(s3_calls):
     assert fs.is_file(f"{root}/P01/videos/P01_01.MP4")
 
 
+def _sources(sample_root: Path, kinds: tuple[str, ...]):
+    from scr_ft.config.recipe import parse_recipe
+    from scr_ft.sources import build_source
+
+    recipe = parse_recipe(_remote_recipe(sample_root, "s3://lab/sample"), "<test>", Path("."), check_paths=False)
+    return {cfg.kind: build_source(cfg) for cfg in recipe.sources if cfg.kind in kinds}
+
+
+def test_a_remote_plan_finds_each_clips_media_so_shards_look_nothing_up(s3_calls, sample_root):
+    sources = _sources(sample_root, ("epic_kitchens_100", "bridge_v2"))
+    with fs.remembering():
+        epic = list(sources["epic_kitchens_100"].list_clips())
+        bridge = [c for c in sources["bridge_v2"].list_clips() if c.reject is None]
+    kinds = {c.meta["participant_id"]: c.meta["media"][0] for c in epic}
+    assert kinds == {"P01": "video", "P02": "tar", "P03": "folder"}
+    for clip in bridge:  # the camera folder's listing, made with the plan's walk
+        assert clip.meta["images"] == sorted(os.listdir(sample_root / "bridge/raw" / clip.media_path))
+    asked = len(s3_calls)
+    with fs.remembering():  # a shard: the plan's findings answer every lookup
+        for clip in epic:
+            kind, path = sources["epic_kitchens_100"]._media(clip)
+            assert kind == clip.meta["media"][0] and (kind == "folder" or fs.info(path)["size"] > 0)
+    assert s3_calls[asked:] == []
+    with fs.remembering():
+        frames = sources["bridge_v2"].read_frames(bridge[0], lambda n: [0, n - 1])
+    assert len(frames) == 2 and {op for op, _ in s3_calls[asked:]} == {"get_object"}  # no listing: the images only
+
+
 def test_a_seek_back_into_the_last_block_is_served_without_a_request(s3, sample_root):
     import io
 
