@@ -110,6 +110,9 @@ class _RemoteInput:
         except fs.RemoteReadError as e:
             self.failure = e
             raise
+        except FileNotFoundError as e:  # deleted since it was listed (or looked up): the media is missing
+            self.failure = ClipError("missing_media", f"{e}: gone while it was read")
+            raise
 
     def seek(self, offset: int, whence: int = 0) -> int:
         return self.f.seek(offset, whence)
@@ -146,6 +149,9 @@ class VideoReader:
             self._container = self._open(count=True)
             self._stream = self._container.streams.video[0]
         except (*_AV_ERRORS, IndexError) as e:
+            if isinstance(e, FileNotFoundError) and not isinstance(e, av.error.FFmpegError):
+                # not the decoder's: the remote object was deleted since it was listed or looked up
+                raise ClipError("missing_media", f"{path}: gone while it was read ({e})") from e
             self._raise_remote_failure(e)
             raise ClipError("unreadable_video", f"{path}: cannot open (truncated or not a video): {e}") from e
         self._stream.codec_context.thread_count = threads

@@ -208,6 +208,23 @@ def test_a_remote_plan_finds_each_clips_media_so_shards_look_nothing_up(s3_calls
     assert len(frames) == 2 and {op for op, _ in s3_calls[asked:]} == {"get_object"}  # no listing: the images only
 
 
+def test_a_video_deleted_after_the_plan_listed_it_is_missing_media(s3, sample_root, tmp_path, monkeypatch):
+    monkeypatch.setenv(settings.CACHE_DIR_ENV, str(tmp_path / "cache"))  # no copy kept from other tests
+    source = _sources(sample_root, ("epic_kitchens_100",))["epic_kitchens_100"]
+    with fs.remembering():
+        clip = next(c for c in source.list_clips() if c.meta["participant_id"] == "P01")
+    url = clip.meta["media"][1]
+    client, key = fs.filesystem(url)
+    client.rm(key)
+    try:
+        with fs.remembering(), pytest.raises(ClipError) as e:
+            source.read_frames(clip, lambda n: [0])
+        assert e.value.reason == "missing_media" and "P01_01.MP4" in e.value.detail
+    finally:
+        client.pipe(key, (sample_root / "EPIC-KITCHENS/P01/videos/P01_01.MP4").read_bytes())
+        client.invalidate_cache()
+
+
 def test_a_seek_back_into_the_last_block_is_served_without_a_request(s3, sample_root):
     import io
 
