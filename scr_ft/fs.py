@@ -469,7 +469,7 @@ def _entries(path: str) -> list[tuple[str, bool]]:
         if name and entry["name"].rstrip("/") != p.rstrip("/"):
             out[name] = entry.get("type") == "directory"
             if memo is not None and (out[name] or "size" in entry):
-                memo.setdefault(join(path, name), entry)  # a listed file: its info came with the listing
+                memo.setdefault(join(path, name), entry)  # a listed file or folder: its info came with the listing
     return sorted(out.items())
 
 
@@ -483,11 +483,9 @@ def listed(*folders: str) -> None:
     if _LISTED is None:
         return
     todo = sorted({f.rstrip("/") for f in folders if lists_every_name(f)} - _LISTED)
-    if len(todo) > 1:
+    if todo:
         with ThreadPoolExecutor(min(len(todo), remote_fetches()), thread_name_prefix="scr-ft-list") as pool:
             list(pool.map(_entries, todo))
-    elif todo:
-        _entries(todo[0])
     _LISTED.update(todo)
 
 

@@ -173,12 +173,15 @@ class EpicKitchensSource(Source, config=EpicKitchensConfig, dataset="EPIC-KITCHE
         return iter(clips)
 
     def _find_media(self, clips: list[Clip]) -> None:
-        """Remote media: every participant's videos/ and rgb_frames/ listed once, together, and each
-        clip's media found in those listings now (`meta["media"]`: kind, path, info), so that no
-        shard looks it up again."""
+        """Remote media: every participant's videos/ and rgb_frames/ (those `frames_from` reads)
+        listed once, together, and each clip's media found in those listings now (`meta["media"]`:
+        kind, path, info), so that no shard looks it up again."""
+        mode = self.cfg.frames_from
+        subs = [sub for sub, reads in (("videos", ("auto", "video")), ("rgb_frames", ("auto", "rgb_frames")))
+                if mode in reads]
         folders = set()
         for clip in clips:
-            for sub in ("videos", "rgb_frames"):
+            for sub in subs:
                 with contextlib.suppress(ClipError):  # a participant id leading out of the root: its read says so
                     folders.add(clip_path(self.cfg.media, f"{clip.meta['participant_id']}/{sub}", clip.meta["row"]))
         with fs.remembering():
