@@ -59,6 +59,7 @@ RANGE_BYTES = 4 << 20  # one ranged GET per 4 MiB buffer fill
 # read_bytes(check=...): the bytes a header check sees first. Frames are mostly smaller (one GET);
 # a JPEG's size sits after its APPn segments, each up to 64 KiB
 HEAD_BYTES = 256 << 10
+AHEAD_BYTES = 64 << 20  # fetch_ahead: what one shard's files may hold in memory
 
 
 class RemoteReadError(Exception):
@@ -199,20 +200,6 @@ def filesystem(url: str):
     protocol = url.split("://", 1)[0]
     fs = _client(protocol)
     return fs, (url if protocol in ("http", "https") else fs._strip_protocol(url))
-
-
-def connect(url: str) -> None:
-    """Make `url`'s client and its session now (s3: the import and the service model, ~0.7 s of
-    CPU), so that a worker started while the build plans has it ready for its first clip. Only a
-    head start: a failure here is met again, and reported, by the first read."""
-    if not is_remote(url):
-        return
-    with contextlib.suppress(Exception):
-        client, _ = filesystem(url)
-        if getattr(client, "async_impl", False) and hasattr(client, "set_session"):
-            from fsspec.asyn import sync
-
-            sync(client.loop, client.set_session)
 
 
 def forget_filesystems() -> None:
@@ -459,18 +446,64 @@ def exists(path: str) -> bool:
 def _entries(path: str) -> list[tuple[str, bool]]:
     """(name, is_dir) of what is directly under the remote folder `path`, sorted by name."""
     fs, p = filesystem(path)
+    folder_only = getattr(fs, "_lsdir", None)  # s3fs: its ls of an empty prefix lists the parent too, to tell a file
+
+    def ask() -> list[dict]:
+        if folder_only is None:
+            return fs.ls(p, detail=True, **_left(fs))
+        from fsspec.asyn import sync
+
+        return sync(fs.loop, folder_only, p, **_left(fs))
+
     try:  # a listing that fails is an error (RemoteReadError), never a smaller dataset
-        infos = _retry(lambda: fs.ls(p, detail=True, **_left(fs)), path, ": listing")
+        infos = _retry(ask, path, ": listing")
     except FileNotFoundError:
         return []
+    return _named(path, p, infos)
+
+
+def _named(path: str, p: str, infos: Iterable[dict]) -> list[tuple[str, bool]]:
+    """(name, is_dir) of the entries directly under `path` (`p` inside its filesystem), sorted,
+    each one's info remembered: a listed file or folder needs no lookup of its own."""
     out, memo = {}, _REMEMBERED
     for entry in infos:
         name = entry["name"].rstrip("/").rsplit("/", 1)[-1]
         if name and entry["name"].rstrip("/") != p.rstrip("/"):
             out[name] = entry.get("type") == "directory"
             if memo is not None and (out[name] or "size" in entry):
-                memo.setdefault(join(path, name), entry)  # a listed file or folder: its info came with the listing
+                memo.setdefault(join(path, name), entry)
     return sorted(out.items())
+
+
+def _tree(path: str) -> dict[str, list[tuple[str, bool]]]:
+    """Every folder of the remote tree under `path` (itself included) -> its (name, is_dir)
+    entries, from one flat listing of the tree (an object store pages through its keys: one
+    request per 1000 of them, instead of one per folder)."""
+    fs, p = filesystem(path)
+    p = p.rstrip("/")
+    try:
+        found = _retry(lambda: fs.find(p, detail=True, withdirs=True, **_left(fs)), path, ": listing")
+    except FileNotFoundError:
+        found = {}
+    under: dict[str, list[dict]] = {p: []}
+
+    def folder(name: str) -> None:  # known from its own entry or only from the keys below it
+        if name not in under:
+            under[name] = []
+            parent = name.rsplit("/", 1)[0]
+            folder(parent)
+            under[parent].append({"name": name, "type": "directory", "size": 0})
+
+    for name, entry in found.items():
+        name = name.rstrip("/")
+        if name.startswith(p + "/"):
+            if entry.get("type") == "directory":
+                folder(name)
+            else:
+                folder(name.rsplit("/", 1)[0])
+                under[name.rsplit("/", 1)[0]].append(entry)
+    url = path.rstrip("/")
+    return {url + name[len(p):]: _named(url + name[len(p):], name, infos) for name, infos in under.items()}
 
 
 def listed(*folders: str) -> None:
@@ -511,20 +544,34 @@ def listdir(path: str) -> list[str]:
 Keep = Callable[[str, list[str], list[str]], list[str]]  # (folder, dirnames, filenames) -> the dirnames to enter
 
 
-def walk(root: str, keep: Keep | None = None) -> Iterator[tuple[str, list[str], list[str]]]:
+def walk(root: str, keep: Keep | None = None, whole: Callable[[str], bool] | None = None
+         ) -> Iterator[tuple[str, list[str], list[str]]]:
     """os.walk for a remote folder: top-down, sorted. The folders are listed concurrently (at most
     SCR_FT_REMOTE_FETCHES at a time), each as soon as its parent's listing is in: one round trip per
     level of the tree, not one per folder. `keep(folder, dirnames, filenames)` names the folders to
     enter, so that the others are never listed; a caller may still prune `dirnames` in place (what
-    it drops is not yielded, though it may have been listed)."""
+    it drops is not yielded, though it may have been listed). `whole(folder)`: list that folder's
+    tree in one flat listing (see _tree) instead of folder by folder, for trees small enough that
+    listing what `keep` would skip costs less than a round trip per level (in an object store;
+    elsewhere folder by folder)."""
     pool = ThreadPoolExecutor(remote_fetches(), thread_name_prefix="scr-ft-list")
+    flat = whole if whole is not None and lists_every_name(root) else None
 
-    def crawl(path: str) -> tuple[str, list[str], list[str], dict[str, Future]]:
-        entries = _entries(path)
+    def crawl(path: str, tree: dict[str, list[tuple[str, bool]]] | None = None
+              ) -> tuple[str, list[str], list[str], dict[str, Future]]:
+        if tree is None and flat is not None and flat(path):
+            tree = _tree(path)
+        entries = _entries(path) if tree is None else tree.get(path, [])
         dirnames = [n for n, d in entries if d]
         filenames = [n for n, d in entries if not d]
         enter = dirnames if keep is None else keep(path, list(dirnames), list(filenames))
-        return path, dirnames, filenames, {name: pool.submit(crawl, join(path, name)) for name in enter}
+        if tree is None:
+            return path, dirnames, filenames, {name: pool.submit(crawl, join(path, name)) for name in enter}
+        below = {}
+        for name in enter:  # listed already: walked here, no request
+            below[name] = Future()
+            below[name].set_result(crawl(join(path, name), tree))
+        return path, dirnames, filenames, below
 
     def emit(listing: Future) -> Iterator[tuple[str, list[str], list[str]]]:
         path, dirnames, filenames, below = listing.result()  # a failed listing raises here, in walk order
@@ -554,6 +601,11 @@ def read_bytes(path: str, check: Callable[[bytes], None] | None = None) -> bytes
                 return f.read()
             check(head := f.read(HEAD_BYTES))
             return head + f.read()
+    if _HELD and path in _HELD:
+        data = _HELD[path]
+        if check is not None:
+            check(data[:HEAD_BYTES])
+        return data
     fs, p = filesystem(path)
     if check is None:
         return _retry(lambda: fs.cat_file(p, **_left(fs)), path)
@@ -610,6 +662,72 @@ def read_each(paths: list[str], workers: int | None = None,
         finally:
             for f in futures:
                 f.cancel()
+
+
+_HELD: dict[str, bytes] | None = None  # url -> the file's bytes, fetched ahead (inside `holding`)
+
+
+@contextlib.contextmanager
+def holding(files: dict[str, tuple[dict | None, bytes]]) -> Iterator[None]:
+    """Inside (and inside `remembering`), reads of these remote files (url -> (info, bytes), what
+    `fetch_ahead` gave) are served from their bytes, and their info from the info given: no
+    request, no client. A file not given is read from the store as usual."""
+    global _HELD
+    if not files or _REMEMBERED is None:
+        yield
+        return
+    for url, (found, _) in files.items():
+        if found is not None:
+            remember(url, found)
+    outer, _HELD = _HELD, {url: data for url, (_, data) in files.items()}
+    try:
+        yield
+    finally:
+        _HELD = outer
+
+
+def fetch_ahead(files: list[tuple[str, dict | None, bool]], budget: int = AHEAD_BYTES
+                ) -> dict[str, tuple[dict | None, bytes]]:
+    """The bytes of the small remote files among `files` ((url, info or None, whether its reader
+    needs its info)), fetched concurrently (SCR_FT_REMOTE_FETCHES at a time), for `holding`: what a
+    build's coordinator fetches for a shard while workers decode others. A file with its info is
+    fetched in one GET of that version when it is at most RANGE_BYTES; one without, when its
+    reader needs the info, is looked up first; one whose reader does not is asked for its first
+    HEAD_BYTES and held only if that was all of it. A file that is larger, past `budget`, or that
+    fails (once: no retry here) is left out: its reader fetches it, and reports what fails."""
+    todo = list({url: (url, found, needs) for url, found, needs in files if is_remote(url)}.values())
+    if not todo:
+        return {}
+
+    def one(url: str, found: dict | None, needs_info: bool) -> tuple[str, dict | None, bytes] | None:
+        try:
+            if found is None and needs_info:
+                found = _ask_info_once(url)
+            if found is None:
+                fs, p = filesystem(url)
+                head = fs.cat_file(p, start=0, end=HEAD_BYTES)
+                return (url, None, head) if len(head) < HEAD_BYTES else None
+            if found.get("type") != "file" or int(found.get("size") or 0) > RANGE_BYTES:
+                return None
+            return url, found, RangeFile(url, int(found["size"]), retries=1, etag=etag_of(found)).readall()
+        except Exception:  # noqa: BLE001 - left to the reader, whose error is the one recorded
+            return None
+
+    out, total = {}, 0
+    with ThreadPoolExecutor(min(len(todo), remote_fetches()), thread_name_prefix="scr-ft-ahead") as pool:
+        for got in pool.map(lambda f: one(*f), todo):
+            if got is not None and total + len(got[2]) <= budget:
+                out[got[0]] = (got[1], got[2])
+                total += len(got[2])
+    return out
+
+
+def _ask_info_once(url: str) -> dict | None:
+    fs, p = filesystem(url)
+    try:
+        return fs.info(p)
+    except FileNotFoundError:
+        return None
 
 
 class RangeFile(io.RawIOBase):
@@ -842,6 +960,10 @@ def open_input(path: str, count: bool = True) -> io.BufferedIOBase:
     """A binary, seekable file for reading: `open(path, "rb")` for local paths, else see MediaCache.open."""
     if not is_remote(path):
         return open(local_path(path), "rb")
+    if _HELD and path in _HELD:
+        if info(path) is None:  # its version looked up (and pinned, recorded) like any other's
+            raise FileNotFoundError(f"{path}: no such file")
+        return io.BytesIO(_HELD[path])
     return media_cache().open(path, count)
 
 

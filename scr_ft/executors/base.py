@@ -25,7 +25,11 @@ class Task(Protocol):
 
 
 class ShardWork(Protocol):
-    """Builds one task's shard. Crosses process boundaries by pickling, so it holds plain data only."""
+    """Builds one task's shard. Crosses process boundaries by pickling, so it holds plain data only.
+
+    A work may also have `ahead(task) -> task`: what the coordinator can do for a task before a
+    worker takes it (the pipeline's fetches the shard's small remote files); the local executor
+    runs it for the next tasks in line while its workers are busy."""
 
     clip_timeout_s: float  # the default watchdog limit (the recipe's)
 

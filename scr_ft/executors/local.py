@@ -13,9 +13,11 @@ import contextlib
 import multiprocessing as mp
 import os
 import pickle
+import socket
 import time
 import traceback
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from multiprocessing.connection import Connection, wait
 
 from ..lock import die_with_parent
@@ -47,7 +49,7 @@ class LocalExecutor(Executor):
 
     @contextlib.contextmanager
     def starting(self, work: ShardWork) -> Iterator[None]:
-        """Workers start (import, parse the recipe, connect to the store) while the caller plans."""
+        """Workers start (import, parse the recipe) while the caller plans."""
         if self.workers == 0 or self._started is not None:
             yield
             return
@@ -101,6 +103,13 @@ class _Pool:
         self.progress: dict[int, int] = {}  # shard -> clips counted by the progress bar
         self.next_wid = 0
         self.start_failures = 0
+        # work.ahead(task), where the work has it (fetching a shard's small remote files), runs in
+        # one thread of this process for the next few tasks while the workers decode; a task goes
+        # out once its own is done, and a finished one wakes the loop through `_wake`
+        self.ahead = getattr(work, "ahead", None)
+        self.prepared: dict[int, Future] = {}  # shard -> its ahead(task), running or done
+        self.fetcher: ThreadPoolExecutor | None = None
+        self._wake, self._woken = socket.socketpair()
 
     def _spawn(self) -> int:
         wid, self.next_wid = self.next_wid, self.next_wid + 1
@@ -143,19 +152,53 @@ class _Pool:
         self.retries = retries = {}
         self.failures = failures = []
         while pending or self.busy:
+            self._prepare(pending)
             for wid in [w for w in self.procs if w not in self.busy and w in self.ready]:
-                if not pending:
+                task = self._next(pending)
+                if task is None:
                     break
-                task = pending.pop(0)
                 self.procs[wid][1].put(task)
                 self.busy[wid] = (task, 0, time.monotonic())
-            for conn in wait(list(self.events.values()), timeout=_POLL_S):
+            for conn in wait([*self.events.values(), self._woken], timeout=_POLL_S):
+                if conn is self._woken:
+                    self._woken.recv(4096)
+                    continue
                 wid = next(w for w, c in self.events.items() if c is conn)
                 self._drain(wid)
             self._watch(pending, retries, failures)
         return failures
 
+    def _prepare(self, pending: list[Task]) -> None:
+        """Start `ahead` for the next tasks in line, one more than there are workers."""
+        if self.ahead is None:
+            return
+        if self.fetcher is None:
+            self.fetcher = ThreadPoolExecutor(1, thread_name_prefix="scr-ft-ahead")
+        for task in pending[: self.n + 1]:
+            if task.index not in self.prepared:
+                self.prepared[task.index] = future = self.fetcher.submit(self.ahead, task)
+                future.add_done_callback(lambda _: self._wake.send(b"."))
+
+    def _next(self, pending: list[Task]) -> Task | None:
+        """The first task in line whose `ahead` is done (as it made it; as it was, if that failed:
+        its reader then fetches for itself); None while those are still being prepared."""
+        if self.ahead is None:
+            return pending.pop(0) if pending else None
+        for i, task in enumerate(pending[: self.n + 1]):
+            future = self.prepared.get(task.index)
+            if future is None or future.done():
+                pending.pop(i)
+                self.prepared.pop(task.index, None)
+                if future is not None and future.exception() is None:
+                    return future.result()
+                return task
+        return None
+
     def close(self) -> None:
+        if self.fetcher is not None:
+            self.fetcher.shutdown(wait=True, cancel_futures=True)
+        self._wake.close()
+        self._woken.close()
         for wid in self.procs:
             self._drain(wid)  # a worker that finished starting says so: it is stopped, not killed
         for wid, (proc, q) in self.procs.items():

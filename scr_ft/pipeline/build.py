@@ -238,7 +238,7 @@ def _build_locked(recipe, out, executor: Executor, resume, overwrite, retry_fail
 
     log(f"planning clips of {len(recipe.sources)} source(s) ...")
     work = ShardWork(recipe, out.location)
-    with executor.starting(work):  # workers start up (and connect to the store) while the plan is made
+    with executor.starting(work):  # workers start up (import, parse the recipe) while the plan is made
         plan = plan_clips(recipe)
         pending = _pending_shards(recipe, out, executor, plan, retry_failed, log)
         # the work carries the recipe's clip_timeout_s: the executor's default limit

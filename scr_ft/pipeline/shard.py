@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import unicodedata
 from collections.abc import Callable
@@ -30,6 +31,8 @@ class ShardTask:
     # clip position in the shard -> (reason, detail) decided by the executor (timeout, crash)
     forced: dict[int, tuple[str, str]] = field(default_factory=dict)
     attempt: int = 1  # 1 + how many earlier builds wrote this shard (see TRANSIENT_REASONS)
+    # url -> (info, bytes) of the clips' small remote files, fetched ahead by the build's coordinator
+    held: dict[str, tuple[dict | None, bytes]] = field(default_factory=dict, repr=False)
 
 
 def positions_chooser(recipe: DataRecipe, cfg: SourceConfig, clip: Clip) -> Callable[[int], list[int]]:
@@ -144,7 +147,8 @@ def run_shard(
     sources: dict[int, Source] | None = None,
 ) -> dict[str, Any]:
     """Process every clip of a shard and write it; `on_clip(position)` is called before each clip."""
-    with max_image_pixels(recipe.max_image_pixels), fs.remembering(), fs.recording() as versions:  # one lookup per remote file
+    with (max_image_pixels(recipe.max_image_pixels), fs.remembering(), fs.holding(task.held),
+          fs.recording() as versions):  # one lookup per remote file; none for those fetched ahead
         return _run_shard(recipe, out_dir, task, on_clip, sources if sources is not None else {}, versions)
 
 
@@ -201,19 +205,37 @@ class ShardWork:
         self.recipe_data, self.out_dir, self.clip_timeout_s = recipe.to_dict(), out_dir, recipe.clip_timeout_s
         self._recipe: DataRecipe | None = recipe
         self._sources: dict[int, Source] = {}
+        self._ahead_sources: dict[int, Source] = {}  # the coordinator's, for `ahead` (no file opened)
         self._versions: dict[str, tuple] = {}
 
     def __getstate__(self) -> dict[str, Any]:
         return {"recipe_data": self.recipe_data, "out_dir": self.out_dir, "clip_timeout_s": self.clip_timeout_s}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state, _recipe=None, _sources={}, _versions={})
+        self.__dict__.update(state, _recipe=None, _sources={}, _ahead_sources={}, _versions={})
 
     def prepare(self) -> None:
         if self._recipe is None:
             self._recipe = parse_recipe(self.recipe_data, "<worker>", base_dir=None, check_paths=False)
-            for cfg in self._recipe.sources:
-                fs.connect(cfg.media)
+
+    def ahead(self, task: ShardTask) -> ShardTask:
+        """`task` with its clips' small remote files fetched (`held`), for the worker that takes
+        it: what a coordinator does in a thread while its workers decode other shards. The
+        workers of a build whose files are all small then make no request (and no store client:
+        ~0.7 s of CPU each on s3). Nothing remote: the task itself."""
+        self.prepare()
+        if task.held or not any(fs.is_remote(cfg.media) for cfg in self._recipe.sources):
+            return task
+        files: list[tuple[str, dict | None, bool]] = []
+        for pos, (src_index, clip) in enumerate(task.clips):
+            if pos in task.forced or clip.reject is not None:
+                continue
+            cfg = self._recipe.sources[src_index]
+            if src_index not in self._ahead_sources:
+                self._ahead_sources[src_index] = build_source(cfg)
+            files.extend(self._ahead_sources[src_index].inputs(clip, positions_chooser(self._recipe, cfg, clip)))
+        held = fs.fetch_ahead(files)
+        return dataclasses.replace(task, held=held) if held else task
 
     def __call__(self, task: ShardTask, on_clip: Callable[[int], None] | None = None) -> dict[str, Any]:
         self.prepare()

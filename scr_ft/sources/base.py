@@ -73,18 +73,20 @@ def _is_dir(entry: os.DirEntry) -> bool:
         return False
 
 
-def walk_inside(root: str, keep: fs.Keep | None = None) -> Iterator[tuple[str, list[str] | None, list[str]]]:
+def walk_inside(root: str, keep: fs.Keep | None = None, whole: Callable[[str], bool] | None = None
+                ) -> Iterator[tuple[str, list[str] | None, list[str]]]:
     """`os.walk(root)` top-down in sorted order that also enters linked folders, as long as their
     target stays inside `root`; the caller may prune `dirnames` in place as with os.walk, or name
     the folders to enter with `keep(folder, dirnames, filenames)` (see fs.walk: a remote walk then
-    lists only those, and lists them concurrently).
+    lists only those, and lists them concurrently; `whole(folder)`: a remote walk lists that
+    folder's tree in one flat listing).
 
     A linked folder that leads outside is yielded as `(its path, None, [])` and not entered (the
     caller reports it, e.g. as a `path_escape` clip); a link back to a folder being walked (a
     loop) is not entered again. `dirnames` includes linked folders, `filenames` linked files.
     """
     if fs.is_remote(root):  # no links there to follow or refuse
-        yield from fs.walk(root, keep)
+        yield from fs.walk(root, keep, whole)
         return
     root = fs.local_path(root)
     real_root = os.path.realpath(root)
@@ -180,6 +182,13 @@ class Source:
         A source that can share decoding across clips (one video, several narrations) plans
         here; `choose` returns the same positions every time it is called.
         """
+
+    def inputs(self, clip: Clip, choose: ChoosePositions) -> list[tuple[str, dict | None, bool]]:
+        """The remote files that reading `clip` with `choose` fetches, as (url, its info where the
+        plan has it, whether the reader asks for its info), for a build's coordinator to fetch
+        ahead while workers decode other shards (fs.fetch_ahead, fs.holding). No request here.
+        The default, []: the reader fetches what it needs itself."""
+        return []
 
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
         """Open the clip's media, count its frames, decode the chosen positions.

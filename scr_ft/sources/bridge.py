@@ -37,7 +37,7 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
     def _walk(self) -> Iterator[Clip]:
         root, camera = self.cfg.media, self.cfg.camera
         found, other_cameras, last = 0, set(), None
-        for dirpath, dirnames, filenames in walk_inside(root, self._enter):
+        for dirpath, dirnames, filenames in walk_inside(root, self._enter, self._listed_whole):
             if last is not None and dirpath == fs.join(last[0], camera):  # remote: the listing a read would make
                 last[1].meta["images"] = filenames
                 continue
@@ -84,6 +84,13 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
             return dirnames
         return [self.cfg.camera] if trajectory and fs.lists_every_name(dirpath) else []
 
+    @staticmethod
+    def _listed_whole(dirpath: str) -> bool:
+        """A trajectory group (or a trajectory) is listed in one flat listing of its keys: its
+        trajectories' camera folders, lang.txt and pickles, a page of keys for a few trajectories,
+        instead of a listing per trajectory and another per camera folder."""
+        return os.path.basename(dirpath.rstrip("/")).startswith("traj")
+
     def _clip(self, traj_dir: str, rel: str) -> Clip:
         """The trajectory's clip, its caption still to read from `meta["lang"]` (or rejected)."""
         clip = Clip(self.kind, rel, f"{rel}/{self.cfg.camera}", "", {})
@@ -108,7 +115,16 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
         if not clip.text:
             clip.reject = ("skipped", "no_language", f"{clip.clip_id}: no lang.txt or an empty first line")
 
-    def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
+    def inputs(self, clip: Clip, choose: ChoosePositions) -> list[tuple[str, dict | None, bool]]:
+        if "images" not in clip.meta:  # not listed by the plan: the read lists the folder
+            return []
+        try:
+            return [(path, None, False) for path in self._chosen(clip, choose)[2]]
+        except ClipError:
+            return []  # the read says so
+
+    def _chosen(self, clip: Clip, choose: ChoosePositions) -> tuple[list[tuple[int, str]], list[int], list[str]]:
+        """The camera folder's images in numeric order, the chosen positions, and their paths."""
         folder = clip_path(self.cfg.media, clip.media_path, clip.clip_id)  # the camera folder may be a symlink
         try:
             names = clip.meta["images"] if "images" in clip.meta else fs.listdir(folder)  # listed by the plan
@@ -117,9 +133,13 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
         numbered = sorted((int(m.group(1)), name) for name in names if (m := _IMAGE.match(name)))
         if not numbered:
             raise ClipError("missing_media", f"{folder}: no im_<k>.jpg images")
-        clip.meta["num_frames"] = len(numbered)
         positions = choose(len(numbered))
         paths = [clip_path(self.cfg.media, f"{clip.media_path}/{numbered[p][1]}", clip.clip_id) for p in positions]
+        return numbered, positions, paths
+
+    def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
+        numbered, positions, paths = self._chosen(clip, choose)
+        clip.meta["num_frames"] = len(numbered)
         # fetched together (remote: concurrently), decoded in order, each error raised where it belongs
         return [Frame(position=p, frame_index=p, timestamp_s=p / BRIDGE_FPS, media_frame=numbered[p][0], image_bgr=img)
                 for p, img in zip(positions, read_image_files(paths))]

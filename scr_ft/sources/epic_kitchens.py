@@ -29,6 +29,7 @@ from ..media import VideoReader, check_header, decode_image, read_image_files, s
 from ..types import Clip, Frame
 from .base import ChoosePositions, Source, SourceError, clip_path
 
+_FRAME = "frame_{:010d}.jpg"  # rgb_frames/<video>/frame_0000000001.jpg, numbered from 1
 COLUMNS = [
     "narration_id", "participant_id", "video_id", "narration_timestamp", "start_timestamp", "stop_timestamp",
     "start_frame", "stop_frame", "narration", "verb", "verb_class", "noun", "noun_class", "all_nouns",
@@ -271,6 +272,28 @@ class EpicKitchensSource(Source, config=EpicKitchensConfig, dataset="EPIC-KITCHE
         tried = looked.get(mode, looked["video"] + looked["rgb_frames"])
         raise ClipError("missing_media", f"{clip.meta['row']}: no media for {vid} under {root} (tried {tried})")
 
+    def inputs(self, clip: Clip, choose: ChoosePositions) -> list[tuple[str, dict | None, bool]]:
+        """The video or tar the plan found, or the chosen frames of a frame folder."""
+        if "media" not in clip.meta:
+            return []
+        kind, path, found = clip.meta["media"]
+        if kind != "folder":
+            return [(path, found, True)]
+        try:
+            return [(frame, None, False) for frame in self._frame_files(clip, path, self._frame_numbers(clip, choose))]
+        except ClipError:
+            return []  # the read says so
+
+    @staticmethod
+    def _frame_numbers(clip: Clip, choose: ChoosePositions) -> list[int]:
+        start, stop = clip.meta["start_frame"], clip.meta["stop_frame"]
+        return [start + p for p in choose(stop - start + 1)]
+
+    def _frame_files(self, clip: Clip, folder: str, numbers: list[int]) -> list[str]:
+        """The frame files of a frame folder (each may be a symlink: it must stay in the root)."""
+        rel = os.path.relpath(folder, self.cfg.media)
+        return [clip_path(self.cfg.media, os.path.join(rel, _FRAME.format(n)), clip.meta["row"]) for n in numbers]
+
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
         start, stop = clip.meta["start_frame"], clip.meta["stop_frame"]
         grid = grid_fps(clip.meta["video_id"])
@@ -285,15 +308,13 @@ class EpicKitchensSource(Source, config=EpicKitchensConfig, dataset="EPIC-KITCHE
             size = self.output_size
             images = {t: square_bgr(f, size) if size else to_bgr(f) for t, f in video.read(targets).items()}
             media_frames = targets
-        else:
-            names = [f"frame_{n:010d}.jpg" for n in numbers]
-            if kind == "tar":
-                if self._tar is None or self._tar.path != path:
-                    self._tar = _TarFrames(path)
-                images = {n: self._tar.read(name) for n, name in zip(numbers, names)}
-            else:  # a frame file may be a symlink; remote frames are fetched together
-                paths = [clip_path(self.cfg.media, os.path.join(clip.media_path, name), clip.meta["row"]) for name in names]
-                images = dict(zip(numbers, read_image_files(paths)))
+        elif kind == "tar":
+            if self._tar is None or self._tar.path != path:
+                self._tar = _TarFrames(path)
+            images = {n: self._tar.read(_FRAME.format(n)) for n in numbers}
+            media_frames = numbers
+        else:  # remote frames are fetched together
+            images = dict(zip(numbers, read_image_files(self._frame_files(clip, path, numbers))))
             media_frames = numbers
         return [
             Frame(position=p, frame_index=n, timestamp_s=(n - start) / grid, media_frame=m, image_bgr=images[m])

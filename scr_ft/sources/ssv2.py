@@ -52,8 +52,17 @@ class SSv2Source(Source, config=SSv2Config, dataset="Something-Something-v2",
             clip.reject = ("skipped", "no_language", f"{where}: id {clip_id} has no label")
         return clip
 
+    def inputs(self, clip: Clip, choose: ChoosePositions) -> list[tuple[str, dict | None, bool]]:
+        try:
+            return [(self._video_path(clip), None, True)]
+        except ClipError:
+            return []  # the read says so
+
+    def _video_path(self, clip: Clip) -> str:
+        return clip_path(self.cfg.media, clip.media_path, clip.meta.get("row", ""))  # the id names the file
+
     def read_frames(self, clip: Clip, choose: ChoosePositions) -> list[Frame]:
-        path = clip_path(self.cfg.media, clip.media_path, clip.meta.get("row", ""))  # the id names the file
+        path = self._video_path(clip)
         with VideoReader(path) as video:
             frames = video.decode_all()
             fps, expected = video.fps, video.reported_frames

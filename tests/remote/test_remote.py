@@ -265,6 +265,62 @@ def test_a_remote_walk_keeps_the_callers_pruning_and_order(s3, sample_root):
     assert not any(os.path.basename(d).startswith("images") for d, _, _ in local)
 
 
+def test_a_tree_named_whole_is_walked_from_one_listing(s3_calls, sample_root):
+    from scr_ft.sources.base import walk_inside
+
+    def tree(root: str, **kw) -> list[tuple[str, list[str], list[str]]]:
+        keep = lambda folder, dirnames, filenames: [d for d in dirnames if d != "images1"]
+        return [(os.path.relpath(d, root), dirs, sorted(files)) for d, dirs, files in walk_inside(root, keep, **kw)]
+
+    def listings(calls) -> int:
+        return sum(op == "list_objects_v2" for op, _ in calls)
+
+    root = "s3://lab/sample/bridge/raw"
+    fs.filesystem(root)[0].invalidate_cache()  # s3fs's own listings cache (earlier tests') would answer
+    by_folder = tree(root)
+    folder_listings = listings(s3_calls)
+    fs.filesystem(root)[0].invalidate_cache()
+    asked = len(s3_calls)
+    whole = tree(root, whole=lambda folder: os.path.basename(folder).startswith("traj_group"))
+    assert whole == by_folder == tree(str(sample_root / "bridge/raw"))
+    in_group = [d for d, _, _ in by_folder if "traj_group" in d]
+    groups = [d for d in in_group if os.path.basename(d).startswith("traj_group")]
+    assert groups and len(in_group) > 2 * len(groups)
+    assert folder_listings == len(by_folder)  # a listing per folder entered, none for a pruned one
+    assert listings(s3_calls[asked:]) == len(by_folder) - len(in_group) + len(groups)  # one per group
+
+
+def test_shards_fetched_ahead_are_built_with_no_request_and_no_client(s3, sample_root, local_build, tmp_path,
+                                                                        monkeypatch):
+    import pickle
+
+    from scr_ft.config.recipe import parse_recipe
+    from scr_ft.pipeline.build import plan_clips
+    from scr_ft.pipeline.shard import ShardTask, ShardWork
+
+    monkeypatch.setenv(settings.CACHE_DIR_ENV, str(tmp_path / "cache"))  # nothing cached from other tests
+    recipe = parse_recipe(_remote_recipe(sample_root, "s3://lab/sample"), "<test>", Path("."), check_paths=False)
+    plan, per, out = plan_clips(recipe), recipe.clips_per_shard, tmp_path / "m"
+    (out / "shards").mkdir(parents=True)
+    shards = range((len(plan) + per - 1) // per)
+    (tmp_path / "plain/shards").mkdir(parents=True)
+    plain = ShardWork(recipe, str(tmp_path / "plain"))  # each worker reads for itself
+    read_by_workers = [plain(ShardTask(i, plan[i * per:(i + 1) * per])) for i in shards]
+    work = ShardWork(recipe, str(out))
+    tasks = [work.ahead(ShardTask(i, plan[i * per:(i + 1) * per])) for i in shards]
+    assert sum(bool(t.held) for t in tasks) == sum(any(c.reject is None for _, c in t.clips) for t in tasks)
+    fs.forget_filesystems()  # a worker: no store client yet, and none may be made
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")  # nothing answers there
+    worker = pickle.loads(pickle.dumps(work))
+    stats = [worker(pickle.loads(pickle.dumps(t))) for t in tasks]
+    assert fs._client.cache_info().currsize == 0
+    assert {p.name: p.read_bytes() for p in (out / "shards").iterdir() if p.suffix == ".parquet"} == \
+        {k: v for k, v in _shards(local_build).items() if k.endswith(".parquet")}
+    # the versions of the files read, recorded for --resume as when each worker reads for itself
+    assert [s.get("versions") for s in stats] == [s.get("versions") for s in read_by_workers]
+    assert sum(bool(s.get("versions")) for s in stats) >= 2
+
+
 def test_read_each_hands_every_error_in_its_place(s3, sample_root):
     base = "s3://lab/sample/bridge/raw"
     lang = sorted(p.relative_to(sample_root / "bridge/raw").as_posix() for p in (sample_root / "bridge/raw").rglob("lang.txt"))
