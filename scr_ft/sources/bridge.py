@@ -22,6 +22,7 @@ from .base import ChoosePositions, Source, SourceError, clip_path, walk_inside
 BRIDGE_FPS = 5.0  # the raw release is recorded at 5 Hz
 _IMAGE = re.compile(r"im_(\d+)\.(?:jpg|jpeg|png)$", re.IGNORECASE)
 _CAMERA = re.compile(r"^images?_?\d+$")  # images0..images4 (raw release), image_3 (RLDS ports)
+_SESSION = re.compile(r"^\d{4}-\d{2}-\d{2}_\d{2}-\d{2}-\d{2}$")  # one collection session's folder
 
 
 class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license="CC-BY-4.0"):
@@ -86,10 +87,11 @@ class BridgeSource(Source, config=BridgeConfig, dataset="BridgeData-V2", license
 
     @staticmethod
     def _listed_whole(dirpath: str) -> bool:
-        """A trajectory group (or a trajectory) is listed in one flat listing of its keys: its
-        trajectories' camera folders, lang.txt and pickles, a page of keys for a few trajectories,
-        instead of a listing per trajectory and another per camera folder."""
-        return os.path.basename(dirpath.rstrip("/")).startswith("traj")
+        """A collection session (`<YYYY-MM-DD_HH-MM-SS>/raw/traj_group0/...`) or a trajectory group
+        is listed in one flat listing of its keys (camera folders, lang.txt, pickles: a page of
+        keys per few trajectories) instead of one listing per folder level and per trajectory."""
+        name = os.path.basename(dirpath.rstrip("/"))
+        return name.startswith("traj") or bool(_SESSION.match(name))
 
     def _clip(self, traj_dir: str, rel: str) -> Clip:
         """The trajectory's clip, its caption still to read from `meta["lang"]` (or rejected)."""

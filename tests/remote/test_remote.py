@@ -190,9 +190,14 @@ def _sources(sample_root: Path, kinds: tuple[str, ...]):
 
 def test_a_remote_plan_finds_each_clips_media_so_shards_look_nothing_up(s3_calls, sample_root):
     sources = _sources(sample_root, ("epic_kitchens_100", "bridge_v2"))
+    fs.filesystem("s3://lab")[0].invalidate_cache()  # s3fs's own listings cache (earlier tests') would answer
     with fs.remembering():
         epic = list(sources["epic_kitchens_100"].list_clips())
+        asked = len(s3_calls)
         bridge = [c for c in sources["bridge_v2"].list_clips() if c.reject is None]
+    # raw/, toykitchen1/, then the collection session's whole tree in one listing (not 5 + 4 more)
+    assert [key for op, key in s3_calls[asked:] if op == "list_objects_v2"] == [
+        "sample/bridge/raw/", "sample/bridge/raw/toykitchen1/", "sample/bridge/raw/toykitchen1/2023-05-01_10-00-00/"]
     kinds = {c.meta["participant_id"]: c.meta["media"][0] for c in epic}
     assert kinds == {"P01": "video", "P02": "tar", "P03": "folder"}
     for clip in bridge:  # the camera folder's listing, made with the plan's walk
