@@ -152,7 +152,7 @@ class _Pool:
         self.retries = retries = {}
         self.failures = failures = []
         while pending or self.busy:
-            self._prepare(pending)
+            self._prepare(pending)  # from the start: while the workers still start up
             for wid in [w for w in self.procs if w not in self.busy and w in self.ready]:
                 task = self._next(pending)
                 if task is None:
@@ -184,14 +184,13 @@ class _Pool:
         its reader then fetches for itself); None while those are still being prepared."""
         if self.ahead is None:
             return pending.pop(0) if pending else None
+        self._prepare(pending)  # the task taken last moved another into line
         for i, task in enumerate(pending[: self.n + 1]):
-            future = self.prepared.get(task.index)
-            if future is None or future.done():
+            future = self.prepared[task.index]
+            if future.done():
                 pending.pop(i)
-                self.prepared.pop(task.index, None)
-                if future is not None and future.exception() is None:
-                    return future.result()
-                return task
+                del self.prepared[task.index]
+                return future.result() if future.exception() is None else task
         return None
 
     def close(self) -> None:

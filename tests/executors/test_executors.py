@@ -203,24 +203,16 @@ def test_workers_started_while_the_caller_plans_take_the_tasks_then_stop(tmp_pat
     assert not [p for p in mp.active_children() if p.name.startswith("Process")]
 
 
-class _AheadWork:
-    """Work whose coordinator prepares each task (`ahead`, in the parent) before a worker takes it;
-    shard 2's preparation fails, and that shard goes out as it was."""
-
-    clip_timeout_s = 30.0
-
-    def __init__(self):
-        self.parent = os.getpid()
-
-    def prepare(self):
-        pass
+class _AheadWork(_MarkingWork):
+    """Work whose coordinator prepares each task (`ahead`, in the parent) before a worker takes it,
+    slower than the workers build; shard 2's preparation fails, and that shard goes out as it was."""
 
     def ahead(self, task):
         import dataclasses
 
         if task.index == 2:
             raise OSError("the store failed")
-        time.sleep(0.05)  # a fetch: the loop waits for it, woken when it is done
+        time.sleep(0.2)  # a fetch: the loop waits for it, woken when it is done
         return dataclasses.replace(task, held={"prepared by": (None, str(os.getpid()).encode())})
 
     def __call__(self, task, on_clip=None):
@@ -231,11 +223,15 @@ def test_the_coordinator_prepares_tasks_ahead_of_the_workers(tmp_path):
     from scr_ft.executors import LocalExecutor
     from scr_ft.pipeline.shard import ShardTask as Task
 
-    shards = []
-    failures = LocalExecutor(workers=2).run(_AheadWork(), [Task(i, ["a"]) for i in range(6)], on_shard_done=shards.append)
-    by_index = {s["shard"]: s for s in sorted(shards, key=lambda s: s["shard"])}
+    ex, work, shards = LocalExecutor(workers=2), _AheadWork(tmp_path), []
+    with ex.starting(work):
+        deadline = time.monotonic() + 120
+        while len(list(tmp_path.glob("ready-*"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)  # both workers idle, waiting, when the tasks come
+        failures = ex.run(work, [Task(i, ["a"]) for i in range(6)], on_shard_done=shards.append)
+    by_index = {s["shard"]: s for s in shards}
     assert failures == [] and sorted(by_index) == list(range(6))
-    assert all(by_index[i]["held"] == {"prepared by": str(os.getpid())} for i in (0, 1, 3, 4, 5))
+    assert all(by_index[i]["held"] == {"prepared by": str(os.getpid())} for i in (0, 1, 3, 4, 5))  # none went early
     assert by_index[2]["held"] == {} and all(s["pid"] != os.getpid() for s in shards)
 
 
