@@ -326,6 +326,28 @@ def test_shards_fetched_ahead_are_built_with_no_request_and_no_client(s3, sample
     assert sum(bool(s.get("versions")) for s in stats) >= 2
 
 
+def test_fetch_ahead_holds_small_files_and_leaves_the_rest_to_their_readers(s3, sample_root, monkeypatch):
+    base = "s3://lab/sample"
+    video, webm = f"{base}/EPIC-KITCHENS/P01/videos/P01_01.MP4", f"{base}/20bn-something-something-v2/1001.webm"
+    lang = next(iter(sorted((sample_root / "bridge/raw").rglob("lang.txt"))))
+    lang_url = f"{base}/bridge/raw/{lang.relative_to(sample_root / 'bridge/raw').as_posix()}"
+    tar = f"{base}/EPIC-KITCHENS/P02/rgb_frames/P02_101.tar"
+    size = lambda url: (sample_root / url.removeprefix(f"{base}/")).stat().st_size  # noqa: E731
+    monkeypatch.setattr(fs, "RANGE_BYTES", size(tar) - 1)  # the tar is "large": read by ranges, where it is read
+    held = fs.fetch_ahead([(video, fs.info(video), True), (webm, None, True), (lang_url, None, False),
+                           (tar, fs.info(tar), True), (f"{base}/nothing.webm", None, True),
+                           (str(sample_root / "labels/train.json"), None, False)])
+    assert sorted(held) == sorted([video, webm, lang_url])
+    assert held[video] == (fs.info(video), (sample_root / "EPIC-KITCHENS/P01/videos/P01_01.MP4").read_bytes())
+    assert held[webm][0]["size"] == size(webm) and held[lang_url] == (None, lang.read_bytes())
+    with fs.remembering(), fs.holding(held):
+        with fs.open_input(video) as f:
+            assert f.read() == held[video][1]
+        assert fs.read_bytes(lang_url) == lang.read_bytes()
+        assert fs.info(webm) == held[webm][0]
+    assert len(fs.fetch_ahead([(video, fs.info(video), True), (webm, None, True)], budget=size(video))) == 1
+
+
 def test_read_each_hands_every_error_in_its_place(s3, sample_root):
     base = "s3://lab/sample/bridge/raw"
     lang = sorted(p.relative_to(sample_root / "bridge/raw").as_posix() for p in (sample_root / "bridge/raw").rglob("lang.txt"))
