@@ -332,7 +332,7 @@ def test_fetch_ahead_holds_small_files_and_leaves_the_rest_to_their_readers(s3, 
     lang = next(iter(sorted((sample_root / "bridge/raw").rglob("lang.txt"))))
     lang_url = f"{base}/bridge/raw/{lang.relative_to(sample_root / 'bridge/raw').as_posix()}"
     tar = f"{base}/EPIC-KITCHENS/P02/rgb_frames/P02_101.tar"
-    size = lambda url: (sample_root / url.removeprefix(f"{base}/")).stat().st_size  # noqa: E731
+    size = lambda url: (sample_root / url.removeprefix(f"{base}/")).stat().st_size
     monkeypatch.setattr(fs, "RANGE_BYTES", size(tar) - 1)  # the tar is "large": read by ranges, where it is read
     held = fs.fetch_ahead([(video, fs.info(video), True), (webm, None, True), (lang_url, None, False),
                            (tar, fs.info(tar), True), (f"{base}/nothing.webm", None, True),
