@@ -9,15 +9,14 @@ from tests.conftest import cli
 
 
 @pytest.mark.slow
-def test_export_probe_both_suites_put_both_tables_in_the_card(trained_run, mw_demos, tmp_path, monkeypatch):
+def test_export_probe_both_suites_put_both_tables_in_the_card(trained_run, light_demos, mw_demos, tmp_path,
+                                                              monkeypatch):
     import shutil
 
-    from scr_ft.probe.envs.demos import DemoConfig, write_demos
-
     monkeypatch.chdir(tmp_path)  # probe outputs go to ./probes/<export name>/<suite>
-    # the quick protocols' demos, written small beforehand so the test stays CI-sized
-    write_demos(tmp_path / "probes" / "both" / "franka-kitchen" / "demos",
-                DemoConfig(tasks=("light_on",), cameras=("left",), per_task=4, image_size=128), progress=False)
+    # the quick protocols' demos, written small beforehand so the test stays CI-sized: the shared
+    # fixtures' (4 light_on demos from the left camera at 128 px; 4 button-press-topdown demos)
+    shutil.copytree(light_demos, tmp_path / "probes" / "both" / "franka-kitchen" / "demos")
     shutil.copytree(mw_demos, tmp_path / "probes" / "both" / "metaworld" / "demos")
     out = tmp_path / "exports" / "both"
     assert cli(["export", str(trained_run), "--out", str(out), "--probe", "metaworld,franka-kitchen,quick"]) == 0
