@@ -29,10 +29,13 @@ angles of the `end_effector` site, rad).
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import importlib.util
 import logging
 import os
 import sys
+import threading
 from dataclasses import dataclass
 from typing import Any, Self
 
@@ -123,6 +126,38 @@ class StepResult:
     done: bool  # horizon reached
 
 
+# A kitchen's MJCF (FrankaKitchen-v1's kitchen and arm meshes) takes ~0.5 s of CPU to compile, and an
+# EnvPool worker makes up to 38 kitchens. The first compile in a process is kept; every kitchen then
+# gets its own copy of it (mj_copyModel: every array of the model, so the same physics and the same
+# pixels; ~0.07 s). Each env still owns its model: the moving kitchen writes its desk's position.
+_COMPILED: dict[tuple, Any] = {}
+_COMPILE_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def compiled_once(mujoco):
+    """Inside, `mujoco.MjModel.from_xml_path(path)` returns a copy of the model this process compiled
+    from that file before (the file's path, size and mtime as the key); other calls pass through."""
+    with _COMPILE_LOCK:
+        raw = mujoco.MjModel.__dict__["from_xml_path"]
+        real = mujoco.MjModel.from_xml_path
+
+        def from_xml_path(filename, *args, **kwargs):
+            if args or kwargs:  # an assets dictionary: not a plain file, compiled as asked
+                return real(filename, *args, **kwargs)
+            st = os.stat(filename)
+            key = (os.path.realpath(filename), st.st_size, st.st_mtime_ns)
+            if key not in _COMPILED:
+                _COMPILED[key] = real(filename)
+            return copy.deepcopy(_COMPILED[key])
+
+        mujoco.MjModel.from_xml_path = staticmethod(from_xml_path)
+        try:
+            yield
+        finally:
+            mujoco.MjModel.from_xml_path = raw
+
+
 class SimEnv:
     """What every suite's env shares: argument checks, an offscreen renderer sized to the image
     (the models' own settings render ~100x slower on a CPU), close() and the context manager.
@@ -194,9 +229,10 @@ class KitchenEnv(SimEnv):
         self.task, self.env_task, self.cameras = task, TASKS[task], tuple(cameras)
         self.image_size, self.horizon = image_size, horizon
         # terminate ourselves: a demo may go on past the threshold, an evaluation stops at success
-        self.gym_env = gym.make("FrankaKitchen-v1", tasks_to_complete=[self.env_task],
-                                terminate_on_tasks_completed=False, remove_task_when_completed=False,
-                                max_episode_steps=10_000, disable_env_checker=True)
+        with compiled_once(self._mj):
+            self.gym_env = gym.make("FrankaKitchen-v1", tasks_to_complete=[self.env_task],
+                                    terminate_on_tasks_completed=False, remove_task_when_completed=False,
+                                    max_episode_steps=10_000, disable_env_checker=True)
         self.u = self.gym_env.unwrapped
         self.robot = self.u.robot_env
         self.model, self.data = self.u.model, self.u.data
