@@ -25,6 +25,50 @@ def pytest_configure(config):
         os.environ.setdefault("MKL_NUM_THREADS", threads)
         if "torch" in sys.modules:  # already imported (a plugin): its pool is sized; resize it
             sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+    if getattr(config.option, "loadscopereorder", None):
+        # --dist loadfile hands files out in the collection order that LONG_FILES sets (below),
+        # not pytest-xdist's own, most tests first
+        config.option.loadscopereorder = False
+
+
+# The longest test files, longest first, with their seconds in `make test` (2 workers on a loaded
+# 2-core machine, --durations): under `--dist loadfile` a worker takes the next file when it is free,
+# so the long ones start first and the many short files fill in behind them, and the two workers
+# finish together instead of one running a 4-minute file alone at the end. (pytest-xdist's own order,
+# files with the most tests first, put these last: most have one or two tests.) Files not listed
+# follow in collection order. Only the order changes, never which tests run.
+LONG_FILES = {
+    "tests/probe/test_probe_quick.py": 280,
+    "tests/probe/test_reproduce_mini.py": 240,
+    "tests/train/test_ddp_resume.py": 140,
+    "tests/export/test_export_kills.py": 125,
+    "tests/probe/test_probe_units.py": 100,
+    "tests/policy/test_lerobot_policy.py": 95,
+    "tests/probe/test_export_hook.py": 60,
+    "tests/probe/test_metaworld.py": 45,
+    "tests/train/test_reliability_train.py": 35,
+    "tests/train/test_models.py": 30,
+    "tests/project/test_gpu_check.py": 27,
+    "tests/export/test_export_interop.py": 25,
+    "tests/pipeline/test_dedup.py": 25,
+    "tests/executors/test_executors.py": 25,
+    "tests/probe/test_envpool.py": 21,
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist, the files of LONG_FILES first (longest first), each file's tests in their
+    order; the workers' collection order is the order the controller hands files out in."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    rank = {path: k for k, path in enumerate(sorted(LONG_FILES, key=lambda f: -LONG_FILES[f]))}
+    root = Path(str(config.rootpath))
+
+    def key(item):
+        path = Path(str(item.path)).relative_to(root).as_posix() if Path(str(item.path)).is_relative_to(root) else ""
+        return rank.get(path, len(rank))
+
+    items.sort(key=key)  # stable: each file's tests, and the unlisted files, keep their order
 
 
 def one_torch_thread():
