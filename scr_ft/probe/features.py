@@ -148,6 +148,33 @@ class FeatureEncoder:
         return ident
 
 
+def encoder_identity(spec: EncoderSpec, device: str | None = None, dtype: str | None = None) -> dict[str, Any]:
+    """What `FeatureEncoder(spec, device, dtype).identity()` gives, read without loading any weights:
+    the config as `SCREncoder.from_pretrained` resolves it (the folder's scr_encoder.json, the preset,
+    the kind's and the spec's overrides), the dtype it casts to and the weight files' fingerprint. A
+    resumed probe whose units are all kept (or a merge) then reads no model."""
+    spec.validate()
+    ident: dict[str, Any] = {"kind": spec.kind}
+    if spec.kind == "pixels":
+        ident["grid"] = int(spec.overrides.get("grid", PIXEL_GRID))
+    if spec.kind in MODEL_FREE:
+        return ident
+    import torch
+
+    from ..encoder.config import resolve_config
+    from ..encoder.model import model_encoder_file, resolve_dtype
+
+    overrides = {**KIND_OVERRIDES.get(spec.kind, {}), **spec.overrides}
+    config = resolve_config(model_encoder_file(spec.path), spec.preset, overrides,
+                            source=f"encoder config of {spec.path}")
+    config.validate()
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    ident.update(path=_resolved(spec.path), unet=_resolved(spec.unet) if spec.unet else None,
+                 config=config.to_dict(), weights=_weights_fingerprint(spec.path, spec.unet),
+                 dtype=str(resolve_dtype(dtype, dev)))
+    return ident
+
+
 def pool_pixels(images: np.ndarray, grid: int) -> np.ndarray:
     """uint8 [B, S, S, 3] -> float32 [B, grid * grid * 3] in [0, 1]: block means (OpenCV's area resize)."""
     import cv2

@@ -28,7 +28,7 @@ from ..fs import write_json_atomic
 from .config import ProbeConfig
 from .envs.demos import EVAL_SEED_BASE, DemoSet, read_summary, stored_mismatch, write_demos
 from .envs.pool import EnvPool
-from .features import MODEL_FREE, EncoderSpec, FeatureEncoder, demo_features
+from .features import MODEL_FREE, EncoderSpec, FeatureEncoder, demo_features, encoder_identity
 from .report import ProbeResult, RunRow, write_mp4, write_outputs
 
 log = logging.getLogger(__name__)
@@ -235,13 +235,20 @@ def _run_encoder(cfg, spec, seeds, demos, loaded, pools, cache, eval_seeds, out,
     a chunk of seeds at a time; each finished chunk is written to <out>/units/ (kept by `resume`)."""
     import torch
 
-    t0 = time.perf_counter()
-    enc = (loaded or {}).get(spec.label) or FeatureEncoder(spec, device=cfg.device, dtype=cfg.dtype or None)
-    seconds["load"] += time.perf_counter() - t0
-    identities.append({"name": spec.label, **enc.identity()})
-    comp = cfg.compression_dim or enc.compression_dim or 2048
-    cams = cfg.cameras if enc.is_image else (None,)
     chunks = seed_chunks(seeds, cfg.seed_chunk)
+    t0 = time.perf_counter()
+    enc = (loaded or {}).get(spec.label)
+    identity = None
+    if enc is None and resume:  # every unit this call reads already kept: its rows need no model
+        identity = encoder_identity(spec, device=cfg.device, dtype=cfg.dtype or None)
+        if not _all_kept(cfg, spec, identity, chunks, demos, out, todo):
+            identity = None
+    if enc is None and identity is None:
+        enc = FeatureEncoder(spec, device=cfg.device, dtype=cfg.dtype or None)
+    seconds["load"] += time.perf_counter() - t0
+    identities.append({"name": spec.label, **(identity if enc is None else enc.identity())})
+    comp = cfg.compression_dim or (enc.compression_dim if enc is not None else 0) or 2048
+    cams = cfg.cameras if spec.kind not in ("state", "blind") else (None,)  # FeatureEncoder.is_image
     for task in cfg.tasks:
         pending, done = [], {}  # done: chunk -> its rows, joined in seed order at the end
         for chunk in chunks:
@@ -266,12 +273,25 @@ def _run_encoder(cfg, spec, seeds, demos, loaded, pools, cache, eval_seeds, out,
             computed = _run_chunks(cfg, enc, spec, task, seeds, chunks, pending, demos, cams, comp, pools, cache,
                                    eval_seeds, out, seconds, computed, done, progress, todo)
         rows += [r for chunk in chunks for r in done.get(chunk, [])]  # all chunks, unless `only` or missing
-    if enc.scr is not None:
+    if enc is not None and enc.scr is not None:
         enc.scr.to("cpu")
         del enc
         if torch.cuda.is_available():
             torch.cuda.empty_cache()
     return rows, computed
+
+
+def _all_kept(cfg, spec, identity, chunks, demos, out, todo) -> bool:
+    """Whether every unit of `spec` this call reads (`todo["only"]` or all) is kept under `identity`."""
+    ident = {"name": spec.label, **identity}
+    for task in cfg.tasks:
+        for chunk in chunks:
+            if todo["only"] is not None and todo["index"][(spec.label, task, chunk)] not in todo["only"]:
+                continue
+            key = unit_key(cfg, ident, task, chunk, demos)
+            if _read_unit(_unit_path(out, spec.label, task, key), key) is None:
+                return False
+    return True
 
 
 def _run_chunks(cfg, enc, spec, task, seeds, chunks, pending, demos, cams, comp, pools, cache, eval_seeds, out,

@@ -79,3 +79,19 @@ def test_probe_command_resumes_with_the_flag(light_demos, tmp_path, capsys):
     args = parser.parse_args([*words, "--resume"])
     assert args.func(args) == 0
     assert "resumed: 2 finished unit(s) kept" in capsys.readouterr().out
+
+
+
+@pytest.mark.parametrize("kind, model, preset, overrides", [
+    ("scr", "tiny", None, {}), ("scr", "export", "metaworld", {"timestep": 10}), ("sd-vae", "export", None, {}),
+    ("random", "tiny", None, {"resolution": 64}), ("pixels", "", None, {"grid": 4})])
+def test_identity_read_without_weights_equals_the_loaded_encoders(tiny_model, exported, kind, model, preset,
+                                                                 overrides):
+    """A resumed probe whose units are all kept keys them by `encoder_identity`, which loads nothing:
+    it must be the identity the loaded encoder gives (else nothing would be found kept). The tiny model
+    has no scr_encoder.json, the export has one."""
+    from scr_ft.probe.features import FeatureEncoder, encoder_identity
+
+    path = {"tiny": str(tiny_model), "export": str(exported), "": ""}[model]
+    spec = EncoderSpec(kind, path, preset=preset, overrides=dict(overrides))
+    assert encoder_identity(spec, "cpu") == FeatureEncoder(spec, device="cpu").identity()

@@ -12,7 +12,7 @@ from scr_ft.commands.reproduce import LABELS, GateFailed, MiniConfig, reproduce_
 
 
 @pytest.mark.slow
-def test_reproduce_mini_gates_then_probes_base_finetuned_and_control(tmp_path):
+def test_reproduce_mini_gates_then_probes_base_finetuned_and_control(tmp_path, monkeypatch):
     out = tmp_path / "mini"
     toy = {"broad_images": 24, "image_size": 64, "base_steps": 2, "finetune_steps": 1, "batch_size": 4,
            "validation_rows": 4, "train_tasks": ("light_on",), "train_demos_per_task": 1,
@@ -47,8 +47,13 @@ def test_reproduce_mini_gates_then_probes_base_finetuned_and_control(tmp_path):
         assert got["paired"] and got["mean"] == pytest.approx(d.mean())
         assert got["se"] == pytest.approx(d.std(ddof=1) / 2 ** 0.5)
     assert json.loads((out / "results.json").read_text())["paired"] == doc["paired"]
-    # a rerun with --resume keeps every finished probe unit (3 arms x 2 chunks + 4 references)
+    # a rerun with --resume keeps every finished probe unit (3 arms x 2 chunks + 4 references), and
+    # loads no encoder for them
+    from scr_ft.probe.features import FeatureEncoder
+
+    monkeypatch.setattr(FeatureEncoder, "__init__", lambda *a, **k: pytest.fail("an encoder was loaded"))
     again = reproduce_mini(out, MiniConfig(**toy, gate="report", resume=True), progress=False)
+    monkeypatch.undo()
     assert again["resumed"]["units"] == 10 and again["summary"] == doc["summary"]
     assert "resumed: 10 probe units" in (out / "results.md").read_text()
     for name in ("results.png", "loss_base.png", "loss_fine-tuned.png", "loss_control.png"):
