@@ -104,7 +104,7 @@ class _Pool:
         self.next_wid = 0
         self.start_failures = 0
         # work.ahead(task), where the work has it (fetching a shard's small remote files), runs in
-        # one thread of this process for the next few tasks while the workers decode; a task goes
+        # threads of this process for the next few tasks while the workers decode; a task goes
         # out once its own is done, and a finished one wakes the loop through `_wake`
         self.ahead = getattr(work, "ahead", None)
         self.prepared: dict[int, Future] = {}  # shard -> its ahead(task), running or done
@@ -173,7 +173,7 @@ class _Pool:
         if self.ahead is None:
             return
         if self.fetcher is None:
-            self.fetcher = ThreadPoolExecutor(1, thread_name_prefix="scr-ft-ahead")
+            self.fetcher = ThreadPoolExecutor(self.n, thread_name_prefix="scr-ft-ahead")  # a task per worker at once
         for task in pending[: self.n + 1]:
             if task.index not in self.prepared:
                 self.prepared[task.index] = future = self.fetcher.submit(self.ahead, task)

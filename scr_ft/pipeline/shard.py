@@ -231,9 +231,8 @@ class ShardWork:
             if pos in task.forced or clip.reject is not None:
                 continue
             cfg = self._recipe.sources[src_index]
-            if src_index not in self._ahead_sources:
-                self._ahead_sources[src_index] = build_source(cfg)
-            files.extend(self._ahead_sources[src_index].inputs(clip, positions_chooser(self._recipe, cfg, clip)))
+            source = self._ahead_sources.get(src_index) or self._ahead_sources.setdefault(src_index, build_source(cfg))
+            files.extend(source.inputs(clip, positions_chooser(self._recipe, cfg, clip)))  # no I/O: threads share it
         held = fs.fetch_ahead(files)
         return dataclasses.replace(task, held=held) if held else task
 
