@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from scr_ft.checksums import verify_checksums
-from scr_ft.killpoints import REPO, kill_env, steps_made, write_hook
+from scr_ft.killpoints import REPO, Forks, steps_made
 from scr_ft.lock import HOST
 from scr_ft.train.checkpoint import checkpoint_problems, list_checkpoints
 from tests.conftest import cli
@@ -49,29 +49,30 @@ def test_kill_at_filesystem_steps_of_an_overwriting_export(tmp_path, trained_run
 
     old = tmp_path / "old"
     export_checkpoint(trained_run, old, checkpoint=1)
-    hook = write_hook(tmp_path / "hook")
-    base = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # each run a process of its own, forked from one that imported torch and diffusers once
+    forks = Forks(["scr_ft.cli", "scr_ft.export.export", "diffusers.models.unets.unet_2d_condition"],
+                  env={**os.environ, "OMP_NUM_THREADS": "1"})
 
-    def attempt(n: int | None, count: Path | None = None) -> tuple[Path, subprocess.CompletedProcess]:
+    def attempt(n: int | None, count: Path | None = None) -> tuple[Path, int, str]:
         parent = tmp_path / f"k{n}"
         out = parent / "model"
         parent.mkdir()
         shutil.copytree(old, out)
-        cmd = [sys.executable, "-m", "scr_ft.cli", "export", str(trained_run), "--out", str(out),
-               "--checkpoint", "2", "--overwrite"]
-        env = kill_env(hook, at=n, count_file=count, base=base)
-        return out, subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, check=False)
+        code, output = forks.run(["export", trained_run, "--out", out, "--checkpoint", "2", "--overwrite"],
+                                 log=tmp_path / f"k{n}.log", at=n, count_file=count)
+        return out, code, output
 
-    out, done = attempt(None, tmp_path / "count")
-    assert done.returncode == 0, done.stderr
-    total = steps_made(tmp_path / "count")
-    assert _exported_step(out) == 2
-    points = _points(total)
-    assert len(points) >= 10, total
+    with forks:
+        out, code, output = attempt(None, tmp_path / "count")
+        assert code == 0, output
+        total = steps_made(tmp_path / "count")
+        assert _exported_step(out) == 2
+        points = _points(total)
+        assert len(points) >= 10, total
+        killed = {n: attempt(n) for n in points}
     seen = set()
-    for n in points:
-        out, killed = attempt(n)
-        assert killed.returncode == -signal.SIGKILL, (n, killed.returncode, killed.stderr[-500:])
+    for n, (out, code, output) in killed.items():
+        assert code == -signal.SIGKILL, (n, code, output[-500:])
         step = _exported_step(out)
         assert step in (None, 1, 2), (n, step)
         seen.add(step)
