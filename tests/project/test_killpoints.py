@@ -18,10 +18,11 @@ _RENAMES = ("import os, sys; d = sys.argv[1]; open(d + '/f0', 'w').close()\n"
 def test_a_hooked_child_is_killed_before_its_nth_step_and_counts_them(tmp_path):
     hook = write_hook(tmp_path / "hook")
     (tmp_path / "a").mkdir()
-    done = subprocess.run([sys.executable, "-c", _RENAMES, tmp_path / "a"], env=kill_env(hook, count_file=tmp_path / "n"))
+    done = subprocess.run([sys.executable, "-c", _RENAMES, tmp_path / "a"], check=False,
+                          env=kill_env(hook, count_file=tmp_path / "n"))
     assert done.returncode == 0 and steps_made(tmp_path / "n") == 5 and (tmp_path / "a/f5").exists()
     (tmp_path / "b").mkdir()
-    killed = subprocess.run([sys.executable, "-c", _RENAMES, tmp_path / "b"], env=kill_env(hook, at=3))
+    killed = subprocess.run([sys.executable, "-c", _RENAMES, tmp_path / "b"], check=False, env=kill_env(hook, at=3))
     assert killed.returncode == -signal.SIGKILL and sorted(p.name for p in (tmp_path / "b").iterdir()) == ["f2"]
 
 
@@ -30,7 +31,7 @@ def test_forks_run_commands_killed_and_counted_like_fresh_children(tmp_path, sam
     build = ["build-dataset", recipe, "--workers", "0", "--quiet", "--out"]
     hook = write_hook(tmp_path / "hook")
     fresh = subprocess.run([sys.executable, "-m", "scr_ft.cli", *map(str, build), tmp_path / "fresh"], cwd=REPO,
-                           env=kill_env(hook, count_file=tmp_path / "n0"), capture_output=True, text=True)
+                           env=kill_env(hook, count_file=tmp_path / "n0"), capture_output=True, text=True, check=False)
     assert fresh.returncode == 0, fresh.stderr
     (tmp_path / "bad.yaml").write_text("not: [a recipe")
     with Forks(["scr_ft.cli"]) as forks:
