@@ -20,7 +20,7 @@ fi
 [ -x .venv/bin/python ] || bash scripts/setup.sh
 TORCH=$(.venv/bin/python -c "import torch; print(torch.__version__)")
 .venv/bin/python -m pip install -q "gymnasium>=1.1" gymnasium-robotics "metaworld==3.1.1" "mujoco>=3.3.0,<3.12" \
-  "torch==${TORCH}"
+  "torch==${TORCH}" -c scripts/constraints.txt  # the versions bench/gpu_check.sh carries
 MUJOCO_GL=egl .venv/bin/python -c "from scr_ft.probe.envs.kitchen import KitchenEnv; e = KitchenEnv('light_on', ('left',), 64); \
 e.reset(0); assert e.render('left').std() > 0; e.close(); \
 from scr_ft.probe.envs.metaworld import MetaWorldEnv; m = MetaWorldEnv('drawer-open', ('top_cap2',), 64); \
