@@ -375,7 +375,7 @@ def info(path: str) -> dict | None:
     return found
 
 
-def _ask_info(path: str) -> dict | None:
+def _ask_info(path: str, tries: int | None = None) -> dict | None:
     fs, p = filesystem(path)
 
     def ask() -> dict:
@@ -387,7 +387,7 @@ def _ask_info(path: str) -> dict | None:
             raise RemoteReadError(f"{type(e).__name__}: {e}") from e
 
     try:
-        return _retry(ask, path, ": info")
+        return _retry(ask, path, ": info", tries)
     except FileNotFoundError:
         return None
 
@@ -500,8 +500,9 @@ def _tree(path: str) -> dict[str, list[tuple[str, bool]]]:
             if entry.get("type") == "directory":
                 folder(name)
             else:
-                folder(name.rsplit("/", 1)[0])
-                under[name.rsplit("/", 1)[0]].append(entry)
+                parent = name.rsplit("/", 1)[0]
+                folder(parent)
+                under[parent].append(entry)
     url = path.rstrip("/")
     return {url + name[len(p):]: _named(url + name[len(p):], name, infos) for name, infos in under.items()}
 
@@ -702,7 +703,7 @@ def fetch_ahead(files: list[tuple[str, dict | None, bool]], budget: int = AHEAD_
     def one(url: str, found: dict | None, needs_info: bool) -> tuple[str, dict | None, bytes] | None:
         try:
             if found is None and needs_info:
-                found = _ask_info_once(url)
+                found = _ask_info(url, tries=1)
             if found is None:
                 fs, p = filesystem(url)
                 head = fs.cat_file(p, start=0, end=HEAD_BYTES)
@@ -720,14 +721,6 @@ def fetch_ahead(files: list[tuple[str, dict | None, bool]], budget: int = AHEAD_
                 out[got[0]] = (got[1], got[2])
                 total += len(got[2])
     return out
-
-
-def _ask_info_once(url: str) -> dict | None:
-    fs, p = filesystem(url)
-    try:
-        return fs.info(p)
-    except FileNotFoundError:
-        return None
 
 
 class RangeFile(io.RawIOBase):
